@@ -1,0 +1,35 @@
+"""Stage 1: the plant model (paper Sec. 2)."""
+
+from .actuator import Precompensation, k_u, mean_inverse_gain, precompensation, u_ss
+from .delay import delay_frequency_response, pade, pade_nmp_zero
+from .plant import (
+    StateMatrices,
+    g_yu,
+    gravity_feedforward,
+    low_damped_pole,
+    nominal_delay,
+    omega0,
+    plant_ss,
+    state_matrices,
+    zeta0,
+)
+
+__all__ = [
+    "Precompensation",
+    "StateMatrices",
+    "delay_frequency_response",
+    "g_yu",
+    "gravity_feedforward",
+    "k_u",
+    "low_damped_pole",
+    "mean_inverse_gain",
+    "nominal_delay",
+    "omega0",
+    "pade",
+    "pade_nmp_zero",
+    "plant_ss",
+    "precompensation",
+    "state_matrices",
+    "u_ss",
+    "zeta0",
+]

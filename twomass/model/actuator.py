@@ -1,0 +1,64 @@
+"""The stroke-dependent actuator gain and the controllers' pre-compensation (Sec. 2, 4).
+
+The steady-state voltage that holds the load at ``x1`` is a polynomial
+``u_ss(x1) = c0 + c1 x1 + c2 x1^2`` (V, x1 in m).  In steady state the actuator
+force balances gravity, so the input gain is
+``k_u(x1) = (m + M) g R / (Psi u_ss(x1)) = u_d / u_ss(x1)``.
+The controller cannot invert ``k_u`` (x1 is not measured); it multiplies by the
+mean of ``k_u^-1`` over the stroke and by ``k_m^-1``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from numpy.polynomial import polynomial as P
+
+from ..params import Config, PlantParams
+from .plant import gravity_feedforward
+
+__all__ = ["u_ss", "k_u", "mean_inverse_gain", "Precompensation", "precompensation"]
+
+
+def u_ss(coeffs: Sequence[float], x1_m: np.ndarray | float) -> np.ndarray | float:
+    """Steady-state holding voltage [V] at active-mass position ``x1_m`` [m]."""
+    return P.polyval(x1_m, np.asarray(coeffs, dtype=float))
+
+
+def k_u(p: PlantParams, coeffs: Sequence[float], x1_m: np.ndarray | float) -> np.ndarray | float:
+    """Input gain ``k_u(x1) = (m+M) g R / (Psi u_ss(x1))`` [-]."""
+    return gravity_feedforward(p) / u_ss(coeffs, x1_m)
+
+
+def mean_inverse_gain(p: PlantParams, coeffs: Sequence[float], x1_min_m: float, x1_max_m: float) -> float:
+    """Mean of ``k_u^-1 = u_ss / u_d`` over the stroke ``[x1_min, x1_max]`` [-] (exact integral)."""
+    c = np.asarray(coeffs, dtype=float)
+    integral = P.polyval(x1_max_m, P.polyint(c)) - P.polyval(x1_min_m, P.polyint(c))
+    return float(integral / (x1_max_m - x1_min_m) / gravity_feedforward(p))
+
+
+@dataclass(frozen=True)
+class Precompensation:
+    """How a controller output ``u_c`` (model volts) becomes the command: ``bias_V + gain * u_c``.
+
+    ``bias_V = mean(k_u^-1) u_d`` is the gravity feedforward seen through the
+    mean input gain; ``gain = mean(k_u^-1) / k_m``.
+    """
+
+    bias_V: float
+    gain: float
+    ku_inv_mean: float
+    k_m: float
+
+
+def precompensation(cfg: Config) -> Precompensation:
+    """The static pre-compensation the controllers use, from ``[actuator]`` (model side)."""
+    mu = mean_inverse_gain(cfg.plant, cfg.actuator.u_ss_coeffs, cfg.rig.x1_min_m, cfg.rig.x1_max_m)
+    return Precompensation(
+        bias_V=mu * gravity_feedforward(cfg.plant),
+        gain=mu / cfg.actuator.k_m,
+        ku_inv_mean=mu,
+        k_m=cfg.actuator.k_m,
+    )

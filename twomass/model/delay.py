@@ -1,0 +1,27 @@
+"""The dominant input delay ``G_d(s) = exp(-tau s)`` and its Pade approximations."""
+
+from __future__ import annotations
+
+import control as ct
+import numpy as np
+
+__all__ = ["pade", "pade_nmp_zero", "delay_frequency_response"]
+
+
+def pade(tau_s: float, order: int) -> ct.TransferFunction:
+    """All-pass Pade approximation of ``exp(-tau s)`` of the given order."""
+    num, den = ct.pade(tau_s, order)
+    return ct.tf(num, den)
+
+
+def pade_nmp_zero(tau_s: float, order: int = 1) -> float:
+    """The smallest right-half-plane zero of the Pade approximation [rad/s] (``2/tau`` for order 1)."""
+    num, _ = ct.pade(tau_s, order)
+    zeros = np.roots(num)
+    rhp = zeros[zeros.real > 0]
+    return float(np.min(np.abs(rhp)))
+
+
+def delay_frequency_response(w_rad_s: np.ndarray, tau_s: float) -> np.ndarray:
+    """``exp(-j w tau)`` on a frequency grid."""
+    return np.exp(-1j * np.asarray(w_rad_s) * tau_s)

@@ -1,0 +1,459 @@
+"""Parameters: Table 1, the design ingredients, the protocols and the twin's truth.
+
+One object, :class:`Config`, holds every number the pipeline uses.  Its
+defaults live in ``twomass/defaults.toml`` (the only place where the paper's
+values are written down); ``load_config`` merges user TOML files on top and
+validates every key: an unknown key, a wrong type, a NaN or a value outside its
+physical range raises :class:`ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+from .errors import ConfigError
+
+__all__ = [
+    "Config",
+    "PlantParams",
+    "RigParams",
+    "ActuatorParams",
+    "FODesignParams",
+    "HinfDesignParams",
+    "DesignParams",
+    "ProtocolParams",
+    "TrackingParams",
+    "DisturbanceParams",
+    "SimParams",
+    "IdentifyParams",
+    "LinkParams",
+    "load_config",
+    "default_config",
+]
+
+
+# --------------------------------------------------------------------------
+# constraints attached to fields
+
+
+def _positive(v: float) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
+def _nonneg(v: float) -> str | None:
+    return None if v >= 0 else "must be >= 0"
+
+
+def _at_least(n: int) -> Callable[[Any], str | None]:
+    return lambda v: None if v >= n else f"must be >= {n}"
+
+
+def _length(n: int) -> Callable[[Any], str | None]:
+    return lambda v: None if len(v) == n else f"must have {n} entries"
+
+
+def _all_positive(v: Iterable[float]) -> str | None:
+    return None if all(x > 0 for x in v) else "entries must be > 0"
+
+
+def _f(*checks: Callable[[Any], str | None], doc: str = "") -> Any:
+    """A dataclass field with validation checks and a docstring (units)."""
+    return field(metadata={"checks": checks, "doc": doc})
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Table 1 of the paper (SI units)."""
+
+    k: float = _f(_positive, doc="spring constant [N/m]")
+    m: float = _f(_positive, doc="active mass [kg]")
+    M: float = _f(_positive, doc="passive mass (load) [kg]")
+    eta: float = _f(_nonneg, doc="viscous damping of the active mass [kg/s]")
+    zeta: float = _f(_positive, doc="viscous damping of the connecting spring [kg/s]")
+    Psi: float = _f(_positive, doc="actuator EMF constant [V s/m]")
+    R: float = _f(_positive, doc="actuator resistance [V/A]")
+    g: float = _f(_positive, doc="gravitational acceleration [m/s^2]")
+
+
+@dataclass(frozen=True)
+class RigParams:
+    """The lab setup as the controllers see it."""
+
+    Ts_s: float = _f(_positive, doc="sample time [s]")
+    u_min_V: float = _f(doc="lower input limit [V]")
+    u_max_V: float = _f(doc="upper input limit [V]")
+    x1_min_m: float = _f(doc="lower end stop of the active mass [m]")
+    x1_max_m: float = _f(doc="upper end stop of the active mass [m]")
+    y_min_m: float = _f(doc="stroke watchdog, lower bound on y [m]")
+    y_max_m: float = _f(doc="stroke watchdog, upper bound on y [m]")
+    jitter_amplitude_V: float = _f(_nonneg, doc="square-wave jitter amplitude [V]")
+    jitter_freq_rad_s: float = _f(_positive, doc="square-wave jitter frequency [rad/s]")
+    safe_output_V: float = _f(doc="output applied when the target stops or loses the host [V]")
+
+    def __post_init__(self) -> None:
+        if not self.u_min_V < self.u_max_V:
+            raise ConfigError("config: rig.u_min_V must be < rig.u_max_V")
+        if not self.x1_min_m < self.x1_max_m:
+            raise ConfigError("config: rig.x1_min_m must be < rig.x1_max_m")
+        if not self.y_min_m < self.y_max_m:
+            raise ConfigError("config: rig.y_min_m must be < rig.y_max_m")
+        if not self.u_min_V <= self.safe_output_V <= self.u_max_V:
+            raise ConfigError("config: rig.safe_output_V must lie in [u_min_V, u_max_V]")
+
+    @property
+    def stroke_mid_m(self) -> float:
+        """Middle of the active mass' stroke [m]."""
+        return 0.5 * (self.x1_min_m + self.x1_max_m)
+
+
+@dataclass(frozen=True)
+class ActuatorParams:
+    """Model-side knowledge of the actuator (identified), used for pre-compensation."""
+
+    u_ss_coeffs: tuple[float, ...] = _f(_length(3), doc="u_ss(x1) = c0 + c1 x1 + c2 x1^2 [V, V/m, V/m^2]")
+    k_m: float = _f(_positive, doc="closed-loop input-gain adjustment [-]")
+
+
+@dataclass(frozen=True)
+class FODesignParams:
+    """Ingredients of C_FO = K_PIL * F_pp * Q~^-1."""
+
+    pade_order: int = _f(_at_least(1), doc="Pade order of the delay whose NMP zero is compensated [-]")
+    nu: float = _f(_positive, doc="order nu of the partial compensator [-]")
+    oustaloup_low_rad_s: float = _f(_positive, doc="Oustaloup band, lower edge [rad/s]")
+    oustaloup_high_rad_s: float = _f(_positive, doc="Oustaloup band, upper edge [rad/s]")
+    oustaloup_N: int = _f(_at_least(1), doc="Oustaloup order: 2N+1 zero/pole pairs [-]")
+    fpp_gain: float = _f(_positive, doc="F_pp gain [s]")
+    fpp_pole_rad_s: float = _f(_positive, doc="F_pp pole [rad/s]")
+    kpil_gain: float = _f(_positive, doc="K_PIL gain [V/m]")
+    kpil_zeros_rad_s: tuple[float, ...] = _f(_all_positive, doc="K_PIL zeros [rad/s]")
+    kpil_pole_rad_s: float = _f(_positive, doc="K_PIL lead pole [rad/s]")
+
+    def __post_init__(self) -> None:
+        if not self.oustaloup_low_rad_s < self.oustaloup_high_rad_s:
+            raise ConfigError("config: design.fo.oustaloup_low_rad_s must be < oustaloup_high_rad_s")
+
+
+@dataclass(frozen=True)
+class HinfDesignParams:
+    """Weights and steps of the 2DOF H-infinity design."""
+
+    pade_order: int = _f(_at_least(1), doc="Pade order of the delay in P [-]")
+    w1_gain: float = _f(_positive, doc="W1 gain [-]")
+    w1_zero_rad_s: float = _f(_positive, doc="W1 zero [rad/s]")
+    w1_pole_rad_s: float = _f(_positive, doc="W1 pole, the near-integrator -eps [rad/s]")
+    w2_gain: float = _f(_positive, doc="W2 gain [-]")
+    w2_zero_rad_s: float = _f(_positive, doc="W2 zero [rad/s]")
+    w2_pole_rad_s: float = _f(_positive, doc="W2 pole [rad/s]")
+    measurement_noise_weight: float = _f(_positive, doc="regularising noise on y in D21 [m]")
+    reduced_order: int = _f(_at_least(1), doc="controller order after balanced truncation [-]")
+
+
+@dataclass(frozen=True)
+class DesignParams:
+    fo: FODesignParams
+    hinf: HinfDesignParams
+
+
+@dataclass(frozen=True)
+class TrackingParams:
+    r0_m: float = _f(doc="set point before the change [m]")
+    r1_m: float = _f(doc="set point after the change [m]")
+    transition_s: float = _f(_positive, doc="transition time T_t [s]")
+    start_s: float = _f(_nonneg, doc="start of the change [s]")
+    horizon_s: float = _f(_positive, doc="evaluation horizon [s]")
+
+
+@dataclass(frozen=True)
+class DisturbanceParams:
+    amplitude_V: float = _f(_positive, doc="peak of the disturbance [V]")
+    band_low_rad_s: float = _f(_positive, doc="lower band edge [rad/s]")
+    band_high_rad_s: float = _f(_positive, doc="upper band edge [rad/s]")
+    start_s: float = _f(_nonneg, doc="start of the injection [s]")
+    horizon_s: float = _f(_positive, doc="evaluation horizon [s]")
+    x0: tuple[float, ...] = _f(_length(4), doc="initial state [m, m/s, m, m/s]")
+
+    def __post_init__(self) -> None:
+        if not self.band_low_rad_s < self.band_high_rad_s:
+            raise ConfigError("config: protocol.disturbance.band_low_rad_s must be < band_high_rad_s")
+
+
+@dataclass(frozen=True)
+class ProtocolParams:
+    delay_factors: tuple[float, ...] = _f(_all_positive, doc="tau / tau_n [-]")
+    repetitions: int = _f(_at_least(1), doc="repetitions per delay [-]")
+    seed: int = _f(_nonneg, doc="base seed [-]")
+    tracking: TrackingParams
+    disturbance: DisturbanceParams
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """The twin's truth: what the simulated rig really is."""
+
+    u_ss_coeffs: tuple[float, ...] = _f(_length(3), doc="true u_ss polynomial [V, V/m, V/m^2]")
+    k_m: float = _f(_positive, doc="incremental/secant actuator gain ratio [-]")
+    sensor_noise_std_m: float = _f(_nonneg, doc="white noise on y [m]")
+    static_friction_N: float = _f(_nonneg, doc="stiction on the active mass [N]")
+    coulomb_friction_N: float = _f(_nonneg, doc="sliding friction on the active mass [N]")
+    stick_velocity_m_s: float = _f(_positive, doc="sticking speed threshold [m/s]")
+    plant: Mapping[str, float] = field(default_factory=dict, metadata={"partial": PlantParams})
+
+
+@dataclass(frozen=True)
+class IdentifyParams:
+    ku_grid_mm: tuple[float, ...] = _f(_length(3), doc="start, stop, step [mm]")
+    settle_window_s: float = _f(_positive, doc="steady-state window [s]")
+    settle_tolerance_m: float = _f(_positive, doc="steady-state tolerance on y [m]")
+    settle_max_s: float = _f(_positive, doc="time allowed to settle per grid point [s]")
+    eigen_pulse_V: float = _f(_positive, doc="doublet amplitude [V]")
+    eigen_record_s: float = _f(_positive, doc="free oscillation recorded [s]")
+    gain_step_m: float = _f(_positive, doc="closed-loop step for k_m [m]")
+
+
+@dataclass(frozen=True)
+class LinkParams:
+    connect_timeout_s: float = _f(_positive, doc="TCP connect timeout [s]")
+    reply_timeout_s: float = _f(_positive, doc="any single wait for the target [s]")
+    heartbeat_s: float = _f(_positive, doc="host heartbeat period [s]")
+    silence_timeout_s: float = _f(_positive, doc="target's host-silence timeout [s]")
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything the pipeline needs, validated."""
+
+    plant: PlantParams
+    rig: RigParams
+    actuator: ActuatorParams
+    design: DesignParams
+    protocol: ProtocolParams
+    sim: SimParams
+    identify: IdentifyParams
+    link: LinkParams
+    sources: tuple[str, ...] = field(default=(), compare=False)
+
+    @property
+    def sim_plant(self) -> PlantParams:
+        """Table 1 as the twin really is: ``[plant]`` with ``[sim.plant]`` on top."""
+        return dataclasses.replace(self.plant, **dict(self.sim.plant))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (lists for tuples), as the TOML would hold it."""
+        d = _asdict(self)
+        d.pop("sources", None)
+        return d
+
+    def digest(self) -> str:
+        """Short sha256 of the canonical parameter set (identifies a configuration)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def to_toml(self) -> str:
+        """The full configuration as TOML text (round-trips through :func:`load_config`)."""
+        return dumps_toml(self.to_dict())
+
+
+def _asdict(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _asdict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [_asdict(v) for v in obj]
+    if isinstance(obj, Mapping):
+        return {k: _asdict(v) for k, v in obj.items()}
+    return obj
+
+
+# --------------------------------------------------------------------------
+# loading and validation
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"config: file not found: {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config: is a directory, not a TOML file: {path}") from None
+    except OSError as exc:
+        raise ConfigError(f"config: cannot read {path}: {exc.strerror}") from None
+    try:
+        return tomllib.loads(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"config: {path} is not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config: malformed TOML in {path}: {exc}") from None
+
+
+def _defaults() -> dict[str, Any]:
+    text = resources.files("twomass").joinpath("defaults.toml").read_text(encoding="utf-8")
+    return tomllib.loads(text)
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any], path: str = "") -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        where = f"{path}{key}"
+        if key not in base:
+            raise ConfigError(f"config: unknown key '{where}'")
+        if isinstance(base[key], dict):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config: '{where}' must be a table")
+            if where == "sim.plant":  # partial table: keys are checked against [plant]
+                out[key] = {**base[key], **value}
+            else:
+                out[key] = _merge(base[key], value, where + ".")
+        else:
+            if isinstance(value, dict):
+                raise ConfigError(f"config: '{where}' must be a value, not a table")
+            out[key] = value
+    return out
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config: '{where}' must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"config: '{where}' must be finite, got {value}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"config: '{where}' must be an integer, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config: '{where}' must be a list, got {value!r}")
+        (item,) = {a for a in typing.get_args(hint) if a is not Ellipsis}
+        return tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value))
+    raise TypeError(f"unsupported type {hint!r} for {where}")  # programming error
+
+
+def _build(cls: type, data: Mapping[str, Any], path: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.name == "sources":
+            continue
+        where = f"{path}{f.name}"
+        if f.name not in data:
+            raise ConfigError(f"config: missing key '{where}'")
+        value = data[f.name]
+        hint = hints[f.name]
+        partial = f.metadata.get("partial")
+        if partial is not None:
+            kwargs[f.name] = _build_partial(partial, value, where)
+        elif dataclasses.is_dataclass(hint):
+            kwargs[f.name] = _build(hint, value, where + ".")
+        else:
+            value = _coerce(value, hint, where)
+            for check in f.metadata.get("checks", ()):
+                problem = check(value)
+                if problem:
+                    raise ConfigError(f"config: '{where}' {problem}, got {_show(value)}")
+            kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def _build_partial(cls: type, data: Mapping[str, Any], path: str) -> Mapping[str, float]:
+    """A table whose keys are a subset of ``cls``'s fields (e.g. ``[sim.plant]``)."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    out: dict[str, float] = {}
+    for key, value in data.items():
+        where = f"{path}.{key}"
+        if key not in names:
+            raise ConfigError(f"config: unknown key '{where}'")
+        value = _coerce(value, hints[key], where)
+        for check in names[key].metadata.get("checks", ()):
+            problem = check(value)
+            if problem:
+                raise ConfigError(f"config: '{where}' {problem}, got {_show(value)}")
+        out[key] = value
+    return dict(sorted(out.items()))
+
+
+def _show(value: Any) -> str:
+    return repr(list(value)) if isinstance(value, tuple) else repr(value)
+
+
+def load_config(paths: Iterable[str | Path] = (), overrides: Mapping[str, Any] | None = None) -> Config:
+    """Load the defaults, then each TOML file of ``paths`` in order, then ``overrides``.
+
+    Parameters
+    ----------
+    paths : iterable of path-like
+        TOML files; later files override earlier ones.
+    overrides : mapping, optional
+        A nested dict applied last (same shape as the TOML), e.g. from tests.
+
+    Raises
+    ------
+    ConfigError
+        On a missing or malformed file, an unknown key, a wrong type, a
+        non-finite value or a value outside its range; the message names the key.
+    """
+    data = _defaults()
+    sources = []
+    for p in paths:
+        p = Path(p)
+        data = _merge(data, _read_toml(p))
+        sources.append(str(p))
+    if overrides:
+        data = _merge(data, overrides)
+    cfg = _build(Config, data, "")
+    return dataclasses.replace(cfg, sources=tuple(sources))
+
+
+def default_config() -> Config:
+    """The paper's parameters and the documented defaults."""
+    return load_config()
+
+
+# --------------------------------------------------------------------------
+# a minimal TOML writer for our own flat-ish tables
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_toml(data: Mapping[str, Any], comment: str = "") -> str:
+    """Write nested dicts of numbers, strings and lists as TOML."""
+    lines: list[str] = [f"# {c}" for c in comment.splitlines()] if comment else []
+
+    def table(prefix: str, d: Mapping[str, Any]) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, Mapping)}
+        subs = {k: v for k, v in d.items() if isinstance(v, Mapping)}
+        if prefix:
+            lines.append(f"\n[{prefix}]")
+        for k, v in scalars.items():
+            lines.append(f"{k} = {_toml_value(v)}")
+        for k, v in subs.items():
+            table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", data)
+    return "\n".join(lines).lstrip("\n") + "\n"
