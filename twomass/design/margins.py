@@ -1,0 +1,130 @@
+"""Stability margins of a loop with an exact input delay.
+
+``L(jw) = L0(jw) exp(-j w tau)`` where ``L0`` is rational.  python-control's
+``stability_margins`` works on rational systems only; here the delay enters
+exactly, so crossings are found on a dense logarithmic grid and refined with
+Brent's method.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.optimize import brentq
+
+__all__ = ["Margins", "delay_margins", "frequency_response", "default_grid"]
+
+
+def default_grid(w_min_rad_s: float = 1e-3, w_max_rad_s: float = 1e3, n: int = 60000) -> np.ndarray:
+    """Logarithmic frequency grid [rad/s]."""
+    return np.logspace(np.log10(w_min_rad_s), np.log10(w_max_rad_s), n)
+
+
+def frequency_response(sys, w_rad_s: np.ndarray, tau_s: float = 0.0) -> np.ndarray:
+    """Complex response of an LTI system at ``j w``, times ``exp(-j w tau)``."""
+    w = np.asarray(w_rad_s, dtype=float)
+    resp = np.asarray(sys(1j * w), dtype=complex).reshape(w.shape)
+    return resp * np.exp(-1j * w * tau_s)
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Margins of ``L = L0 exp(-tau s)``.
+
+    Attributes
+    ----------
+    crossover_rad_s : float
+        First gain crossover ``|L(j wc)| = 1`` [rad/s].
+    phase_margin_deg : float
+        ``180 + arg L(j wc)`` wrapped to (-180, 180] [deg].
+    gain_margin : float
+        Smallest ``1/|L|`` above 1 at the phase crossovers ``arg L = -180 (mod 360)`` [-].
+    phase_crossover_rad_s : float
+        Frequency of that phase crossover [rad/s].
+    delay_margin_s : float
+        Additional delay that destabilises the loop, ``min PM_i / wc_i`` over all gain crossovers [s].
+    crossovers_rad_s : tuple of float
+        All gain crossovers found on the grid [rad/s].
+    """
+
+    crossover_rad_s: float
+    phase_margin_deg: float
+    gain_margin: float
+    phase_crossover_rad_s: float
+    delay_margin_s: float
+    crossovers_rad_s: tuple[float, ...]
+
+
+def _refine(f: Callable[[float], float], w: np.ndarray, idx: np.ndarray) -> list[float]:
+    out = []
+    for i in idx:
+        a, b = np.log10(w[i]), np.log10(w[i + 1])
+        out.append(10 ** brentq(lambda lw: f(10**lw), a, b, xtol=1e-13))
+    return out
+
+
+def delay_margins(L0, tau_s: float, w_rad_s: np.ndarray | None = None) -> Margins:
+    """Gain crossover, phase, gain and delay margins of ``L0(s) exp(-tau s)``.
+
+    Parameters
+    ----------
+    L0 : LTI
+        Rational part of the open loop (SISO), e.g. ``C * G_yu``.
+    tau_s : float
+        Exact input delay [s].
+    w_rad_s : array, optional
+        Search grid [rad/s]; default ``1e-3 .. 1e3`` rad/s.
+    """
+    w = default_grid() if w_rad_s is None else np.asarray(w_rad_s, dtype=float)
+    Lw = frequency_response(L0, w, tau_s)
+    mag = np.abs(Lw)
+
+    def lmag(x: float) -> float:
+        return float(np.log(np.abs(frequency_response(L0, np.array([x]), tau_s))[0]))
+
+    gidx = np.where(np.diff(np.sign(np.log(mag))) != 0)[0]
+    if len(gidx) == 0:
+        raise ValueError("the open loop has no gain crossover in the frequency range")
+    wcs = _refine(lmag, w, gidx)
+
+    def phase(x: float) -> float:
+        return float(np.angle(frequency_response(L0, np.array([x]), tau_s))[0])
+
+    pms = [np.degrees(phase(wc)) + 180.0 for wc in wcs]
+    pms = [((pm + 180.0) % 360.0) - 180.0 for pm in pms]  # wrap to [-180, 180)
+    delay_margin = min(np.radians(pm % 360.0) / wc for pm, wc in zip(pms, wcs))
+
+    # phase crossovers: arg L passes through -180 deg (mod 360); on the unwrapped phase
+    ph = np.unwrap(np.angle(Lw))
+    k = np.floor((ph + np.pi) / (2 * np.pi))
+    pidx = np.where(np.diff(k) != 0)[0]
+    gm, wpc = np.inf, np.nan
+    for i in pidx:
+        target = (max(k[i], k[i + 1])) * 2 * np.pi - np.pi
+        a, b = np.log10(w[i]), np.log10(w[i + 1])
+
+        def f(lw: float, i=i, target=target) -> float:
+            x = 10**lw
+            val = np.angle(frequency_response(L0, np.array([x]), tau_s))[0]
+            # continue the unwrapped branch between the two grid points
+            ref = ph[i]
+            val = val + 2 * np.pi * np.round((ref - val) / (2 * np.pi))
+            return val - target
+
+        try:
+            x = 10 ** brentq(f, a, b, xtol=1e-13)
+        except ValueError:
+            x = np.sqrt(w[i] * w[i + 1])
+        g = 1.0 / np.exp(lmag(x))
+        if 1.0 < g < gm:
+            gm, wpc = g, x
+    return Margins(
+        crossover_rad_s=wcs[0],
+        phase_margin_deg=float(pms[0]),
+        gain_margin=float(gm),
+        phase_crossover_rad_s=float(wpc),
+        delay_margin_s=float(delay_margin),
+        crossovers_rad_s=tuple(wcs),
+    )

@@ -1,0 +1,65 @@
+"""What the paper prints: reference values to compare against, never used to build anything.
+
+The controllers here are the paper's printed transfer functions (eqs. for
+``C_inf,1``, ``C_inf,2`` and ``C_FO``) on the printed plant; the design stage
+builds its own from their ingredients and reports both side by side.
+"""
+
+from __future__ import annotations
+
+import control as ct
+
+__all__ = [
+    "PRINTED_TAU_N_S",
+    "printed_g_yu",
+    "printed_c_fo",
+    "printed_c_inf",
+    "PAPER_ANALYSIS",
+    "PAPER_TABLE2",
+]
+
+PRINTED_TAU_N_S = 0.3844
+"""The nominal delay as printed [s]."""
+
+_s = ct.tf("s")
+
+
+def printed_g_yu() -> ct.TransferFunction:
+    """Paper eq. (2): ``0.14583 (s + 1e4) / (s (s + 332.4)(s^2 + 1.027 s + 267.4))`` [m/V]."""
+    return 0.14583 * (_s + 1e4) / (_s * (_s + 332.4) * (_s**2 + 1.027 * _s + 267.4))
+
+
+def printed_c_fo() -> ct.TransferFunction:
+    """Paper eq. for ``C_FO`` [V/m]."""
+    num = 120.2 * (_s + 14.09) * (_s + 6.092) * (_s + 5.292) * (_s + 2) * (_s + 0.6667) * (_s**2 + 1.027 * _s + 267.4)
+    den = _s * (_s + 6) * (_s + 5.484) * (_s + 5.203) * (_s + 8.015) * (_s + 9) * (_s + 33.32)
+    return num / den
+
+
+def printed_c_inf() -> tuple[ct.TransferFunction, ct.TransferFunction]:
+    """Paper eqs. for ``C_inf,1`` (reference channel) and ``C_inf,2`` (measurement channel) [V/m]."""
+    den = _s * (_s + 507.2) * (_s + 72.68) * (_s**2 + 9.086 * _s + 63.62) * (_s**2 + 307.9 * _s + 1.36e5)
+    n1 = -0.030643 * (_s - 538.6) * (_s + 31.93) * (_s + 8.538) * (_s**2 - 32.18 * _s + 1.846e4) * (_s**2 - 314 * _s + 1.923e5)
+    n2 = -3.3043 * (_s - 3.893e4) * (_s - 1534) * (_s + 62.69) * (_s + 7.822) * (_s + 0.6413) * (_s**2 + 0.5762 * _s + 257.6)
+    return n1 / den, n2 / den
+
+
+PAPER_ANALYSIS = {
+    "fo": {"order": 7, "crossover_rad_s": 1.49, "phase_margin_deg": 37.36, "gain_margin": 1.81, "syd_hinf_norm": 0.0173},
+    "hinf": {"order": 7, "crossover_rad_s": 1.44, "phase_margin_deg": 32.09, "gain_margin": 2.18, "syd_hinf_norm": 0.0203},
+}
+"""The margins the paper reports (Sec. 3, 4.1)."""
+
+# Table 2: measured on the rig, mean of three repetitions.
+# PAPER_TABLE2[experiment][controller][metric] = (0.9 tau_n, tau_n, 1.1 tau_n)
+PAPER_TABLE2 = {
+    "disturbance": {
+        "hinf": {"e_rms_mm": (1.624, 1.702, 1.729), "e_max_mm": (7.603, 7.986, 8.511), "u_max_V": (4.942, 4.974, 5.080)},
+        "fo": {"e_rms_mm": (1.637, 1.632, 1.692), "e_max_mm": (8.812, 8.781, 8.683), "u_max_V": (5.031, 5.010, 5.114)},
+    },
+    "tracking": {
+        "hinf": {"e_rms_mm": (1.220, 1.215, 1.214), "e_max_mm": (4.911, 4.934, 4.907), "u_max_V": (5.030, 5.047, 5.061)},
+        "fo": {"e_rms_mm": (0.104, 0.149, 0.221), "e_max_mm": (0.474, 0.784, 1.205), "u_max_V": (4.947, 4.789, 4.813)},
+    },
+}
+PAPER_TABLE2_DELAY_FACTORS = (0.9, 1.0, 1.1)

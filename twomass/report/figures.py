@@ -1,0 +1,200 @@
+"""The paper's figures (matplotlib; PNG and PDF, axes labelled with units).
+
+Design figures come from the model and the controllers; time-response figures
+from archived runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .. import model  # noqa: E402
+from ..design.controller import Controller  # noqa: E402
+from ..design.feedforward import inverse_plant_response  # noqa: E402
+from ..design.margins import frequency_response  # noqa: E402
+from ..design.sensitivity import syd_response  # noqa: E402
+from ..params import Config  # noqa: E402
+
+__all__ = [
+    "save",
+    "bode_open_loops",
+    "feedforward_magnitudes",
+    "sensitivity_magnitudes",
+    "design_figures",
+    "time_responses",
+    "uss_fit",
+    "overlay",
+]
+
+LABELS = {"fo": r"$C_\mathrm{FO}$", "hinf": r"$C_\infty$"}
+COLORS = {"fo": "tab:blue", "hinf": "tab:red"}
+
+
+def save(fig, out_dir: Path, stem: str) -> list[Path]:
+    """Write ``stem.png`` and ``stem.pdf``; returns both paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for ext in ("png", "pdf"):
+        p = out_dir / f"{stem}.{ext}"
+        fig.savefig(p, dpi=150 if ext == "png" else None, bbox_inches="tight")
+        paths.append(p)
+    plt.close(fig)
+    return paths
+
+
+def _w() -> np.ndarray:
+    return np.logspace(-2, 3, 2000)
+
+
+def bode_open_loops(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path, printed: Mapping[str, object] | None = None) -> list[Path]:
+    """Bode plot of ``L = C_fb G_yu exp(-tau_n s)`` for each controller (paper Fig. 'Bode plot of the open loop')."""
+    w = _w()
+    G = model.g_yu(cfg.plant)
+    tau = model.nominal_delay(cfg.plant)
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 5.2))
+    for name, c in ctrls.items():
+        L = frequency_response(c.C_fb * G, w, tau)
+        ax_m.semilogx(w, 20 * np.log10(np.abs(L)), color=COLORS.get(name), label=f"$L$ with {LABELS.get(name, name)}")
+        ax_p.semilogx(w, np.degrees(np.unwrap(np.angle(L))), color=COLORS.get(name))
+    for name, C_fb in (printed or {}).items():
+        from ..paper import PRINTED_TAU_N_S, printed_g_yu
+
+        L = frequency_response(C_fb * printed_g_yu(), w, PRINTED_TAU_N_S)
+        ax_m.semilogx(w, 20 * np.log10(np.abs(L)), "--", lw=0.8, color=COLORS.get(name), label=f"printed {LABELS.get(name, name)}")
+        ax_p.semilogx(w, np.degrees(np.unwrap(np.angle(L))), "--", lw=0.8, color=COLORS.get(name))
+    ax_m.axhline(0, color="k", lw=0.5)
+    ax_p.axhline(-180, color="k", lw=0.5)
+    ax_m.set_ylabel("magnitude [dB]")
+    ax_p.set_ylabel("phase [deg]")
+    ax_p.set_xlabel(r"frequency $\omega$ [rad/s]")
+    ax_p.set_ylim(-720, 90)
+    ax_m.legend(fontsize=8)
+    ax_m.grid(True, which="both", alpha=0.3)
+    ax_p.grid(True, which="both", alpha=0.3)
+    ax_m.set_title(r"Open loop $L = C\,G_\mathrm{yu}\,e^{-\tau_n s}$")
+    return save(fig, out_dir, "bode_open_loop")
+
+
+def feedforward_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path) -> list[Path]:
+    """``|F_FO| = |C_FO + G_yu^-1 e^{j w tau_n}|`` (the feedforward issued tau_n early) and ``|F_inf| = |C_inf,1|``."""
+    w = _w()
+    tau = model.nominal_delay(cfg.plant)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    for name, c in ctrls.items():
+        F = frequency_response(c.C_r, w)
+        if c.flatness_feedforward:
+            F = F + inverse_plant_response(cfg.plant, w) * np.exp(1j * w * tau)
+        ax.loglog(w, np.abs(F), color=COLORS.get(name), label=f"$F$ of {LABELS.get(name, name)}")
+    ax.set_xlabel(r"frequency $\omega$ [rad/s]")
+    ax.set_ylabel(r"$|F(j\omega)|$ [V/m]")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Feedforward paths from r to u")
+    return save(fig, out_dir, "feedforward_magnitude")
+
+
+def sensitivity_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path) -> list[Path]:
+    """``|S_yd(j w)|`` at ``tau = tau_n`` for each controller (paper Fig. 'disturbance sensitivity')."""
+    w = _w()
+    G = model.g_yu(cfg.plant)
+    tau = model.nominal_delay(cfg.plant)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    for name, c in ctrls.items():
+        S = syd_response(c.C_fb, G, tau, w)
+        ax.loglog(w, np.abs(S), color=COLORS.get(name), label=f"$S_{{yd}}$ with {LABELS.get(name, name)}")
+    ax.set_xlabel(r"frequency $\omega$ [rad/s]")
+    ax.set_ylabel(r"$|S_\mathrm{yd}(j\omega)|$ [m/V]")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(r"Disturbance sensitivity at $\tau = \tau_n$")
+    return save(fig, out_dir, "disturbance_sensitivity")
+
+
+def design_figures(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path, printed: Mapping[str, object] | None = None) -> list[Path]:
+    """All design figures; returns the files written."""
+    return (bode_open_loops(cfg, ctrls, out_dir, printed) + feedforward_magnitudes(cfg, ctrls, out_dir)
+            + sensitivity_magnitudes(cfg, ctrls, out_dir))
+
+
+def time_responses(series: Sequence[dict], out_dir: Path, stem: str, title: str, signal: str = "y",
+                   window_s: tuple[float, float] | None = None) -> list[Path]:
+    """Time responses from archived runs.
+
+    ``series``: dicts with ``t_s``, ``r_m``, ``y_m``, ``u_V``, ``label``, optional
+    ``style`` ('-' or '--'), ``color`` and ``panel`` (subplot index).
+    ``signal`` is ``"y"`` (positions in mm, reference dotted) or ``"u"`` (command in V).
+    """
+    panels = sorted({s.get("panel", 0) for s in series}) or [0]
+    fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(6.4, 2.4 + 1.8 * len(panels)), squeeze=False)
+    axes = axes[:, 0]
+    drawn_ref = set()
+    for s in series:
+        ax = axes[panels.index(s.get("panel", 0))]
+        t = np.asarray(s["t_s"])
+        m = slice(None) if window_s is None else (t >= window_s[0]) & (t <= window_s[1])
+        if signal == "y":
+            if s.get("panel", 0) not in drawn_ref and "r_m" in s:
+                ax.plot(t[m], np.asarray(s["r_m"])[m] * 1e3, "k:", lw=1.0, label="r")
+                drawn_ref.add(s.get("panel", 0))
+            ax.plot(t[m], np.asarray(s["y_m"])[m] * 1e3, s.get("style", "-"), color=s.get("color"), lw=1.0, label=s["label"])
+            ax.set_ylabel("position [mm]")
+        else:
+            ax.plot(t[m], np.asarray(s["u_V"])[m], s.get("style", "-"), color=s.get("color"), lw=0.8, label=s["label"])
+            ax.set_ylabel("u [V]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+        if "panel_title" in s:
+            ax.set_title(s["panel_title"], fontsize=9)
+    axes[-1].set_xlabel("time t [s]")
+    fig.suptitle(title, fontsize=10)
+    return save(fig, out_dir, stem)
+
+
+def uss_fit(points: Iterable[dict], coeffs: Sequence[float], x1_range_m: tuple[float, float], out_dir: Path,
+            true_coeffs: Sequence[float] | None = None) -> list[Path]:
+    """``u_ss(x1)``: data points from both initial conditions and the least-squares fit (paper Fig. u_ss)."""
+    pts = list(points)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    for side, marker, color in (("low", "^", "tab:blue"), ("high", "v", "tab:red")):
+        xs = [p["x1_m"] * 1e3 for p in pts if p["from"] == side]
+        us = [p["u_ss_V"] for p in pts if p["from"] == side]
+        if xs:
+            ax.plot(xs, us, marker, color=color, ls="none", label=f"from x0 {'= 0' if side == 'low' else 'at top'}")
+    x = np.linspace(x1_range_m[0], x1_range_m[1], 200)
+    ax.plot(x * 1e3, model.u_ss(coeffs, x), "k-", label="LS fit (2nd order)")
+    if true_coeffs is not None:
+        ax.plot(x * 1e3, model.u_ss(true_coeffs, x), "k:", lw=0.8, label="twin's truth")
+    ax.set_xlabel(r"$x_{1,\mathrm{ss}}$ [mm]")
+    ax.set_ylabel(r"$u_\mathrm{ss}$ [V]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Steady-state input voltage compensating gravity")
+    return save(fig, out_dir, "u_ss_fit")
+
+
+def overlay(t_s: np.ndarray, measured: Mapping[str, np.ndarray], simulated: Mapping[str, np.ndarray], out_dir: Path,
+            stem: str, title: str) -> list[Path]:
+    """Measured ('M.') against re-simulated ('S.') y and u of one run."""
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 4.8))
+    ax_y.plot(t_s, measured["y_m"] * 1e3, "-", lw=1.0, label="M. y")
+    ax_y.plot(t_s, simulated["y_m"] * 1e3, "--", lw=1.0, label="S. y")
+    if "r_m" in measured:
+        ax_y.plot(t_s, measured["r_m"] * 1e3, "k:", lw=0.8, label="r")
+    ax_u.plot(t_s, measured["u_V"], "-", lw=0.6, label="M. u")
+    ax_u.plot(t_s, simulated["u_V"], "--", lw=0.6, label="S. u")
+    ax_y.set_ylabel("position [mm]")
+    ax_u.set_ylabel("u [V]")
+    ax_u.set_xlabel("time t [s]")
+    for ax in (ax_y, ax_u):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    return save(fig, out_dir, stem)
