@@ -1,0 +1,38 @@
+"""Stage 4: drivers that execute plans — ``sim`` (the nonlinear twin) and ``rig`` (a real-time target)."""
+
+from __future__ import annotations
+
+from ..errors import InputError
+from ..params import Config
+from .base import STATUS_ABORTED, STATUS_COMPLETE, STATUS_FAILED, Driver, Loadable, RunEnd, Runnable, SampleBatch, Stoppable
+
+__all__ = [
+    "DRIVERS",
+    "Driver",
+    "Loadable",
+    "Runnable",
+    "Stoppable",
+    "RunEnd",
+    "SampleBatch",
+    "STATUS_ABORTED",
+    "STATUS_COMPLETE",
+    "STATUS_FAILED",
+    "make_driver",
+]
+
+DRIVERS = ("sim", "rig")
+
+
+def make_driver(name: str, cfg: Config, target: str | None = None, **opts):
+    """A driver by name: ``"sim"`` or ``"rig"`` (which needs ``target="HOST:PORT"``)."""
+    if name == "sim":
+        from .sim import SimDriver
+
+        return SimDriver(cfg, **opts)
+    if name == "rig":
+        if not target:
+            raise InputError("driver 'rig' needs --target HOST:PORT")
+        from .rig.client import RigDriver
+
+        return RigDriver(cfg, target, **opts)
+    raise InputError(f"unknown driver '{name}' (choose from {', '.join(DRIVERS)})")

@@ -1,0 +1,74 @@
+"""What the engine needs from a driver, one capability per Protocol (after bluesky).
+
+A driver loads an :class:`~twomass.experiments.ExperimentPlan`, runs it while
+handing out the recorded samples in batches, and can always be stopped;
+``stop(success=False)`` puts the hardware into its safe state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterator, Protocol, runtime_checkable
+
+import numpy as np
+
+from ..experiments.plan import ExperimentPlan
+
+__all__ = ["SampleBatch", "RunEnd", "Loadable", "Runnable", "Stoppable", "Driver", "STATUS_COMPLETE", "STATUS_ABORTED", "STATUS_FAILED"]
+
+STATUS_COMPLETE = "complete"
+STATUS_ABORTED = "aborted"
+STATUS_FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class SampleBatch:
+    """Samples ``k0 .. k0 + len - 1`` as recorded by the driver.
+
+    ``y_m`` measured load position [m], ``u_V`` command (after the limits) [V],
+    ``x1_m`` active-mass position [m] (NaN where the driver cannot know it).
+    """
+
+    k0: int
+    y_m: np.ndarray
+    u_V: np.ndarray
+    x1_m: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.y_m.size)
+
+
+@dataclass(frozen=True)
+class RunEnd:
+    """How a run ended: ``status`` is complete, aborted or failed; ``reason`` says why."""
+
+    status: str
+    reason: str = ""
+    n_samples: int = 0
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Loadable(Protocol):
+    def load(self, plan: ExperimentPlan) -> None:
+        """Prepare the plan (upload it to a target); nothing moves yet."""
+
+
+@runtime_checkable
+class Runnable(Protocol):
+    def run(self) -> Iterator[SampleBatch]:
+        """Start the loaded plan and yield its samples in order; ``self.end`` tells how it ended."""
+
+    @property
+    def end(self) -> RunEnd | None: ...
+
+
+@runtime_checkable
+class Stoppable(Protocol):
+    def stop(self, success: bool = False) -> None:
+        """End the run now; with ``success=False`` bring the hardware to its safe output."""
+
+
+@runtime_checkable
+class Driver(Loadable, Runnable, Stoppable, Protocol):
+    name: str

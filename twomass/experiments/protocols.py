@@ -1,0 +1,251 @@
+"""The paper's protocols as pure functions from parameters and a controller to plans (Sec. 4)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .. import model
+from ..design.controller import Controller, DiscreteController
+from ..design.feedforward import flatness_feedforward
+from ..design.sensitivity import disturbance_responses
+from ..errors import InputError
+from ..params import Config
+from .plan import ExperimentPlan, Limits
+from .signals import bandlimited_noise, transition
+
+__all__ = [
+    "PROTOCOLS",
+    "limits_from",
+    "tracking_plan",
+    "disturbance_plan",
+    "setpoint_plan",
+    "open_loop_plan",
+    "predict_disturbance_peaks",
+    "max_disturbance_amplitude",
+    "campaign_plans",
+    "check_delay_factor",
+]
+
+PROTOCOLS = ("tracking", "disturbance")
+
+
+def check_delay_factor(f: float) -> float:
+    if not np.isfinite(f) or f <= 0:
+        raise InputError(f"delay factor must be > 0, got {f:g}")
+    return float(f)
+
+
+def limits_from(cfg: Config) -> Limits:
+    r = cfg.rig
+    return Limits(u_min_V=r.u_min_V, u_max_V=r.u_max_V, y_min_m=r.y_min_m, y_max_m=r.y_max_m)
+
+
+def _initial_controller_state(cfg: Config, disc: DiscreteController | None, r0_m: float, x1_0_m: float) -> tuple[np.ndarray, float]:
+    """Bumpless start: the controller state at rest on ``(r0, y0 = r0)`` whose command holds the model's ``u_ss(x1_0)``.
+
+    Returns the state and the held command ``u_hold`` [V].
+    """
+    pre = model.precompensation(cfg)
+    u_hold = float(model.u_ss(cfg.actuator.u_ss_coeffs, x1_0_m))
+    if disc is None:
+        return np.zeros(0), u_hold
+    u_c0 = (u_hold - pre.bias_V) / pre.gain
+    return disc.steady_state(r0_m, r0_m, u_c0), u_hold
+
+
+def _plan(cfg: Config, protocol: str, ctrl_name: str, disc: DiscreteController | None, delay_factor: float,
+          r: np.ndarray, u_ff: np.ndarray, d: np.ndarray, x0: Sequence[float], eval_window: tuple[float, float],
+          seed: int, repetition: int, info: dict, jitter: bool = True, precompensate: bool = True) -> ExperimentPlan:
+    delay_factor = check_delay_factor(delay_factor)
+    pre = model.precompensation(cfg)
+    xc0, u_hold = _initial_controller_state(cfg, disc, float(r[0]), float(x0[0]))
+    return ExperimentPlan(
+        protocol=protocol,
+        controller_name=ctrl_name,
+        controller=disc,
+        controller_x0=xc0,
+        delay_factor=delay_factor,
+        tau_s=delay_factor * model.nominal_delay(cfg.plant),
+        Ts_s=cfg.rig.Ts_s,
+        r_m=np.ascontiguousarray(r, dtype=float),
+        u_ff_V=np.ascontiguousarray(u_ff, dtype=float),
+        d_V=np.ascontiguousarray(d, dtype=float),
+        u_bias_V=pre.bias_V if precompensate else 0.0,
+        u_gain=pre.gain if precompensate else 1.0,
+        u_hold_V=u_hold if precompensate else 0.0,
+        jitter_amplitude_V=cfg.rig.jitter_amplitude_V if jitter else 0.0,
+        jitter_freq_rad_s=cfg.rig.jitter_freq_rad_s,
+        jitter_phase_rad=0.0,
+        x0=tuple(float(v) for v in x0),  # type: ignore[arg-type]
+        limits=limits_from(cfg),
+        eval_start_s=float(eval_window[0]),
+        eval_stop_s=float(eval_window[1]),
+        seed=int(seed),
+        repetition=int(repetition),
+        info=info,
+    )
+
+
+def _grid(cfg: Config, duration_s: float) -> np.ndarray:
+    n = int(round(duration_s / cfg.rig.Ts_s))
+    return np.arange(n) * cfg.rig.Ts_s
+
+
+def tracking_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition: int, seed: int,
+                  disc: DiscreteController | None = None) -> ExperimentPlan:
+    """Set-point change ``r0 -> r1`` by the 7th-order transition polynomial.
+
+    FO: the flatness feedforward ``u*`` is issued ``tau_n`` early (reference
+    evaluated at ``t + tau_n``), so that after the nominal delay ``y`` follows
+    ``r``.  H-infinity: the 2DOF controller gets ``[r, y]``, no ``u*``.
+    """
+    tp = cfg.protocol.tracking
+    tau_n = model.nominal_delay(cfg.plant)
+    if ctrl.flatness_feedforward and tp.start_s < tau_n:
+        raise InputError(f"protocol.tracking.start_s must be >= tau_n = {tau_n:.4f} s to issue the feedforward ahead of the delay")
+    t = _grid(cfg, tp.start_s + tp.horizon_s)
+    r = transition(t, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=0)[0]
+    if ctrl.flatness_feedforward:
+        ahead = transition(t + tau_n, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=3)
+        u_ff = flatness_feedforward(cfg.plant, t + tau_n, ahead)
+    else:
+        u_ff = np.zeros_like(t)
+    disc = disc or ctrl.discretize(cfg.rig.Ts_s)
+    x0 = (tp.r0_m, 0.0, tp.r0_m, 0.0)
+    info = {"r0_m": tp.r0_m, "r1_m": tp.r1_m, "transition_s": tp.transition_s, "start_s": tp.start_s,
+            "feedforward_lead_s": tau_n if ctrl.flatness_feedforward else 0.0}
+    return _plan(cfg, "tracking", ctrl.name, disc, delay_factor, r, u_ff, np.zeros_like(t), x0,
+                 (tp.start_s, tp.start_s + tp.horizon_s), seed, repetition, info)
+
+
+def predict_disturbance_peaks(cfg: Config, ctrl: Controller, d_segment_V: np.ndarray, tau_s: float) -> dict[str, float]:
+    """Peaks of the plant input and of x1 predicted on the linear model (periodic steady state, exact delay).
+
+    Returns ``v_min_V, v_max_V`` (plant input incl. bias, jitter and ``d``) and
+    ``x1_min_m, x1_max_m``.
+    """
+    dp = cfg.protocol.disturbance
+    n = d_segment_V.size
+    w = 2 * np.pi * np.fft.rfftfreq(n, cfg.rig.Ts_s)
+    D = np.fft.rfft(d_segment_V)
+    live = np.abs(D) > 1e-12 * np.max(np.abs(D))
+    T = disturbance_responses(ctrl.C_fb, model.plant_ss(cfg.plant), tau_s, w[live])
+    pre = model.precompensation(cfg)
+    resp = {}
+    for key in ("u", "x1"):
+        spec = np.zeros_like(D)
+        spec[live] = T[key] * D[live]
+        resp[key] = np.fft.irfft(spec, n)
+    # the controller output u_c is model volts: the command adds bias and gain; the plant input adds d
+    u_cmd = pre.bias_V + pre.gain * resp["u"]
+    v = np.roll(u_cmd, int(round(tau_s / cfg.rig.Ts_s))) + d_segment_V
+    jit = cfg.rig.jitter_amplitude_V
+    x1 = dp.x0[0] + resp["x1"]
+    return {"v_min_V": float(v.min() - jit), "v_max_V": float(v.max() + jit),
+            "x1_min_m": float(x1.min()), "x1_max_m": float(x1.max())}
+
+
+def max_disturbance_amplitude(cfg: Config, ctrl: Controller, d_unit: np.ndarray, tau_s: float) -> float:
+    """Largest peak [V] of the disturbance shape ``d_unit`` (peak 1) that stays inside the limits on the model."""
+    pre = model.precompensation(cfg)
+    pk = predict_disturbance_peaks(cfg, ctrl, d_unit, tau_s)
+    jit = cfg.rig.jitter_amplitude_V
+    rig, x10 = cfg.rig, cfg.protocol.disturbance.x0[0]
+    room = [
+        (rig.u_max_V - jit - pre.bias_V, pk["v_max_V"] - jit - pre.bias_V),
+        (pre.bias_V - jit - rig.u_min_V, pre.bias_V - (pk["v_min_V"] + jit)),
+        (rig.x1_max_m - x10, pk["x1_max_m"] - x10),
+        (x10 - rig.x1_min_m, x10 - pk["x1_min_m"]),
+    ]
+    return float(min(avail / used for avail, used in room if used > 0))
+
+
+def disturbance_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition: int, seed: int,
+                     amplitude_V: float | None = None, disc: DiscreteController | None = None,
+                     check_saturation: bool = True) -> ExperimentPlan:
+    """Band-limited white noise at the plant input from ``start_s``; the set point is ``x0[2]``.
+
+    The noise (inverse FFT, random phases from ``seed``) is scaled to the peak
+    ``amplitude_V``; a peak that the linear model predicts would saturate the
+    input or the stroke is refused with the largest admissible peak.
+    """
+    dp = cfg.protocol.disturbance
+    amp = dp.amplitude_V if amplitude_V is None else float(amplitude_V)
+    if not np.isfinite(amp) or amp <= 0:
+        raise InputError(f"disturbance amplitude must be > 0 V, got {amp:g}")
+    delay_factor = check_delay_factor(delay_factor)
+    t = _grid(cfg, dp.start_s + dp.horizon_s)
+    k0 = int(round(dp.start_s / cfg.rig.Ts_s))
+    rng = np.random.default_rng(seed)
+    shape = bandlimited_noise(t.size - k0, cfg.rig.Ts_s, (dp.band_low_rad_s, dp.band_high_rad_s), 1.0, rng)
+    tau = delay_factor * model.nominal_delay(cfg.plant)
+    if check_saturation:
+        limit = max_disturbance_amplitude(cfg, ctrl, shape, tau)
+        if amp > limit:
+            raise InputError(
+                f"disturbance amplitude {amp:g} V would saturate the input or the stroke with {ctrl.name} at "
+                f"{delay_factor:g} tau_n (largest admissible for seed {seed}: {limit:.3f} V)")
+    d = np.zeros_like(t)
+    d[k0:] = amp * shape
+    r = np.full_like(t, dp.x0[2])
+    disc = disc or ctrl.discretize(cfg.rig.Ts_s)
+    info = {"amplitude_V": amp, "band_rad_s": [dp.band_low_rad_s, dp.band_high_rad_s], "start_s": dp.start_s}
+    return _plan(cfg, "disturbance", ctrl.name, disc, delay_factor, r, np.zeros_like(t), d, dp.x0,
+                 (dp.start_s, dp.start_s + dp.horizon_s), seed, repetition, info)
+
+
+def setpoint_plan(cfg: Config, ctrl: Controller, target_m: float, x0: Sequence[float], duration_s: float,
+                  protocol: str, repetition: int = 0, seed: int = 0, delay_factor: float = 1.0,
+                  transition_s: float | None = None, start_s: float = 0.0, jitter: bool = True,
+                  disc: DiscreteController | None = None, info: dict | None = None) -> ExperimentPlan:
+    """Closed-loop move from ``x0`` to ``target`` by the transition polynomial, then hold (identification)."""
+    t = _grid(cfg, duration_s)
+    T = cfg.protocol.tracking.transition_s if transition_s is None else transition_s
+    r = transition(t, float(x0[2]), float(target_m), start_s, T, n_derivs=0)[0]
+    disc = disc or ctrl.discretize(cfg.rig.Ts_s)
+    return _plan(cfg, protocol, ctrl.name, disc, delay_factor, r, np.zeros_like(t), np.zeros_like(t), x0,
+                 (start_s, duration_s), seed, repetition, {"target_m": float(target_m), **(info or {})}, jitter=jitter)
+
+
+def open_loop_plan(cfg: Config, u_V: np.ndarray, x0: Sequence[float], protocol: str, eval_start_s: float = 0.0,
+                   repetition: int = 0, seed: int = 0, info: dict | None = None) -> ExperimentPlan:
+    """Open loop: the command is ``u_V`` itself (no controller, no pre-compensation, no jitter, no delay)."""
+    u = np.ascontiguousarray(u_V, dtype=float)
+    t = np.arange(u.size) * cfg.rig.Ts_s
+    plan = _plan(cfg, protocol, "none", None, 1.0, np.full_like(t, float(x0[2])), u, np.zeros_like(t), x0,
+                 (eval_start_s, t[-1] + cfg.rig.Ts_s), seed, repetition, info or {}, jitter=False, precompensate=False)
+    return replace(plan, tau_s=0.0, delay_factor=0.0, u_hold_V=float(u[0]))
+
+
+def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols: Iterable[str] = PROTOCOLS,
+                   delay_factors: Sequence[float] | None = None, repetitions: int | None = None,
+                   seed: int | None = None, amplitude_V: float | None = None) -> list[ExperimentPlan]:
+    """Every plan of the campaign: protocols x controllers x delays x repetitions.
+
+    Repetition ``i`` uses seed ``seed + i``: the same disturbance for every
+    controller and delay, so the cells of the table differ only by what they
+    compare.
+    """
+    factors = list(cfg.protocol.delay_factors if delay_factors is None else delay_factors)
+    reps = cfg.protocol.repetitions if repetitions is None else int(repetitions)
+    base = cfg.protocol.seed if seed is None else int(seed)
+    if reps < 1:
+        raise InputError(f"repetitions must be >= 1, got {reps}")
+    for f in factors:
+        check_delay_factor(f)
+    plans = []
+    for protocol in protocols:
+        if protocol not in PROTOCOLS:
+            raise InputError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
+        for name, ctrl in controllers.items():
+            disc = ctrl.discretize(cfg.rig.Ts_s)
+            for f in factors:
+                for i in range(1, reps + 1):
+                    if protocol == "tracking":
+                        plans.append(tracking_plan(cfg, ctrl, f, i, base + i, disc=disc))
+                    else:
+                        plans.append(disturbance_plan(cfg, ctrl, f, i, base + i, amplitude_V=amplitude_V, disc=disc))
+    return plans
