@@ -1,0 +1,334 @@
+"""The archive: round trip, the MCAP read with mcap's own reader, integrity under kills and concurrency."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pandas as pd
+import pyarrow.dataset as ds
+import pytest
+from mcap.reader import make_reader
+
+from twomass.archive import check_run_id, open_archive
+from twomass.archive.exchange import export_run, import_measurement
+from twomass.drivers.sim import SimDriver
+from twomass.engine import execute
+from twomass.errors import ArchiveError, InputError
+from twomass.experiments import disturbance_plan, tracking_plan
+from twomass.params import load_config
+
+from .conftest import assert_one_line_error, run_twomass
+
+SHORT = {"protocol": {"tracking": {"horizon_s": 2.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.5}}}
+
+
+@pytest.fixture(scope="module")
+def short_cfg():
+    return load_config(overrides=SHORT)
+
+
+@pytest.fixture(scope="module")
+def short_ctrls(short_cfg):
+    from twomass.design import build_controller
+
+    return {n: build_controller(short_cfg, n) for n in ("fo", "hinf")}
+
+
+def _archive_one(root, cfg, ctrl, protocol="tracking", f=1.0, rep=1):
+    a = open_archive(root, create=True)
+    plan = tracking_plan(cfg, ctrl, f, rep, rep) if protocol == "tracking" else disturbance_plan(cfg, ctrl, f, rep, rep)
+    s = execute(plan, SimDriver(cfg), a, cfg)
+    return a, plan, s
+
+
+def test_round_trip(tmp_path, short_cfg, short_ctrls):
+    a, plan, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["fo"])
+    df = a.samples(s.run_id)
+    assert len(df) == plan.n_samples
+    assert np.array_equal(df["r_m"].to_numpy(), plan.r_m)
+    assert np.array_equal(df["u_ff_V"].to_numpy(), plan.u_ff_V)
+    assert df["t_s"].to_numpy() == pytest.approx(plan.t_s, abs=1e-12)
+    # the same run in-memory gives the same samples
+    drv = SimDriver(short_cfg)
+    drv.load(plan)
+    y = np.concatenate([b.y_m for b in drv.run()])
+    assert np.array_equal(df["y_m"].to_numpy(), y)
+    meta = a.metadata(s.run_id)
+    for key in ("protocol", "controller", "delay_factor", "tau_s", "repetition", "seed", "driver", "parameters",
+                "software_version", "host", "started_utc", "finished_utc", "status"):
+        assert key in meta, key
+    assert meta["status"] == "complete" and meta["parameters"]["plant"]["k"] == 200.0
+    att = a.attachments(s.run_id)
+    assert {"controller.json", "config.toml", "plan.json"} <= set(att)
+    assert json.loads(att["controller.json"])["name"] == "fo"
+    row = a.runs(protocol="tracking", controller="fo").iloc[0]
+    assert row["run_id"] == s.run_id and row["samples"] == plan.n_samples
+
+
+def test_mcap_read_with_the_mcap_reader(tmp_path, short_cfg, short_ctrls):
+    a, plan, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["hinf"], "disturbance")
+    with open(a.mcap_path(s.run_id), "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        (schema,) = summary.schemas.values()
+        assert schema.encoding == "jsonschema"
+        js = json.loads(schema.data)
+        assert set(js["properties"]) >= {"t_s", "r_m", "y_m", "u_V", "u_ff_V", "d_V", "x1_m"}
+        (channel,) = summary.channels.values()
+        assert channel.message_encoding == "json" and channel.topic == "/samples"
+        assert summary.statistics.message_count == plan.n_samples
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert json.loads(meta["run"]["protocol"]) == "disturbance"
+        assert json.loads(meta["run"]["seed"]) == 1
+        n = 0
+        for sch, ch, msg in reader.iter_messages():
+            if n in (0, 1234):
+                body = json.loads(msg.data)
+                assert msg.log_time == round(body["t_s"] * 1e9)
+                assert msg.sequence == n
+                assert body["d_V"] == plan.d_V[n]
+            n += 1
+        assert n == plan.n_samples
+        names = {att.name for att in reader.iter_attachments()}
+        assert "controller.json" in names
+
+
+def test_parquet_is_readable_without_twomass(tmp_path, short_cfg, short_ctrls):
+    root = tmp_path / "a"
+    _archive_one(root, short_cfg, short_ctrls["fo"], "tracking")
+    _archive_one(root, short_cfg, short_ctrls["hinf"], "disturbance")
+    idx = pd.read_parquet(root / "index" / "runs.parquet")
+    assert set(idx["protocol"]) == {"tracking", "disturbance"}
+    dset = ds.dataset(root / "samples", format="parquet", partitioning="hive")
+    only = dset.to_table(filter=ds.field("protocol") == "tracking")
+    assert set(only.column("controller").to_pylist()) == {"fo"}
+    files = [f for f in dset.files if "protocol=tracking" in f]
+    assert len(files) == 1  # a query for one protocol reads only its files
+    con = duckdb.connect()
+    n = con.execute(f"select count(*) from read_parquet('{root}/samples/*/*/*.parquet', hive_partitioning=true) where controller = 'hinf'").fetchone()[0]
+    assert n == idx[idx.controller == "hinf"]["samples"].sum()
+    rms = con.execute(f"select sqrt(avg((r_m - y_m)^2)) from read_parquet('{root}/samples/protocol=tracking/*/*.parquet')").fetchone()[0]
+    assert 0 < rms < 1e-3
+
+
+_SLOW_WRITER = textwrap.dedent("""
+    import sys, time, numpy as np
+    from twomass.archive import open_archive
+    a = open_archive(sys.argv[1], create=True)
+    w = a.begin_run({"protocol": "tracking", "controller": "fo", "delay_factor": 1.0, "repetition": 9})
+    k = 0
+    while True:
+        ks = np.arange(k, k + 200)
+        w.append({"k": ks, "t_s": ks * 2e-4, "r_m": ks * 0.0, "y_m": ks * 0.0, "u_V": ks * 0.0 + 4.0, "u_ff_V": ks * 0.0, "d_V": ks * 0.0})
+        k += 200
+        if k == 2000:
+            print("writing", flush=True)
+        time.sleep(0.01)
+""")
+
+
+def test_sigkill_mid_run_leaves_a_clean_archive(tmp_path, short_cfg, short_ctrls):
+    root = tmp_path / "a"
+    a, _, good = _archive_one(root, short_cfg, short_ctrls["fo"])
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(root)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "writing"
+    partials = list((root / "runs").glob(".*.partial"))
+    assert len(partials) == 1
+    # while it is alive, gc must not touch it
+    assert open_archive(root).gc() == []
+    assert partials[0].exists()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    rep = open_archive(root).verify()
+    assert rep.ok, rep.problems
+    assert rep.checked == 1 and len(rep.leftovers) == 1
+    runs = open_archive(root).runs()
+    assert list(runs["run_id"]) == [good.run_id]  # the killed run never shows up
+    removed = open_archive(root).gc()
+    assert len(removed) == 1 and not partials[0].exists()
+    rep = open_archive(root).verify()
+    assert rep.ok and rep.leftovers == []
+
+
+_WRITER = textwrap.dedent("""
+    import sys, numpy as np
+    from twomass.archive import open_archive
+    a = open_archive(sys.argv[1], create=True)
+    for i in range(int(sys.argv[2])):
+        with a.begin_run({"protocol": "disturbance", "controller": sys.argv[3], "delay_factor": 1.0, "repetition": i}) as w:
+            ks = np.arange(500)
+            w.append({"k": ks, "t_s": ks * 2e-4, "r_m": ks * 0.0, "y_m": ks * 1e-6, "u_V": ks * 0.0, "u_ff_V": ks * 0.0, "d_V": ks * 0.0})
+""")
+
+
+def test_two_concurrent_writers_lose_nothing(tmp_path):
+    root = tmp_path / "a"
+    open_archive(root, create=True)
+    n = 12
+    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, str(root), str(n), c]) for c in ("fo", "hinf")]
+    for p in procs:
+        assert p.wait(timeout=120) == 0
+    a = open_archive(root)
+    df = a.runs()
+    assert len(df) == 2 * n and df["run_id"].is_unique
+    assert sorted(df["controller"].value_counts().to_dict().items()) == [("fo", n), ("hinf", n)]
+    assert a.verify().ok
+
+
+def test_aborted_run_keeps_status_reason_and_partial_samples(tmp_path):
+    a = open_archive(tmp_path / "a", create=True)
+    with pytest.raises(RuntimeError):
+        with a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 0.9, "repetition": 1}) as w:
+            ks = np.arange(300)
+            w.append({"k": ks, "t_s": ks * 2e-4, "r_m": ks * 0.0, "y_m": ks * 0.0, "u_V": ks * 0.0, "u_ff_V": ks * 0.0, "d_V": ks * 0.0})
+            raise RuntimeError("link lost")
+    (row,) = a.runs().itertuples()
+    assert row.status == "failed" and "link lost" in row.reason and row.samples == 300
+    assert len(a.samples(row.run_id)) == 300
+    assert a.metadata(row.run_id)["status"] == "failed"
+    assert a.verify().ok
+
+
+def _damage(path: Path, how: str) -> None:
+    data = bytearray(path.read_bytes())
+    if how == "truncate":
+        path.write_bytes(bytes(data[: len(data) // 2]))
+    else:
+        data[len(data) // 3] ^= 0x40
+        path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("how", ["truncate", "bitflip"])
+def test_damaged_mcap_is_reported_and_list_keeps_working(tmp_path, short_cfg, short_ctrls, how, cli):
+    root = tmp_path / "a"
+    a, _, s1 = _archive_one(root, short_cfg, short_ctrls["fo"])
+    _, _, s2 = _archive_one(root, short_cfg, short_ctrls["hinf"])
+    _damage(a.mcap_path(s1.run_id), how)
+    rep = a.verify()
+    assert not rep.ok
+    assert [p["run_id"] for p in rep.problems] == [s1.run_id]
+    code, out, err = cli("archive", "list", "--archive", root, "--json")
+    assert code == 0
+    assert {r["run_id"] for r in json.loads(out)["runs"]} == {s1.run_id, s2.run_id}
+    code, out, _ = cli("archive", "verify", "--archive", root, "--json")
+    assert code == 1
+    doc = json.loads(out)
+    assert doc["ok"] is False and doc["checked"] == 2 and doc["problems"][0]["run_id"] == s1.run_id
+    # the good run is untouched and readable
+    assert len(a.samples(s2.run_id)) > 0 and a.metadata(s2.run_id)["run_id"] == s2.run_id
+
+
+@pytest.mark.parametrize("bad", ["../etc/passwd", "a/b", "20261213T000000000000Z-x/../y", "..", ""])
+def test_bad_run_ids_are_refused(tmp_path, bad, cli):
+    with pytest.raises(InputError):
+        check_run_id(bad)
+    open_archive(tmp_path / "a", create=True)
+    code, _, err = cli("archive", "show", bad, "--archive", tmp_path / "a")
+    assert code == 2
+    assert_one_line_error(err)
+
+
+def test_missing_archive_one_line_exit_2(tmp_path):
+    res = run_twomass("archive", "list", "--archive", tmp_path / "nowhere")
+    assert res.returncode == 2
+    assert_one_line_error(res.stderr)
+    with pytest.raises(ArchiveError):
+        open_archive(tmp_path / "nowhere")
+
+
+def _read_only_command(root: Path, args: list[str]) -> list[str] | None:
+    """A command line that runs ``args`` with ``root`` mounted read-only (a private mount namespace),
+    or with its permission bits cleared when not root; None if neither is possible here."""
+    import shlex
+    import shutil
+
+    if os.geteuid() != 0:
+        for p in [root, *root.rglob("*")]:
+            if p.is_dir():
+                p.chmod(0o555)
+        return args
+    if shutil.which("unshare") is None:
+        return None
+    probe = subprocess.run(["unshare", "-rm", "true"], capture_output=True)
+    if probe.returncode != 0:
+        return None
+    q = shlex.quote(str(root))
+    script = f"mount --bind {q} {q} && mount -o remount,ro,bind {q} && exec {' '.join(map(shlex.quote, args))}"
+    return ["unshare", "-rm", "sh", "-c", script]
+
+
+def test_read_only_archive_one_line_exit_2(tmp_path):
+    ro = tmp_path / "arch"
+    open_archive(ro, create=True)
+    args = [sys.executable, "-m", "twomass", "run", "tracking", "--controller", "fo", "--reps", "1", "--delay", "1", "--archive", str(ro)]
+    cmd = _read_only_command(ro, args)
+    if cmd is None:
+        pytest.skip("no way to make a directory read-only for this user here")
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    finally:
+        for p in [ro, *ro.rglob("*")]:
+            if p.is_dir():
+                p.chmod(0o755)
+    assert res.returncode == 2, res.stderr
+    assert_one_line_error(res.stderr)
+    assert "read-only" in res.stderr or "not writable" in res.stderr
+    assert open_archive(ro).runs().empty and open_archive(ro).verify().ok
+
+
+def test_export_and_import_round_trip(tmp_path, short_cfg, short_ctrls, cli):
+    a, plan, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["fo"])
+    for fmt in ("csv", "parquet", "mat"):
+        out = export_run(a, s.run_id, fmt, tmp_path / f"x.{fmt}")
+        assert out.exists() and out.stat().st_size > 0
+    back = pd.read_csv(tmp_path / "x.csv")
+    assert np.array_equal(back["y_m"].to_numpy(), a.samples(s.run_id)["y_m"].to_numpy())
+    row = import_measurement(a, tmp_path / "x.csv", "tracking", "fo", 1.0, eval_window_s=(1.0, 3.0))
+    imp = a.row(row["run_id"])
+    assert imp["driver"] == "import" and imp["status"] == "complete" and imp["samples"] == plan.n_samples
+    assert np.array_equal(a.samples(row["run_id"])["y_m"].to_numpy(), back["y_m"].to_numpy())
+    mrow = import_measurement(a, tmp_path / "x.mat", "tracking", "fo", 1.0)
+    assert a.row(mrow["run_id"])["samples"] == plan.n_samples
+    assert a.verify().ok
+
+
+@pytest.mark.parametrize("content, msg", [
+    ("t,r,y\n0,0,0\n1,0,0\n", "missing column"),
+    ("t,r,y,u\n0,0,0,1\n0,0,0,1\n", "increase"),
+    ("t,r,y,u\n0,0,0,1\n1,x,0,1\n", "numeric"),
+    ("t,r,y,u\n0,0,0,1\n", "two samples"),
+])
+def test_import_bad_files_one_line(tmp_path, cli, content, msg):
+    f = tmp_path / "m.csv"
+    f.write_text(content)
+    code, _, err = cli("archive", "import", f, "--protocol", "tracking", "--controller", "fo", "--delay", "1.0", "--archive", tmp_path / "a")
+    assert code == 2
+    assert_one_line_error(err)
+    assert msg in err
+
+
+def test_cli_list_show_export_json(tmp_path, short_cfg, short_ctrls, cli):
+    a, plan, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["hinf"], "disturbance", 1.1, 2)
+    code, out, _ = cli("archive", "list", "--archive", a.root, "--protocol", "disturbance", "--delay", "1.1", "--json")
+    assert code == 0
+    (r,) = json.loads(out)["runs"]
+    assert set(r) == {"run_id", "protocol", "controller", "delay_factor", "repetition", "seed", "driver", "status", "samples", "mcap"}
+    assert r["samples"] == plan.n_samples and Path(r["mcap"]).is_file() and r["repetition"] == 2
+    code, out, _ = cli("archive", "list", "--archive", a.root, "--controller", "fo", "--json")
+    assert json.loads(out)["runs"] == []
+    code, out, _ = cli("archive", "show", s.run_id, "--archive", a.root, "--json")
+    assert json.loads(out)["metadata"]["repetition"] == 2
+    code, out, _ = cli("archive", "export", s.run_id, "--format", "csv", "--out", tmp_path / "e.csv", "--archive", a.root)
+    assert code == 0 and (tmp_path / "e.csv").exists()
+    code, _, err = cli("archive", "export", s.run_id, "--format", "xls", "--archive", a.root)
+    assert code == 2
+    assert_one_line_error(err)

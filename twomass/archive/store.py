@@ -1,0 +1,535 @@
+"""The archive: a directory of immutable runs, readable without twomass.
+
+Layout::
+
+    <root>/twomass-archive.json                 marker and format version
+    <root>/runs/<run_id>.mcap                   one MCAP file per run (immutable)
+    <root>/runs/.<run_id>.mcap.partial          a run being written (flock-ed by its writer)
+    <root>/samples/protocol=<p>/controller=<c>/<run_id>.parquet   samples, hive-partitioned
+    <root>/index/runs.parquet                   the run index, one row per finished run
+    <root>/index/<table>.parquet                further tables (metrics)
+    <root>/.lock                                serialises index updates between processes
+
+A run is *finished* once its index row exists; the row is written last, after
+the MCAP and the samples have been flushed and renamed into place.  Aborted
+and failed runs are finished too, with their status, reason and partial
+samples.  Anything of a run without an index row is a leftover of a killed
+write: ``verify`` lists it, ``gc`` removes it (never touching a run whose
+writer is still alive).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import socket
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .. import __version__
+from ..errors import ArchiveError, InputError
+from .ids import check_name, check_run_id, new_run_id
+from .mcapio import McapRunWriter, check_file, read_attachments, read_metadata
+
+__all__ = ["Archive", "RunWriter", "open_archive", "INDEX_SCHEMA", "SAMPLE_COLUMNS", "VerifyReport", "FORMAT_VERSION"]
+
+FORMAT_VERSION = 1
+MARKER = "twomass-archive.json"
+
+INDEX_SCHEMA = pa.schema([
+    ("run_id", pa.string()),
+    ("protocol", pa.string()),
+    ("controller", pa.string()),
+    ("delay_factor", pa.float64()),
+    ("tau_s", pa.float64()),
+    ("repetition", pa.int64()),
+    ("seed", pa.int64()),
+    ("driver", pa.string()),
+    ("status", pa.string()),
+    ("reason", pa.string()),
+    ("samples", pa.int64()),
+    ("Ts_s", pa.float64()),
+    ("eval_start_s", pa.float64()),
+    ("eval_stop_s", pa.float64()),
+    ("mcap", pa.string()),
+    ("samples_file", pa.string()),
+    ("sha256", pa.string()),
+    ("started_utc", pa.string()),
+    ("finished_utc", pa.string()),
+    ("config_digest", pa.string()),
+    ("plan_key", pa.string()),
+    ("software_version", pa.string()),
+    ("host", pa.string()),
+])
+
+SAMPLE_COLUMNS = ("k", "t_s", "r_m", "y_m", "u_V", "u_ff_V", "d_V", "x1_m")
+_SAMPLE_SCHEMA = pa.schema([("run_id", pa.dictionary(pa.int32(), pa.string())), ("k", pa.int64())]
+                           + [(c, pa.float64()) for c in SAMPLE_COLUMNS[1:]])
+
+
+def _utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="microseconds")
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.partial")
+    with open(tmp, "wb") as f:
+        pq.write_table(table, f, compression="zstd")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+@dataclass
+class VerifyReport:
+    """What ``verify`` found: ``problems`` are damaged or inconsistent runs; ``leftovers`` are
+    remains of killed writes (removed by ``gc``)."""
+
+    checked: int = 0
+    problems: list[dict[str, str]] = field(default_factory=list)
+    leftovers: list[dict[str, str]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"ok": self.ok, "checked": self.checked, "problems": self.problems, "leftovers": self.leftovers}
+
+
+class Archive:
+    """A run archive rooted at a directory."""
+
+    def __init__(self, root: str | Path, create: bool = False) -> None:
+        self.root = Path(root).expanduser()
+        marker = self.root / MARKER
+        if create:
+            self._create()
+        elif not self.root.is_dir():
+            raise ArchiveError(f"no archive at {self.root} (directory does not exist)")
+        elif not marker.is_file():
+            raise ArchiveError(f"{self.root} is not a twomass archive (no {MARKER})")
+        try:
+            info = json.loads(marker.read_text())
+        except (OSError, ValueError) as exc:
+            raise ArchiveError(f"cannot read {marker}: {exc}") from None
+        if info.get("format") != FORMAT_VERSION:
+            raise ArchiveError(f"{self.root}: archive format {info.get('format')!r} is not supported (expected {FORMAT_VERSION})")
+
+    # ------------------------------------------------------------------ layout
+    @property
+    def runs_dir(self) -> Path:
+        return self.root / "runs"
+
+    @property
+    def samples_dir(self) -> Path:
+        return self.root / "samples"
+
+    @property
+    def index_dir(self) -> Path:
+        return self.root / "index"
+
+    @property
+    def index_path(self) -> Path:
+        return self.index_dir / "runs.parquet"
+
+    def table_path(self, name: str) -> Path:
+        check_name("table", name)
+        return self.index_dir / f"{name}.parquet"
+
+    def _create(self) -> None:
+        try:
+            for d in (self.root, self.runs_dir, self.samples_dir, self.index_dir):
+                d.mkdir(parents=True, exist_ok=True)
+            marker = self.root / MARKER
+            if not marker.exists():
+                tmp = self.root / f".{MARKER}.partial"
+                tmp.write_text(json.dumps({"format": FORMAT_VERSION, "created_utc": _utc_now(), "software": f"twomass {__version__}"}))
+                os.replace(tmp, marker)
+        except PermissionError:
+            raise ArchiveError(f"archive directory {self.root} is not writable") from None
+        except OSError as exc:
+            if exc.errno in (errno.EROFS, errno.EACCES):
+                raise ArchiveError(f"archive directory {self.root} is read-only") from None
+            raise ArchiveError(f"cannot create the archive at {self.root}: {exc.strerror}") from None
+        if not os.access(self.root, os.W_OK) or not os.access(self.runs_dir, os.W_OK):
+            raise ArchiveError(f"archive directory {self.root} is read-only")
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        try:
+            fd = os.open(self.root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise ArchiveError(f"archive directory {self.root} is read-only ({exc.strerror})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+
+    # ------------------------------------------------------------------ reading
+    def index(self) -> pd.DataFrame:
+        """All finished runs (complete, aborted, failed), one row each, sorted by run id."""
+        if not self.index_path.exists():
+            return INDEX_SCHEMA.empty_table().to_pandas()
+        try:
+            return pq.read_table(self.index_path).to_pandas()
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise ArchiveError(f"the run index {self.index_path} is unreadable: {exc}") from None
+
+    def runs(self, protocol: str | None = None, controller: str | None = None, delay_factor: float | None = None,
+             status: str | None = None, driver: str | None = None, repetition: int | None = None) -> pd.DataFrame:
+        """The index filtered by equality on the given columns (delay to 1e-9)."""
+        df = self.index()
+        for col, val in (("protocol", protocol), ("controller", controller), ("status", status), ("driver", driver), ("repetition", repetition)):
+            if val is not None:
+                df = df[df[col] == val]
+        if delay_factor is not None:
+            df = df[np.isclose(df["delay_factor"].to_numpy(dtype=float), float(delay_factor), rtol=0, atol=1e-9)]
+        return df.reset_index(drop=True)
+
+    def row(self, run_id: str) -> pd.Series:
+        check_run_id(run_id)
+        df = self.index()
+        hit = df[df["run_id"] == run_id]
+        if hit.empty:
+            raise ArchiveError(f"no run {run_id} in {self.root}")
+        return hit.iloc[0]
+
+    def mcap_path(self, run_id: str) -> Path:
+        return self.root / str(self.row(run_id)["mcap"])
+
+    def metadata(self, run_id: str) -> dict[str, Any]:
+        """The run's metadata record, read from its MCAP file."""
+        path = self.mcap_path(run_id)
+        try:
+            return read_metadata(path)
+        except Exception as exc:  # damaged files are reported, not raised as tracebacks
+            raise ArchiveError(f"run {run_id}: cannot read {path.name}: {exc}") from None
+
+    def attachments(self, run_id: str) -> dict[str, bytes]:
+        path = self.mcap_path(run_id)
+        try:
+            return read_attachments(path)
+        except Exception as exc:
+            raise ArchiveError(f"run {run_id}: cannot read {path.name}: {exc}") from None
+
+    def samples(self, run_id: str, columns: list[str] | None = None) -> pd.DataFrame:
+        """The run's samples from parquet: ``k, t_s, r_m, y_m, u_V, u_ff_V, d_V, x1_m``."""
+        row = self.row(run_id)
+        path = self.root / str(row["samples_file"])
+        try:
+            tab = pq.read_table(path, columns=columns or list(SAMPLE_COLUMNS))
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise ArchiveError(f"run {run_id}: cannot read its samples: {exc}") from None
+        return tab.to_pandas()
+
+    # ------------------------------------------------------------------ tables (metrics, ...)
+    def read_table(self, name: str) -> pd.DataFrame:
+        path = self.table_path(name)
+        if not path.exists():
+            return pd.DataFrame()
+        try:
+            return pq.read_table(path).to_pandas()
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise ArchiveError(f"table {name} is unreadable: {exc}") from None
+
+    def upsert_table(self, name: str, rows: pd.DataFrame, key: str = "run_id") -> None:
+        """Insert or replace rows (by ``key``) of a derived table, atomically and under the lock."""
+        path = self.table_path(name)
+        with self._locked():
+            old = self.read_table(name)
+            if not old.empty:
+                old = old[~old[key].isin(rows[key])]
+                rows = pd.concat([old, rows], ignore_index=True)
+            rows = rows.sort_values(key).reset_index(drop=True)
+            _write_parquet_atomic(pa.Table.from_pandas(rows, preserve_index=False), path)
+
+    # ------------------------------------------------------------------ writing
+    def begin_run(self, meta: Mapping[str, Any], attachments: Mapping[str, tuple[str, bytes]] | None = None) -> "RunWriter":
+        """Start writing a run.  ``meta`` needs protocol, controller, delay_factor, repetition."""
+        return RunWriter(self, meta, attachments or {})
+
+    def _append_index(self, row: dict[str, Any]) -> None:
+        with self._locked():
+            new = pa.Table.from_pylist([row], schema=INDEX_SCHEMA)
+            if self.index_path.exists():
+                old = pq.read_table(self.index_path).cast(INDEX_SCHEMA)
+                if row["run_id"] in set(old.column("run_id").to_pylist()):
+                    raise ArchiveError(f"run {row['run_id']} is already in the index")
+                new = pa.concat_tables([old, new])
+            _write_parquet_atomic(new, self.index_path)
+            _fsync_dir(self.index_dir)
+
+    # ------------------------------------------------------------------ integrity
+    def _run_files(self) -> dict[str, dict[str, Path]]:
+        """Every file on disk that belongs to some run id, by kind."""
+        found: dict[str, dict[str, Path]] = {}
+        if self.runs_dir.is_dir():
+            for p in self.runs_dir.iterdir():
+                name = p.name
+                if name.endswith(".mcap.partial") and name.startswith("."):
+                    found.setdefault(name[1:-len(".mcap.partial")], {})["partial"] = p
+                elif name.endswith(".mcap"):
+                    found.setdefault(name[:-len(".mcap")], {})["mcap"] = p
+        if self.samples_dir.is_dir():
+            for p in self.samples_dir.glob("*/*/*"):
+                name = p.name
+                if name.endswith(".parquet.partial") and name.startswith("."):
+                    found.setdefault(name[1:-len(".parquet.partial")], {})["samples_partial"] = p
+                elif name.endswith(".parquet"):
+                    found.setdefault(name[:-len(".parquet")], {})["samples"] = p
+        return found
+
+    @staticmethod
+    def _writer_alive(files: Mapping[str, Path]) -> bool:
+        """True if some process holds the writer's lock on this run's MCAP."""
+        for kind in ("partial", "mcap"):
+            p = files.get(kind)
+            if p is None:
+                continue
+            try:
+                fd = os.open(p, os.O_RDONLY)
+            except OSError:
+                continue
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            except BlockingIOError:
+                return True
+            finally:
+                os.close(fd)
+        return False
+
+    def verify(self, deep: bool = False) -> VerifyReport:
+        """Check every indexed run (MCAP CRCs, schema, message count = parquet rows = index, sha256)
+        and list damaged files, orphans and leftovers.  Touches nothing."""
+        rep = VerifyReport()
+        try:
+            idx = self.index()
+        except ArchiveError as exc:
+            rep.problems.append({"file": str(self.index_path.relative_to(self.root)), "problem": str(exc)})
+            idx = INDEX_SCHEMA.empty_table().to_pandas()
+        indexed = set(idx["run_id"])
+        for row in idx.itertuples(index=False):
+            rep.checked += 1
+            rid = row.run_id
+            mpath = self.root / row.mcap
+            if not mpath.is_file():
+                rep.problems.append({"run_id": rid, "problem": f"run file {row.mcap} is missing"})
+                continue
+            chk = check_file(mpath, deep=deep)
+            if not chk.ok:
+                rep.problems.append({"run_id": rid, "problem": f"{row.mcap}: {chk.problem}"})
+                continue
+            if _sha256(mpath) != row.sha256:
+                rep.problems.append({"run_id": rid, "problem": f"{row.mcap}: sha256 differs from the index (file changed)"})
+                continue
+            if chk.messages != row.samples:
+                rep.problems.append({"run_id": rid, "problem": f"{row.mcap}: {chk.messages} messages, index says {row.samples}"})
+                continue
+            spath = self.root / row.samples_file
+            try:
+                nrows = pq.ParquetFile(spath).metadata.num_rows
+            except (OSError, pa.ArrowInvalid) as exc:
+                rep.problems.append({"run_id": rid, "problem": f"samples {row.samples_file}: unreadable ({exc})"})
+                continue
+            if nrows != chk.messages:
+                rep.problems.append({"run_id": rid, "problem": f"samples {row.samples_file}: {nrows} rows, MCAP has {chk.messages} messages"})
+            if chk.metadata is not None and chk.metadata.get("run_id") != rid:
+                rep.problems.append({"run_id": rid, "problem": f"{row.mcap}: metadata names run {chk.metadata.get('run_id')!r}"})
+        for rid, files in sorted(self._run_files().items()):
+            if rid in indexed:
+                extra = {k: p for k, p in files.items() if k in ("partial", "samples_partial")}
+                for p in extra.values():
+                    rep.leftovers.append({"file": str(p.relative_to(self.root)), "problem": "leftover temporary file"})
+                continue
+            live = self._writer_alive(files)
+            for kind, p in files.items():
+                what = "being written" if live else ("leftover of a killed write" if "partial" in kind else "orphan: no index row (killed before the run was finished)")
+                entry = {"file": str(p.relative_to(self.root)), "problem": what}
+                if live or "partial" in kind:
+                    rep.leftovers.append(entry)
+                else:
+                    rep.problems.append(entry)
+        return rep
+
+    def gc(self, dry_run: bool = False) -> list[str]:
+        """Remove the remains of killed writes (files of runs without an index row whose writer is gone)."""
+        removed = []
+        indexed = set(self.index()["run_id"])
+        for rid, files in sorted(self._run_files().items()):
+            if rid in indexed:
+                targets = [p for k, p in files.items() if k in ("partial", "samples_partial")]
+            elif self._writer_alive(files):
+                continue
+            else:
+                targets = list(files.values())
+            for p in targets:
+                removed.append(str(p.relative_to(self.root)))
+                if not dry_run:
+                    with contextlib.suppress(FileNotFoundError):
+                        p.unlink()
+        return removed
+
+
+class RunWriter:
+    """Writes one run: MCAP streamed to a locked temporary file, samples, then the index row.
+
+    Use as a context manager; leaving it with an exception finishes the run as
+    ``failed`` (or ``aborted`` for KeyboardInterrupt) with its partial samples.
+    """
+
+    def __init__(self, archive: Archive, meta: Mapping[str, Any], attachments: Mapping[str, tuple[str, bytes]]) -> None:
+        self.archive = archive
+        self.meta = dict(meta)
+        for key in ("protocol", "controller", "delay_factor", "repetition"):
+            if key not in self.meta:
+                raise InputError(f"run metadata lacks '{key}'")
+        check_name("protocol", self.meta["protocol"])
+        check_name("controller", self.meta["controller"])
+        self.run_id = self.meta.get("run_id") or new_run_id(self.meta["protocol"], self.meta["controller"], float(self.meta["delay_factor"]), int(self.meta["repetition"]))
+        check_run_id(self.run_id)
+        self.meta["run_id"] = self.run_id
+        self.meta.setdefault("started_utc", _utc_now())
+        self.meta.setdefault("software_version", __version__)
+        self.meta.setdefault("host", socket.gethostname())
+        self._partial = archive.runs_dir / f".{self.run_id}.mcap.partial"
+        self._final = archive.runs_dir / f"{self.run_id}.mcap"
+        try:
+            fd = os.open(self._partial, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            raise ArchiveError(f"run {self.run_id} is already being written") from None
+        except OSError as exc:
+            raise ArchiveError(f"archive directory {archive.root} is read-only ({exc.strerror})") from None
+        fcntl.flock(fd, fcntl.LOCK_EX)  # held until the index row exists: tells gc the writer is alive
+        self._file = os.fdopen(fd, "w+b")
+        self._mcap = McapRunWriter(self._file)
+        for name, (media_type, data) in attachments.items():
+            self._mcap.add_attachment(name, media_type, data)
+        self._cols: dict[str, list[np.ndarray]] = {c: [] for c in SAMPLE_COLUMNS}
+        self.count = 0
+        self.finished: dict[str, Any] | None = None
+
+    def append(self, cols: Mapping[str, np.ndarray]) -> None:
+        """Append samples; ``cols`` holds ``k`` and the sample fields (``x1_m`` may be NaN)."""
+        if self.finished is not None:
+            raise ArchiveError(f"run {self.run_id} is finished")
+        k = np.asarray(cols["k"], dtype=np.int64)
+        n = k.size
+        data = {c: np.asarray(cols.get(c, np.full(n, np.nan)), dtype=np.float64) for c in SAMPLE_COLUMNS[1:]}
+        self._mcap.write_samples(k, data)
+        self._cols["k"].append(k)
+        for c, v in data.items():
+            self._cols[c].append(v)
+        self.count += n
+
+    def finish(self, status: str, reason: str = "", extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Close the run with ``status`` (complete, aborted, failed); returns its index row."""
+        if self.finished is not None:
+            return self.finished
+        a = self.archive
+        meta = {**self.meta, **(extra or {}), "status": status, "reason": reason, "samples": self.count,
+                "finished_utc": _utc_now()}
+        self._mcap.finish(meta)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        sha = _sha256(self._partial)
+        # samples as parquet, partitioned by protocol and controller
+        part = a.samples_dir / f"protocol={meta['protocol']}" / f"controller={meta['controller']}"
+        part.mkdir(parents=True, exist_ok=True)
+        spath = part / f"{self.run_id}.parquet"
+        cols = {c: (np.concatenate(v) if v else np.zeros(0, dtype=np.int64 if c == "k" else np.float64)) for c, v in self._cols.items()}
+        n = cols["k"].size
+        run_col = pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([self.run_id]))
+        table = pa.Table.from_arrays([run_col] + [pa.array(cols[c]) for c in SAMPLE_COLUMNS], schema=_SAMPLE_SCHEMA)
+        _write_parquet_atomic(table, spath)
+        os.replace(self._partial, self._final)
+        _fsync_dir(a.runs_dir)
+        _fsync_dir(part)
+        row = {
+            "run_id": self.run_id,
+            "protocol": meta["protocol"],
+            "controller": meta["controller"],
+            "delay_factor": float(meta["delay_factor"]),
+            "tau_s": float(meta.get("tau_s", float("nan"))),
+            "repetition": int(meta["repetition"]),
+            "seed": int(meta.get("seed", -1)),
+            "driver": str(meta.get("driver", "")),
+            "status": status,
+            "reason": reason,
+            "samples": int(n),
+            "Ts_s": float(meta.get("Ts_s", float("nan"))),
+            "eval_start_s": float(meta.get("eval_start_s", float("nan"))),
+            "eval_stop_s": float(meta.get("eval_stop_s", float("nan"))),
+            "mcap": str(self._final.relative_to(a.root)),
+            "samples_file": str(spath.relative_to(a.root)),
+            "sha256": sha,
+            "started_utc": str(meta["started_utc"]),
+            "finished_utc": str(meta["finished_utc"]),
+            "config_digest": str(meta.get("config_digest", "")),
+            "plan_key": str(meta.get("plan_key", "")),
+            "software_version": str(meta["software_version"]),
+            "host": str(meta["host"]),
+        }
+        try:
+            a._append_index(row)
+        finally:
+            self._file.close()  # releases the writer lock
+        self.finished = row
+        return row
+
+    def discard(self) -> None:
+        """Drop an unfinished run entirely (nothing reaches the index)."""
+        if self.finished is None:
+            self._file.close()
+            with contextlib.suppress(FileNotFoundError):
+                self._partial.unlink()
+
+    def __enter__(self) -> "RunWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.finished is None:
+            if exc_type is None:
+                self.finish("complete")
+            elif issubclass(exc_type, KeyboardInterrupt):
+                self.finish("aborted", "interrupted (Ctrl-C)")
+            else:
+                self.finish("failed", f"{exc_type.__name__}: {exc}")
+
+
+def open_archive(path: str | Path, create: bool = False) -> Archive:
+    """Open (or with ``create=True`` create) the archive at ``path``."""
+    return Archive(path, create=create)

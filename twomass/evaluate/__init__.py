@@ -1,0 +1,1 @@
+"""Stage 6: metrics of archived runs and the comparison table."""
