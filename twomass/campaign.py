@@ -1,0 +1,89 @@
+"""Running the paper's experiments: single protocol requests and the whole campaign.
+
+Orchestration only: designs the controllers, builds the plans
+(:mod:`twomass.experiments`), runs them through :mod:`twomass.engine` into the
+archive, and for the campaign evaluates and reports.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+from .archive import Archive, resolve_path
+from .archive import open as open_archive
+from .design import CONTROLLERS, build_controller
+from .design.export import controller_to_dict
+from .engine import RunSummary, run_plans
+from .errors import InputError
+from .experiments import PROTOCOLS, campaign_plans
+from .params import Config
+
+__all__ = ["prepare_protocol", "prepare_campaign", "execute_plans", "run_protocol", "run_campaign", "controller_documents", "expand_controllers"]
+
+
+def expand_controllers(names: Iterable[str]) -> list[str]:
+    out: list[str] = []
+    for n in names:
+        if n == "all":
+            out.extend(c for c in CONTROLLERS if c not in out)
+        elif n in CONTROLLERS:
+            if n not in out:
+                out.append(n)
+        else:
+            raise InputError(f"unknown controller '{n}' (choose from {', '.join(CONTROLLERS)}, all)")
+    return out
+
+
+def controller_documents(cfg: Config, ctrls: dict) -> dict[str, bytes]:
+    """The controller JSON attached to every run (continuous and discrete forms)."""
+    return {n: json.dumps(controller_to_dict(c, c.discretize(cfg.rig.Ts_s), {"config_digest": cfg.digest()}), indent=1).encode()
+            for n, c in ctrls.items()}
+
+
+def prepare_protocol(cfg: Config, protocol: str, controllers: Sequence[str], delay_factors: Sequence[float] | None = None,
+                     repetitions: int | None = None, seed: int | None = None,
+                     amplitude_V: float | None = None) -> tuple[list, dict[str, bytes]]:
+    """Validate a ``twomass run`` request and build its plans (nothing runs yet)."""
+    if protocol not in PROTOCOLS:
+        raise InputError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
+    names = expand_controllers(controllers)
+    if repetitions is not None and repetitions < 1:
+        raise InputError(f"--reps must be >= 1, got {repetitions}")
+    ctrls = {n: build_controller(cfg, n) for n in names}
+    plans = campaign_plans(cfg, ctrls, [protocol], delay_factors, repetitions, seed, amplitude_V)
+    return plans, controller_documents(cfg, ctrls)
+
+
+def prepare_campaign(cfg: Config) -> tuple[list, dict[str, bytes]]:
+    """The campaign's plans: both controllers x both protocols x the delays x the repetitions."""
+    ctrls = {n: build_controller(cfg, n) for n in CONTROLLERS}
+    return campaign_plans(cfg, ctrls), controller_documents(cfg, ctrls)
+
+
+def execute_plans(cfg: Config, plans: list, docs: dict[str, bytes], archive: Archive | str | Path | None = None,
+                  driver: str = "sim", target: str | None = None, workers: int = 1, resume: bool = False,
+                  on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+    """Run prepared plans into the archive (created if missing)."""
+    arch = archive if isinstance(archive, Archive) else open_archive(resolve_path(archive), create=True)
+    opts = {"target": target} if driver == "rig" else {}
+    return run_plans(plans, cfg, arch, driver, opts, workers=workers if driver == "sim" else 1, resume=resume,
+                     controller_docs=docs, on_result=on_result)
+
+
+def run_protocol(cfg: Config, protocol: str, controllers: Sequence[str], delay_factors: Sequence[float] | None = None,
+                 repetitions: int | None = None, seed: int | None = None, amplitude_V: float | None = None,
+                 archive: Archive | str | Path | None = None, driver: str = "sim", target: str | None = None,
+                 workers: int = 1, on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+    """``twomass run``: one protocol, the given controllers, delays and repetitions; every run archived."""
+    plans, docs = prepare_protocol(cfg, protocol, controllers, delay_factors, repetitions, seed, amplitude_V)
+    return execute_plans(cfg, plans, docs, archive, driver, target, workers, resume=False, on_result=on_result)
+
+
+def run_campaign(cfg: Config, archive: Archive | str | Path | None = None, driver: str = "sim", target: str | None = None,
+                 workers: int = 2, on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+    """The whole paper.  Runs already complete in the archive (same plan, configuration and
+    driver) are not repeated, so a killed campaign resumes where it stopped."""
+    plans, docs = prepare_campaign(cfg)
+    return execute_plans(cfg, plans, docs, archive, driver, target, workers, resume=True, on_result=on_result)

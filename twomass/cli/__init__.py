@@ -1,0 +1,1 @@
+"""The command line (thin: parsing, progress and printing only)."""

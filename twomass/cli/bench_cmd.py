@@ -1,0 +1,9 @@
+"""``twomass run`` and ``twomass campaign``."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    pass

@@ -1,0 +1,76 @@
+"""``twomass design``: both controllers from their ingredients, beside the paper's."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .common import config, console, emit_json, fmt
+
+ROWS = [
+    ("order", "order", "{:d}"),
+    ("crossover_rad_s", "ωc [rad/s]", "{:.3f}"),
+    ("phase_margin_deg", "phase margin [deg]", "{:.2f}"),
+    ("gain_margin", "gain margin", "{:.3f}"),
+    ("delay_margin_s", "delay margin [s]", "{:.4f}"),
+    ("syd_hinf_norm", "‖S_yd‖∞ [m/V]", "{:.4f}"),
+    ("syd_peak_rad_s", "S_yd peak at [rad/s]", "{:.3f}"),
+]
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("design")
+    def design(
+        controller: str = typer.Option("all", "--controller", help="fo, hinf or all."),
+        out: Path = typer.Option(Path("twomass-design"), "--out", help="Directory for the controller files (JSON and .mat)."),
+        plots: Optional[Path] = typer.Option(None, "--plots", help="Write the design figures (PNG and PDF) here."),
+        as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+    ) -> None:
+        """Design C_FO and C_inf, analyse them with the exact delay, save them."""
+        from ..design import CONTROLLERS, build_controller, design_stage
+        from ..errors import InputError
+
+        cfg = config()
+        names = list(CONTROLLERS) if controller == "all" else [controller]
+        if any(n not in CONTROLLERS for n in names):
+            raise InputError(f"unknown controller '{controller}' (choose from fo, hinf, all)")
+        result = design_stage(cfg, names, out_dir=out)
+        if plots is not None:
+            from ..paper import printed_c_fo, printed_c_inf
+            from ..report.figures import design_figures
+
+            ctrls = {n: build_controller(cfg, n) for n in names}
+            printed = {"fo": printed_c_fo(), "hinf": -printed_c_inf()[1]}
+            files = design_figures(cfg, ctrls, plots, {n: printed[n] for n in names})
+            result["figures"] = [str(p) for p in files]
+        if as_json:
+            emit_json(result)
+            return
+        _print(result)
+
+
+def _print(result: dict) -> None:
+    from rich.table import Table
+
+    con = console()
+    p = result["plant"]
+    con.print(f"plant: ω0 = {p['omega0_rad_s']:.4f} rad/s, ζ0 = {p['zeta0']:.4f}, τn = {p['tau_n_s']:.4f} s, "
+              f"u_d = {p['u_d_V']:.3f} V, Padé-1 zero {p['pade1_zero_rad_s']:.3f} rad/s")
+    for name, c in result["controllers"].items():
+        t = Table(title=f"{c['label']}  ({name})", title_justify="left")
+        t.add_column("")
+        t.add_column("paper", justify="right")
+        t.add_column("printed controller", justify="right")
+        t.add_column("designed here", justify="right")
+        for key, label, f in ROWS:
+            def show(d: dict) -> str:
+                v = d.get(key)
+                return "-" if v is None else (f.format(v) if isinstance(v, (int, float)) else fmt(v))
+            t.add_row(label, show(c["paper"]), show(c["printed"]), show(c))
+        con.print(t)
+        if c.get("file"):
+            con.print(f"  saved {c['file']} and {c['mat_file']}")
+    for f in result.get("figures", []):
+        con.print(f"  figure {f}")

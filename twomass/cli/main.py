@@ -1,0 +1,102 @@
+"""``twomass``: identify -> design -> run -> evaluate/report, on the simulated twin or a real-time target.
+
+The CLI only parses, shows progress and prints; every command calls a library
+function (see each command's module).  Errors a user can cause end with a
+one-line ``error: ...`` on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .. import __version__
+from ..errors import TwomassError
+from .common import state
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+    help="Experiment manager and data archive for the non-collocated two-mass oscillator "
+         "(FO loop shaping vs. 2DOF H-infinity with a dominant input delay).",
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"twomass {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(
+    config: Optional[List[Path]] = typer.Option(None, "--config", "-c", help="TOML file overriding the defaults (repeatable; later files win)."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+) -> None:
+    state.config_paths = list(config or [])
+    state._cfg = None
+
+
+def _register() -> None:
+    from . import archive_cmd, bench_cmd, design_cmd, identify_cmd, report_cmd, rig_cmd, run_cmd
+
+    design_cmd.register(app)
+    run_cmd.register(app)
+    bench_cmd.register(app)
+    report_cmd.register(app)
+    app.add_typer(archive_cmd.app, name="archive", help="List, show, verify, export, import and clean up archived runs.")
+    app.add_typer(identify_cmd.app, name="identify", help="Identify k_u, the eigenfrequency, k_m; validate the model.")
+    app.add_typer(rig_cmd.app, name="rig", help="The real-time target: its emulator and a connectivity check.")
+
+
+_register()
+
+
+def _usage_message(exc: BaseException) -> str | None:
+    """The one-line message of a click/typer usage error, or None if ``exc`` is not one."""
+    fmt = getattr(exc, "format_message", None)
+    if fmt is None or not hasattr(exc, "exit_code"):
+        return None
+    msg = " ".join(str(fmt()).split())
+    ctx = getattr(exc, "ctx", None)
+    if ctx is not None and getattr(ctx, "command_path", None):
+        msg = f"{ctx.command_path}: {msg}"
+    return msg
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``twomass`` console script; returns the exit code."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    try:
+        rv = app(args=args, prog_name="twomass", standalone_mode=False)
+        return int(rv) if isinstance(rv, int) else 0
+    except TwomassError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 1
+    except Exception as exc:
+        msg = _usage_message(exc)
+        if msg is not None:
+            print(f"error: {msg}", file=sys.stderr)
+            return int(getattr(exc, "exit_code", 2)) or 2
+        if type(exc).__name__ == "Abort":
+            print("error: aborted", file=sys.stderr)
+            return 1
+        if os.environ.get("TWOMASS_DEBUG"):
+            raise
+        print(f"error: internal error: {type(exc).__name__}: {exc} (run with TWOMASS_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

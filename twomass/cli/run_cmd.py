@@ -1,0 +1,133 @@
+"""``twomass run`` and ``twomass campaign``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .common import config, emit_json, err_console, fmt, progress, split_list
+
+
+def _line(r) -> str:
+    if isinstance(r, dict):
+        return f"{r.get('plan_key', '?')}: {r.get('status', 'failed')}: {r['error']}"
+    tag = " (already archived)" if r.skipped else ""
+    return (f"{r.run_id}  {r.protocol:<11} {r.controller:<4} τ={r.delay_factor:g}τn rep {r.repetition} seed {r.seed}: "
+            f"e_RMS {fmt(r.e_rms_mm)} mm  |e_max| {fmt(r.e_max_mm)} mm  |u_max| {fmt(r.u_max_V)} V  {r.status}{tag}")
+
+
+def _row(r) -> dict:
+    if isinstance(r, dict):
+        return {"run_id": None, "status": r.get("status", "failed"), "error": r["error"], "plan_key": r.get("plan_key")}
+    d = r.to_dict()
+    return {k: d[k] for k in ("run_id", "protocol", "controller", "delay_factor", "tau_s", "repetition", "seed",
+                              "e_rms_mm", "e_max_mm", "u_max_V", "status")} | ({"skipped": True} if r.skipped else {})
+
+
+def _archive(path):
+    from ..archive import open as open_archive
+
+    return open_archive(path, create=True)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("run")
+    def run(
+        protocol: str = typer.Argument(..., help="tracking or disturbance."),
+        controller: List[str] = typer.Option(["all"], "--controller", help="fo, hinf or all (repeatable)."),
+        delay: Optional[List[str]] = typer.Option(None, "--delay", help="Delay factors tau/tau_n (repeatable or comma-separated); default from the config."),
+        reps: Optional[int] = typer.Option(None, "--reps", help="Repetitions per delay; default from the config (3)."),
+        driver: str = typer.Option("sim", "--driver", help="sim or rig."),
+        target: Optional[str] = typer.Option(None, "--target", help="HOST:PORT of the real-time target (driver rig)."),
+        seed: Optional[int] = typer.Option(None, "--seed", help="Base seed; repetition i uses seed + i."),
+        amplitude: Optional[float] = typer.Option(None, "--amplitude", help="Disturbance peak [V] (disturbance protocol)."),
+        archive: Optional[Path] = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive)."),
+        workers: int = typer.Option(1, "--workers", help="Parallel processes (driver sim)."),
+        as_json: bool = typer.Option(False, "--json", help="Print the runs as JSON."),
+    ) -> None:
+        """Run one protocol's plans, archive every run, print one line per run."""
+        from ..campaign import execute_plans, prepare_protocol
+        from ..errors import InputError
+
+        cfg = config()
+        try:
+            factors = [float(x) for x in split_list(delay)] if delay else None
+        except ValueError:
+            raise InputError(f"--delay takes numbers, got {delay}") from None
+        if workers < 1:
+            raise InputError("--workers must be >= 1")
+        plans, docs = prepare_protocol(cfg, protocol, split_list(controller), factors, reps, seed, amplitude)
+        arch = _archive(archive)
+        results = []
+        with progress(not as_json) as bar:
+            task = bar.add_task(f"{protocol} runs", total=len(plans))
+
+            def done(r):
+                results.append(r)
+                bar.advance(task)
+                if not as_json:
+                    bar.console.print(_line(r))
+
+            execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=False, on_result=done)
+        if as_json:
+            emit_json({"runs": [_row(r) for r in results]})
+        failed = [r for r in results if isinstance(r, dict)]
+        if failed:
+            if not as_json:
+                err_console().print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0]['error']}")
+            raise typer.Exit(1)
+
+    @app.command("campaign")
+    def campaign(
+        archive: Optional[Path] = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive)."),
+        out: Optional[Path] = typer.Option(None, "--out", help="Report directory (default <archive>/report)."),
+        driver: str = typer.Option("sim", "--driver", help="sim or rig."),
+        target: Optional[str] = typer.Option(None, "--target", help="HOST:PORT of the real-time target (driver rig)."),
+        workers: int = typer.Option(2, "--workers", help="Parallel processes (driver sim)."),
+        as_json: bool = typer.Option(False, "--json", help="Print runs and report as JSON."),
+    ) -> None:
+        """The whole paper: both controllers, both protocols, three delays, three repetitions; then evaluate and report.
+
+        Runs already complete in the archive are not repeated (a killed campaign resumes)."""
+        from ..campaign import execute_plans, prepare_campaign
+        from ..errors import InputError
+
+        cfg = config()
+        if workers < 1:
+            raise InputError("--workers must be >= 1")
+        plans, docs = prepare_campaign(cfg)
+        arch = _archive(archive)
+        results = []
+        with progress(not as_json) as bar:
+            task = bar.add_task("campaign runs", total=len(plans))
+
+            def done(r):
+                results.append(r)
+                bar.advance(task)
+                if not as_json:
+                    bar.console.print(_line(r))
+
+            execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=True, on_result=done)
+        report = _report_after_campaign(cfg, arch, out, as_json)
+        if as_json:
+            emit_json({"runs": [_row(r) for r in results], "report": report})
+        failed = [r for r in results if isinstance(r, dict)]
+        if failed:
+            if not as_json:
+                err_console().print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0]['error']}")
+            raise typer.Exit(1)
+
+
+def _report_after_campaign(cfg, arch, out, as_json):
+    try:
+        from ..report.build import build_report
+    except ImportError:  # pragma: no cover - the report stage is optional for the run stage
+        return None
+    from .report_cmd import print_report
+
+    rep = build_report(cfg, arch, out)
+    if not as_json:
+        print_report(rep)
+    return rep.to_dict()

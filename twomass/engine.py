@@ -1,0 +1,222 @@
+"""The run engine: executes plans on a driver and streams the samples into the archive.
+
+Plans are data (:mod:`twomass.experiments`), drivers reach the hardware
+(:mod:`twomass.drivers`), the archive stores (:mod:`twomass.archive`); the
+engine only connects them, like bluesky's RunEngine.  Every run is archived,
+also when it is aborted or fails; Ctrl-C stops the driver safely first.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_all_start_methods, get_context
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from . import __version__
+from .archive import Archive, open_archive
+from .drivers import make_driver
+from .drivers.base import STATUS_ABORTED, STATUS_COMPLETE, STATUS_FAILED
+from .errors import DriverError, RunAborted, TwomassError
+from .evaluate.metrics import run_metrics
+from .experiments.plan import ExperimentPlan
+from .params import Config
+
+__all__ = ["RunSummary", "execute", "run_plans", "run_meta", "completed_keys"]
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """One line per run, as ``twomass run --json`` prints it."""
+
+    run_id: str
+    protocol: str
+    controller: str
+    delay_factor: float
+    tau_s: float
+    repetition: int
+    seed: int
+    e_rms_mm: float
+    e_max_mm: float
+    u_max_V: float
+    status: str
+    reason: str = ""
+    skipped: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(vars(self))
+
+
+def run_meta(plan: ExperimentPlan, cfg: Config, driver_name: str, driver_info: dict | None = None) -> dict[str, Any]:
+    """The metadata recorded with a run (the MCAP ``run`` record and the index row)."""
+    d = plan.describe()
+    return {
+        "protocol": plan.protocol,
+        "controller": plan.controller_name,
+        "delay_factor": plan.delay_factor,
+        "tau_s": plan.tau_s,
+        "repetition": plan.repetition,
+        "seed": plan.seed,
+        "driver": driver_name,
+        "Ts_s": plan.Ts_s,
+        "eval_start_s": plan.eval_start_s,
+        "eval_stop_s": plan.eval_stop_s,
+        "plan_key": plan.key,
+        "config_digest": cfg.digest(),
+        "parameters": cfg.to_dict(),
+        "plan": d,
+        "driver_info": driver_info or {},
+        "software_version": __version__,
+    }
+
+
+def _attachments(plan: ExperimentPlan, cfg: Config, controller_doc: bytes | None) -> dict[str, tuple[str, bytes]]:
+    att = {
+        "config.toml": ("application/toml", cfg.to_toml().encode()),
+        "plan.json": ("application/json", json.dumps(plan.describe(), indent=1).encode()),
+    }
+    if plan.controller is not None:
+        doc = controller_doc or json.dumps(plan.controller.to_dict(), indent=1).encode()
+        att["controller.json"] = ("application/json", doc)
+    return att
+
+
+def execute(plan: ExperimentPlan, driver, archive: Archive, cfg: Config, controller_doc: bytes | None = None,
+            progress: Callable[[int, int], None] | None = None) -> RunSummary:
+    """Run one plan on ``driver`` and archive it (also when it ends early).
+
+    Raises
+    ------
+    RunAborted
+        If the driver reported an abort or failed (the partial run is archived first).
+    KeyboardInterrupt
+        After stopping the driver safely and archiving the partial run as aborted.
+    """
+    info = driver.describe() if hasattr(driver, "describe") else {}
+    writer = archive.begin_run(run_meta(plan, cfg, driver.name, info), _attachments(plan, cfg, controller_doc))
+    Ts = plan.Ts_s
+    ys, us = [], []
+    status, reason = STATUS_FAILED, ""
+    try:
+        driver.load(plan)
+        for batch in driver.run():
+            k = np.arange(batch.k0, batch.k0 + len(batch), dtype=np.int64)
+            writer.append({"k": k, "t_s": k * Ts, "r_m": plan.r_m[k], "y_m": batch.y_m, "u_V": batch.u_V,
+                           "u_ff_V": plan.u_ff_V[k], "d_V": plan.d_V[k], "x1_m": batch.x1_m})
+            ys.append(batch.y_m)
+            us.append(batch.u_V)
+            if progress:
+                progress(int(k[-1]) + 1, plan.n_samples)
+        end = driver.end
+        status, reason = (end.status, end.reason) if end else (STATUS_FAILED, "driver reported no end")
+        extra = {"driver_end": end.info if end else {}}
+    except KeyboardInterrupt:
+        _safe_stop(driver)
+        writer.finish(STATUS_ABORTED, "interrupted (Ctrl-C)")
+        raise
+    except DriverError as exc:
+        _safe_stop(driver)
+        st = exc.status if isinstance(exc, RunAborted) else STATUS_ABORTED
+        row = writer.finish(st, str(exc))
+        raise RunAborted(f"run {row['run_id']} {st}: {exc}", status=st) from None
+    except BaseException as exc:
+        _safe_stop(driver)
+        writer.finish(STATUS_FAILED, f"{type(exc).__name__}: {exc}")
+        raise
+    row = writer.finish(status, reason, extra)
+    n = sum(a.size for a in ys)
+    y = np.concatenate(ys) if ys else np.zeros(0)
+    u = np.concatenate(us) if us else np.zeros(0)
+    m = run_metrics(np.arange(n) * Ts, plan.r_m[:n], y, u, plan.eval_start_s, plan.eval_stop_s)
+    summary = RunSummary(run_id=row["run_id"], protocol=plan.protocol, controller=plan.controller_name,
+                         delay_factor=plan.delay_factor, tau_s=plan.tau_s, repetition=plan.repetition, seed=plan.seed,
+                         e_rms_mm=m.e_rms_mm, e_max_mm=m.e_max_mm, u_max_V=m.u_max_V, status=status, reason=reason)
+    if status != STATUS_COMPLETE:
+        raise RunAborted(f"run {row['run_id']} {status}: {reason}", status=status)
+    return summary
+
+
+def _safe_stop(driver) -> None:
+    try:
+        driver.stop(success=False)
+    except Exception:  # the run is being archived as aborted anyway
+        pass
+
+
+def completed_keys(archive: Archive, cfg: Config, driver_name: str) -> dict[str, str]:
+    """``plan_key -> run_id`` of the complete runs made with this configuration and driver."""
+    df = archive.runs(status=STATUS_COMPLETE, driver=driver_name)
+    df = df[df["config_digest"] == cfg.digest()]
+    return dict(zip(df["plan_key"], df["run_id"]))
+
+
+def _summary_from_archive(archive: Archive, plan: ExperimentPlan, run_id: str) -> RunSummary:
+    s = archive.samples(run_id, columns=["t_s", "r_m", "y_m", "u_V"])
+    m = run_metrics(s["t_s"].to_numpy(), s["r_m"].to_numpy(), s["y_m"].to_numpy(), s["u_V"].to_numpy(), plan.eval_start_s, plan.eval_stop_s)
+    return RunSummary(run_id=run_id, protocol=plan.protocol, controller=plan.controller_name, delay_factor=plan.delay_factor,
+                      tau_s=plan.tau_s, repetition=plan.repetition, seed=plan.seed, e_rms_mm=m.e_rms_mm,
+                      e_max_mm=m.e_max_mm, u_max_V=m.u_max_V, status=STATUS_COMPLETE, skipped=True)
+
+
+def _worker(args: tuple) -> dict[str, Any]:
+    plan, cfg, root, driver_name, driver_opts, controller_doc = args
+    archive = open_archive(root)
+    driver = make_driver(driver_name, cfg, **driver_opts)
+    try:
+        return execute(plan, driver, archive, cfg, controller_doc).to_dict()
+    except TwomassError as exc:
+        return {"error": str(exc), "plan_key": plan.key, "status": getattr(exc, "status", STATUS_FAILED)}
+
+
+def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, driver_name: str = "sim",
+              driver_opts: dict | None = None, workers: int = 1, resume: bool = True,
+              controller_docs: dict[str, bytes] | None = None,
+              on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+    """Run many plans, skipping those already complete in the archive (``resume``).
+
+    With ``workers > 1`` the plans run in that many processes, each writing its
+    own runs into the shared archive.  Results come back in plan order; a run
+    that aborted yields a dict with ``error``.
+    """
+    driver_opts = driver_opts or {}
+    docs = controller_docs or {}
+    done = completed_keys(archive, cfg, driver_name) if resume else {}
+    results: list[RunSummary | dict | None] = [None] * len(plans)
+    todo = []
+    for i, plan in enumerate(plans):
+        if plan.key in done:
+            results[i] = _summary_from_archive(archive, plan, done[plan.key])
+            if on_result:
+                on_result(results[i])
+        else:
+            todo.append(i)
+    if workers > 1 and len(todo) > 1:
+        ctx = get_context("fork") if "fork" in get_all_start_methods() else get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futs = {pool.submit(_worker, (plans[i], cfg, str(archive.root), driver_name, driver_opts, docs.get(plans[i].controller_name))): i for i in todo}
+            try:
+                for fut in as_completed(futs):
+                    i = futs[fut]
+                    res = fut.result()
+                    results[i] = RunSummary(**res) if "error" not in res else res
+                    if on_result:
+                        on_result(results[i])
+            except KeyboardInterrupt:
+                for f in futs:
+                    f.cancel()
+                raise
+    else:
+        driver = make_driver(driver_name, cfg, **driver_opts)
+        for i in todo:
+            try:
+                results[i] = execute(plans[i], driver, archive, cfg, docs.get(plans[i].controller_name))
+            except RunAborted as exc:
+                results[i] = {"error": str(exc), "plan_key": plans[i].key, "status": exc.status}
+            if on_result:
+                on_result(results[i])
+    return [r for r in results if r is not None]
