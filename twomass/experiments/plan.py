@@ -139,13 +139,13 @@ class ExperimentPlan:
             "eval_stop_s": self.eval_stop_s,
             "seed": self.seed,
             "repetition": self.repetition,
+            "controller_x0": self.controller_x0.tolist(),
             "info": self.info,
         }
 
     def to_json(self) -> bytes:
         """The whole plan (arrays included) as JSON; :meth:`from_json` restores it exactly."""
         d = self.describe()
-        d["controller_x0"] = self.controller_x0.tolist()
         d["controller_matrices"] = None if self.controller is None else self.controller.to_dict()
         d["r_m"] = self.r_m.tolist()
         d["u_ff_V"] = self.u_ff_V.tolist()
