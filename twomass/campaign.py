@@ -20,7 +20,7 @@ from .errors import InputError
 from .experiments import PROTOCOLS, campaign_plans
 from .params import Config
 
-__all__ = ["prepare_protocol", "prepare_campaign", "execute_plans", "run_protocol", "run_campaign", "controller_documents", "expand_controllers"]
+__all__ = ["fill_missing", "prepare_protocol", "prepare_campaign", "execute_plans", "run_protocol", "run_campaign", "controller_documents", "expand_controllers"]
 
 
 def expand_controllers(names: Iterable[str]) -> list[str]:
@@ -87,3 +87,9 @@ def run_campaign(cfg: Config, archive: Archive | str | Path | None = None, drive
     driver) are not repeated, so a killed campaign resumes where it stopped."""
     plans, docs = prepare_campaign(cfg)
     return execute_plans(cfg, plans, docs, archive, driver, target, workers, resume=True, on_result=on_result)
+
+
+def fill_missing(cfg: Config, archive: Archive, driver: str = "sim", target: str | None = None, workers: int = 2,
+                 on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+    """Run the campaign plans whose runs the archive lacks (same configuration and driver)."""
+    return run_campaign(cfg, archive, driver, target, workers, on_result)

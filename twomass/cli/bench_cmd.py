@@ -1,9 +1,43 @@
-"""``twomass run`` and ``twomass campaign``."""
+"""``twomass bench``: print the benchmark numbers."""
 
 from __future__ import annotations
 
 import typer
 
+from .common import config, console, emit_json, err_console
+
+LABELS = [
+    ("kernel_ns_per_step", "stepping kernel (numba)", "ns/step"),
+    ("c_reference_ns_per_step", "same loop in plain C (-O2)", "ns/step"),
+    ("kernel_vs_c", "kernel / C", "x"),
+    ("run_s", "one 20 s run end to end (plan, sim, archive)", "s"),
+    ("archive_write_s", "archiving one run (MCAP + parquet)", "s"),
+    ("samples_read_s", "reading its samples back", "s"),
+    ("campaign_s", "36-run campaign with archive writes (2 processes)", "s"),
+    ("campaign_report_s", "report of that campaign", "s"),
+    ("list_1000_s", "archive list over 1000 runs (library)", "s"),
+    ("list_1000_cli_s", "twomass archive list over 1000 runs (process)", "s"),
+    ("report_1000_s", "report over 1000 runs", "s"),
+    ("rig_realtime_deadline_misses", "rig emulator --realtime: deadline misses in a 20 s run", ""),
+    ("rig_stream_samples_per_s", "rig link throughput (host side)", "samples/s"),
+    ("peak_rss_MB", "peak memory", "MB"),
+]
+
 
 def register(app: typer.Typer) -> None:
-    pass
+    @app.command("bench")
+    def bench(quick: bool = typer.Option(False, "--quick", help="Skip the campaign and the 1000-run archive."),
+              as_json: bool = typer.Option(False, "--json")) -> None:
+        """Measure the kernel, one run, the campaign, the archive and peak memory."""
+        from ..bench import run_bench
+
+        err = err_console()
+        res = run_bench(config(), quick=quick, progress=(None if as_json else lambda m: err.print(f"bench: {m} ...")))
+        if as_json:
+            emit_json(res)
+            return
+        con = console()
+        for key, label, unit in LABELS:
+            if key in res and res[key] is not None:
+                v = res[key]
+                con.print(f"{label:<58} {v:>12.4g} {unit}")

@@ -121,10 +121,7 @@ def register(app: typer.Typer) -> None:
 
 
 def _report_after_campaign(cfg, arch, out, as_json):
-    try:
-        from ..report.build import build_report
-    except ImportError:  # pragma: no cover - the report stage is optional for the run stage
-        return None
+    from ..report.build import build_report
     from .report_cmd import print_report
 
     rep = build_report(cfg, arch, out)

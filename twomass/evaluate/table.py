@@ -1,0 +1,115 @@
+"""The paper's quantitative comparison (Table 2) from the metrics table.
+
+Rows: experiment x controller x metric; columns: the delay factors.  Each cell
+is the mean over the repetitions (with n, the spread and the run ids behind
+it).  For each experiment and metric the best of its cells (both controllers,
+all delays; smaller is better for every metric) is marked ``best`` and the
+worst ``worst``, as the paper colours them green and orange.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from ..paper import PAPER_TABLE2, PAPER_TABLE2_DELAY_FACTORS
+from .metrics import METRICS
+
+__all__ = ["Cell", "comparison_table", "missing_cells", "fill_commands", "EXPERIMENTS", "CONTROLLER_ORDER", "METRIC_LABELS",
+           "paper_value"]
+
+EXPERIMENTS = ("disturbance", "tracking")
+CONTROLLER_ORDER = ("hinf", "fo")  # the paper lists C_inf first
+METRIC_LABELS = {"e_rms_mm": ("e_RMS", "mm"), "e_max_mm": ("|e_max|", "mm"), "u_max_V": ("|u_max|", "V")}
+
+
+@dataclass
+class Cell:
+    """One cell of the comparison table."""
+
+    experiment: str
+    controller: str
+    metric: str
+    delay_factor: float
+    mean: float | None
+    n: int
+    std: float | None
+    run_ids: list[str] = field(default_factory=list)
+    mark: str | None = None
+    paper: float | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def paper_value(experiment: str, controller: str, metric: str, delay_factor: float) -> float | None:
+    """The paper's measured value (Table 2) for a cell, if the paper has that delay."""
+    for i, f in enumerate(PAPER_TABLE2_DELAY_FACTORS):
+        if np.isclose(f, delay_factor):
+            return PAPER_TABLE2.get(experiment, {}).get(controller, {}).get(metric, (None,) * 3)[i]
+    return None
+
+
+def comparison_table(metrics: pd.DataFrame, delay_factors: Sequence[float], controllers: Iterable[str] = CONTROLLER_ORDER,
+                     experiments: Iterable[str] = EXPERIMENTS) -> list[Cell]:
+    """All cells, marked; cells without runs have ``mean = None`` and ``n = 0``.
+
+    ``metrics`` has columns protocol, controller, delay_factor, run_id and the metric columns.
+    """
+    cells: list[Cell] = []
+    for exp in experiments:
+        for ctrl in controllers:
+            for metric in METRICS:
+                for f in delay_factors:
+                    if metrics.empty:
+                        sel = metrics
+                    else:
+                        sel = metrics[(metrics["protocol"] == exp) & (metrics["controller"] == ctrl)
+                                      & np.isclose(metrics["delay_factor"].to_numpy(dtype=float), f, rtol=0, atol=1e-9)]
+                        sel = sel[np.isfinite(sel[metric].to_numpy(dtype=float))]
+                    vals = sel[metric].to_numpy(dtype=float) if len(sel) else np.zeros(0)
+                    cells.append(Cell(
+                        experiment=exp, controller=ctrl, metric=metric, delay_factor=float(f),
+                        mean=float(vals.mean()) if vals.size else None, n=int(vals.size),
+                        std=float(vals.std(ddof=1)) if vals.size > 1 else (0.0 if vals.size == 1 else None),
+                        run_ids=sorted(sel["run_id"].tolist()) if len(sel) else [],
+                        paper=paper_value(exp, ctrl, metric, f)))
+    _mark(cells)
+    return cells
+
+
+def _mark(cells: list[Cell]) -> None:
+    groups: dict[tuple[str, str], list[Cell]] = {}
+    for c in cells:
+        groups.setdefault((c.experiment, c.metric), []).append(c)
+    for group in groups.values():
+        present = [c for c in group if c.mean is not None]
+        if len(present) < 2:
+            continue
+        best = min(present, key=lambda c: c.mean)
+        worst = max(present, key=lambda c: c.mean)
+        if best is not worst:
+            best.mark = "best"
+            worst.mark = "worst"
+
+
+def missing_cells(cells: Iterable[Cell]) -> list[tuple[str, str, float]]:
+    """``(experiment, controller, delay_factor)`` of every cell without runs (once per metric triple)."""
+    out = []
+    for c in cells:
+        key = (c.experiment, c.controller, c.delay_factor)
+        if c.n == 0 and key not in out:
+            out.append(key)
+    return out
+
+
+def fill_commands(missing: Iterable[tuple[str, str, float]], repetitions: int) -> list[str]:
+    """The ``twomass run`` commands that would fill the missing cells (grouped by experiment and controller)."""
+    grouped: dict[tuple[str, str], list[float]] = {}
+    for exp, ctrl, f in missing:
+        grouped.setdefault((exp, ctrl), []).append(f)
+    return [f"twomass run {exp} --controller {ctrl} " + " ".join(f"--delay {f:g}" for f in fs) + f" --reps {repetitions}"
+            for (exp, ctrl), fs in grouped.items()]

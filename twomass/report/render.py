@@ -1,0 +1,193 @@
+"""The comparison table in every format: terminal (rich), Markdown, LaTeX, CSV, JSON and HTML."""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import json
+from typing import Iterable, Sequence
+
+from ..evaluate.table import CONTROLLER_ORDER, EXPERIMENTS, METRIC_LABELS, Cell
+from ..evaluate.metrics import METRICS
+
+__all__ = ["to_rich", "to_markdown", "to_latex", "to_latex_document", "to_csv", "to_json", "to_html_table", "delay_heading"]
+
+EXP_LABELS = {"disturbance": ("Dist. atten.", "disturbance attenuation"), "tracking": ("Ref. track.", "reference tracking")}
+CTRL_LABELS = {"hinf": ("$C_\\infty$", "C∞"), "fo": ("$C_\\mathrm{FO}$", "C_FO")}
+LATEX_METRICS = {"e_rms_mm": "$e_\\mathrm{RMS}$", "e_max_mm": "$\\left|e_\\mathrm{max}\\right|$", "u_max_V": "$\\left|u_\\mathrm{max}\\right|$"}
+MARK_COLORS = {"best": "green", "worst": "orange"}
+HTML_COLORS = {"best": "#7fdc7f", "worst": "#ffb347"}
+
+
+def _grid(cells: Iterable[Cell]) -> tuple[list[float], dict[tuple[str, str, str, float], Cell]]:
+    cells = list(cells)
+    delays = sorted({c.delay_factor for c in cells})
+    return delays, {(c.experiment, c.controller, c.metric, c.delay_factor): c for c in cells}
+
+
+def _rows(cells: Iterable[Cell]):
+    delays, by = _grid(cells)
+    for exp in EXPERIMENTS:
+        for ctrl in CONTROLLER_ORDER:
+            for metric in METRICS:
+                row = [by.get((exp, ctrl, metric, f)) for f in delays]
+                if any(c is not None for c in row):
+                    yield exp, ctrl, metric, row
+
+
+def delay_heading(f: float, latex: bool = False) -> str:
+    if latex:
+        return "$\\tau=\\tau_\\mathrm{n}$" if abs(f - 1) < 1e-12 else f"$\\tau={f:g}\\tau_\\mathrm{{n}}$"
+    return "τ = τn" if abs(f - 1) < 1e-12 else f"τ = {f:g}τn"
+
+
+def _num(v: float | None, digits: int = 3) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def to_rich(cells: Sequence[Cell], compare_paper: bool = False):
+    """A rich Table with the marked cells on green and orange."""
+    from rich.table import Table
+    from rich.text import Text
+
+    delays, _ = _grid(cells)
+    t = Table(title="Quantitative evaluation (mean over repetitions)", title_justify="left")
+    for h in ("exp.", "contr.", "metric", "unit"):
+        t.add_column(h)
+    for f in delays:
+        t.add_column(delay_heading(f), justify="right")
+    last = None
+    for exp, ctrl, metric, row in _rows(cells):
+        label, unit = METRIC_LABELS[metric]
+        cols = []
+        for c in row:
+            if c is None or c.mean is None:
+                cols.append(Text("missing", style="dim"))
+                continue
+            txt = f"{c.mean:.3f}" + (f" ({c.paper:.3f})" if compare_paper and c.paper is not None else "")
+            style = {"best": "black on green", "worst": "black on dark_orange"}.get(c.mark or "", "")
+            cols.append(Text(txt, style=style))
+        first = (exp, ctrl) != last
+        t.add_row(EXP_LABELS[exp][0] if first and metric == METRICS[0] and ctrl == CONTROLLER_ORDER[0] else "",
+                  CTRL_LABELS[ctrl][1] if first else "", label, unit, *cols,
+                  end_section=(metric == METRICS[-1]))
+        last = (exp, ctrl)
+    return t
+
+
+def to_markdown(cells: Sequence[Cell], compare_paper: bool = False) -> str:
+    """A pipe table; best cells carry 🟩 and worst 🟧 (Markdown has no cell colours)."""
+    delays, _ = _grid(cells)
+    head = ["Exp.", "Contr.", "Metric", "Unit"] + [delay_heading(f) for f in delays]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 4 + ["---:"] * len(delays)) + "|"]
+    for exp, ctrl, metric, row in _rows(cells):
+        label, unit = METRIC_LABELS[metric]
+        vals = []
+        for c in row:
+            if c is None or c.mean is None:
+                vals.append("*missing*")
+                continue
+            v = f"{c.mean:.3f}"
+            if compare_paper and c.paper is not None:
+                v += f" (paper {c.paper:.3f})"
+            vals.append({"best": f"🟩 **{v}**", "worst": f"🟧 **{v}**"}.get(c.mark or "", v))
+        lines.append("| " + " | ".join([EXP_LABELS[exp][1], CTRL_LABELS[ctrl][1], label.replace("|", "\\|"), unit] + vals) + " |")
+    lines.append("")
+    lines.append("🟩 best and 🟧 worst of the six cells of each experiment and metric (smaller is better).")
+    return "\n".join(lines) + "\n"
+
+
+def to_latex(cells: Sequence[Cell], compare_paper: bool = False) -> str:
+    """The table as the paper sets it: booktabs, ``\\multirow`` + ``\\rotatebox`` experiment labels,
+    ``\\colorbox{green}`` / ``\\colorbox{orange}`` marks.  Needs booktabs, multirow, graphicx and xcolor
+    (the paper loads xcolor through tikz/todonotes)."""
+    delays, _ = _grid(cells)
+    ncol = 4 + len(delays)
+    out = [
+        "\\setbox0\\hbox{\\tabular{@{}c}Dist. atten.\\endtabular}",
+        "\\setbox1\\hbox{\\tabular{@{}c}Ref. track.\\endtabular}",
+        "\\begin{table}[ht]",
+        "\t\\centering",
+        "\t\\caption{Quantitative evaluation.}",
+        "\t\\label{tab:results-disturbance}",
+        "\t\\setlength{\\tabcolsep}{4pt}",
+        "\t\\begin{tabular}{llll" + "c" * len(delays) + "}",
+        "\t\t\\toprule",
+        "\t\t\\textbf{Exp.} & \\textbf{Contr.} & \\textbf{Metric} & \\textbf{Unit} & "
+        + " & ".join(delay_heading(f, latex=True) for f in delays) + "\\\\",
+        "\t\t\\midrule",
+    ]
+    rows = list(_rows(cells))
+    for i, (exp, ctrl, metric, row) in enumerate(rows):
+        label, unit = METRIC_LABELS[metric]
+        n_exp = sum(1 for r in rows if r[0] == exp)
+        first_of_exp = i == 0 or rows[i - 1][0] != exp
+        first_of_ctrl = first_of_exp or rows[i - 1][1] != ctrl
+        box = "0" if exp == "disturbance" else "1"
+        c0 = f"\\multirow{{{n_exp}}}{{*}}{{\\rotatebox{{90}}{{\\usebox{box}}}}}" if first_of_exp else ""
+        c1 = CTRL_LABELS[ctrl][0] if first_of_ctrl else ""
+        vals = []
+        for c in row:
+            if c is None or c.mean is None:
+                vals.append("--")
+                continue
+            v = f"${c.mean:.3f}$"
+            if c.mark:
+                v = f"\\colorbox{{{MARK_COLORS[c.mark]}}}{{{v}}}"
+            if compare_paper and c.paper is not None:
+                v += f"~{{\\scriptsize({c.paper:.3f})}}"
+            vals.append(v)
+        out.append("\t\t" + " & ".join([c0, c1, LATEX_METRICS[metric], unit] + vals) + "\\\\")
+        last_of_ctrl = i + 1 == len(rows) or rows[i + 1][:2] != (exp, ctrl)
+        last_of_exp = i + 1 == len(rows) or rows[i + 1][0] != exp
+        if last_of_exp and i + 1 < len(rows):
+            out.append("\t\t\\midrule")
+        elif last_of_ctrl and not last_of_exp:
+            out.append(f"\t\t\\cmidrule{{2-{ncol}}}")
+    out += ["\t\t\\bottomrule", "\t\\end{tabular}", "\\end{table}"]
+    return "\n".join(out) + "\n"
+
+
+def to_latex_document(cells: Sequence[Cell], compare_paper: bool = False) -> str:
+    """A compilable document around :func:`to_latex` (``pdflatex table_standalone.tex``)."""
+    return ("\\documentclass{article}\n\\usepackage{booktabs}\n\\usepackage{multirow}\n\\usepackage{graphicx}\n"
+            "\\usepackage{xcolor}\n\\begin{document}\n" + to_latex(cells, compare_paper) + "\\end{document}\n")
+
+
+def to_csv(cells: Sequence[Cell]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["experiment", "controller", "metric", "unit", "delay_factor", "mean", "std", "n", "mark", "paper", "run_ids"])
+    for c in cells:
+        w.writerow([c.experiment, c.controller, c.metric, METRIC_LABELS[c.metric][1], c.delay_factor,
+                    "" if c.mean is None else repr(c.mean), "" if c.std is None else repr(c.std), c.n, c.mark or "",
+                    "" if c.paper is None else c.paper, ";".join(c.run_ids)])
+    return buf.getvalue()
+
+
+def to_json(cells: Sequence[Cell]) -> str:
+    return json.dumps([c.to_dict() for c in cells], indent=1)
+
+
+def to_html_table(cells: Sequence[Cell], compare_paper: bool = False) -> str:
+    """An HTML table; every cell's tooltip lists n, the spread and the run ids behind it."""
+    delays, _ = _grid(cells)
+    h = ['<table class="cmp"><thead><tr><th>Exp.</th><th>Contr.</th><th>Metric</th><th>Unit</th>']
+    h += [f"<th>{html.escape(delay_heading(f))}</th>" for f in delays]
+    h.append("</tr></thead><tbody>")
+    for exp, ctrl, metric, row in _rows(cells):
+        label, unit = METRIC_LABELS[metric]
+        tds = []
+        for c in row:
+            if c is None or c.mean is None:
+                tds.append('<td class="missing">missing</td>')
+                continue
+            tip = f"n = {c.n}, std = {_num(c.std, 4)}; runs: " + ", ".join(c.run_ids)
+            style = f' style="background:{HTML_COLORS[c.mark]}"' if c.mark else ""
+            paper = f' <span class="paper">({c.paper:.3f})</span>' if compare_paper and c.paper is not None else ""
+            tds.append(f'<td{style} title="{html.escape(tip)}">{c.mean:.3f}{paper}</td>')
+        h.append(f"<tr><td>{html.escape(EXP_LABELS[exp][1])}</td><td>{html.escape(CTRL_LABELS[ctrl][1])}</td>"
+                 f"<td>{html.escape(label)}</td><td>{unit}</td>{''.join(tds)}</tr>")
+    h.append("</tbody></table>")
+    return "\n".join(h)
