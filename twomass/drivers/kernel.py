@@ -115,9 +115,11 @@ def step_block(k0, k1, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc,
         # --- stroke watchdog on the measurement
         if y < y_lo or y > y_hi:
             return STATUS_WATCHDOG, k + 1
-        # --- input delay (to the sample) and the disturbance at the plant input
-        dbuf[k % L] = u
-        v = dbuf[(k - nd) % L] + d[k]
+        # --- input delay (to the sample) and the disturbance at the plant input;
+        #     the ring holds the last nd+1 commands: slot k % L now, slot (k+1) % L is k - nd
+        w = k % L
+        dbuf[w] = u
+        v = dbuf[w + 1 if w + 1 < L else 0] + d[k]
         if v < u_lo:
             v = u_lo
         elif v > u_hi:
