@@ -49,6 +49,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Run one protocol's plans, archive every run, print one line per run."""
         from ..campaign import execute_plans, prepare_protocol
+        from ..drivers import check_driver
         from ..errors import InputError
 
         cfg = config()
@@ -58,6 +59,7 @@ def register(app: typer.Typer) -> None:
             raise InputError(f"--delay takes numbers, got {delay}") from None
         if workers < 1:
             raise InputError("--workers must be >= 1")
+        check_driver(driver, target)
         plans, docs = prepare_protocol(cfg, protocol, split_list(controller), factors, reps, seed, amplitude)
         arch = _archive(archive)
         results = []
@@ -92,11 +94,13 @@ def register(app: typer.Typer) -> None:
 
         Runs already complete in the archive are not repeated (a killed campaign resumes)."""
         from ..campaign import execute_plans, prepare_campaign
+        from ..drivers import check_driver
         from ..errors import InputError
 
         cfg = config()
         if workers < 1:
             raise InputError("--workers must be >= 1")
+        check_driver(driver, target)
         plans, docs = prepare_campaign(cfg)
         arch = _archive(archive)
         results = []

@@ -17,10 +17,19 @@ __all__ = [
     "STATUS_ABORTED",
     "STATUS_COMPLETE",
     "STATUS_FAILED",
+    "check_driver",
     "make_driver",
 ]
 
 DRIVERS = ("sim", "rig")
+
+
+def check_driver(name: str, target: str | None = None) -> None:
+    """Refuse an unknown driver, or ``rig`` without a ``HOST:PORT`` target, before anything runs."""
+    if name not in DRIVERS:
+        raise InputError(f"unknown driver '{name}' (choose from {', '.join(DRIVERS)})")
+    if name == "rig" and not target:
+        raise InputError("driver 'rig' needs --target HOST:PORT")
 
 
 def make_driver(name: str, cfg: Config, target: str | None = None, **opts):

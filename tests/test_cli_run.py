@@ -1,0 +1,126 @@
+"""``twomass run`` and ``twomass campaign`` from the command line."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from twomass.archive import open_archive
+
+from .conftest import assert_one_line_error, run_twomass
+
+SMALL_TOML = """
+[protocol]
+repetitions = 1
+[protocol.tracking]
+horizon_s = 3.0
+[protocol.disturbance]
+start_s = 1.0
+horizon_s = 3.0
+"""
+
+
+@pytest.fixture()
+def small(tmp_path):
+    f = tmp_path / "small.toml"
+    f.write_text(SMALL_TOML)
+    return f
+
+
+def test_run_json_shape(cli, small, tmp_path):
+    code, out, err = cli("--config", small, "run", "tracking", "--controller", "fo", "--delay", "0.9", "--delay", "1.1",
+                         "--reps", "2", "--archive", tmp_path / "a", "--json")
+    assert code == 0, err
+    runs = json.loads(out)["runs"]
+    assert len(runs) == 4
+    keys = {"run_id", "protocol", "controller", "delay_factor", "tau_s", "repetition", "seed", "e_rms_mm", "e_max_mm", "u_max_V", "status"}
+    assert all(set(r) == keys for r in runs)
+    assert [(r["delay_factor"], r["repetition"], r["seed"]) for r in runs] == [(0.9, 1, 1), (0.9, 2, 2), (1.1, 1, 1), (1.1, 2, 2)]
+    assert all(r["status"] == "complete" and 0 < r["e_rms_mm"] < 1 for r in runs)
+    assert runs[0]["tau_s"] == pytest.approx(0.9 * 0.38440, rel=1e-4)
+    a = open_archive(tmp_path / "a")
+    assert sorted(a.runs()["run_id"]) == sorted(r["run_id"] for r in runs)
+
+
+def test_run_seed_option(cli, small, tmp_path):
+    code, out, _ = cli("--config", small, "run", "disturbance", "--controller", "hinf", "--delay", "1", "--seed", "40",
+                       "--archive", tmp_path / "a", "--json")
+    assert code == 0
+    (r,) = json.loads(out)["runs"]
+    assert r["seed"] == 41
+
+
+@pytest.mark.parametrize("args, words", [
+    (["run", "tracking", "--delay", "0"], "delay factor"),
+    (["run", "tracking", "--delay", "-0.5"], "delay factor"),
+    (["run", "tracking", "--delay", "abc"], "--delay"),
+    (["run", "sinus"], "unknown protocol"),
+    (["run", "tracking", "--controller", "pid"], "unknown controller"),
+    (["run", "tracking", "--reps", "0"], "--reps"),
+    (["run", "disturbance", "--amplitude", "5"], "saturate"),
+    (["run", "disturbance", "--amplitude", "-1"], "amplitude"),
+    (["run", "tracking", "--driver", "usb"], "unknown driver"),
+])
+def test_run_bad_input_one_line_exit_2(cli, small, tmp_path, args, words):
+    code, out, err = cli("--config", small, *args, "--archive", tmp_path / "a")
+    assert code == 2, err
+    assert_one_line_error(err)
+    assert words in err
+    # nothing was archived by a refused request
+    if (tmp_path / "a").exists():
+        assert open_archive(tmp_path / "a").runs().empty
+
+
+def test_bad_input_in_a_real_process(small, tmp_path):
+    res = run_twomass("--config", small, "run", "tracking", "--delay", "-1", "--archive", tmp_path / "a")
+    assert res.returncode == 2
+    assert_one_line_error(res.stderr)
+    assert res.stdout == ""
+
+
+@pytest.mark.slow
+def test_killed_campaign_resumes(small, tmp_path):
+    root = tmp_path / "a"
+    cmd = [sys.executable, "-m", "twomass", "--config", str(small), "campaign", "--archive", str(root), "--workers", "1", "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    first = []
+    while time.time() < deadline:
+        if (root / "index" / "runs.parquet").exists():
+            first = list(open_archive(root).runs(status="complete")["run_id"])
+            if len(first) >= 3:
+                break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert 3 <= len(first) < 12
+    before = set(open_archive(root).runs(status="complete")["run_id"])
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    doc = json.loads(res.stdout)
+    a = open_archive(root)
+    done = a.runs(status="complete")
+    assert len(done) == 12  # every plan exactly once
+    assert done["plan_key"].is_unique
+    assert before <= set(done["run_id"])  # what was complete was not repeated
+    skipped = [r for r in doc["runs"] if r.get("skipped")]
+    assert len(skipped) == len(before)
+    assert a.verify().ok
+    assert len(doc["report"]["cells"]) == 36 and doc["report"]["missing"] == []
+
+
+def test_campaign_then_again_repeats_nothing(cli, small, tmp_path):
+    code, out, err = cli("--config", small, "campaign", "--archive", tmp_path / "a", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert len(doc["runs"]) == 12 and not any(r.get("skipped") for r in doc["runs"])
+    code, out, _ = cli("--config", small, "campaign", "--archive", tmp_path / "a", "--json")
+    again = json.loads(out)
+    assert all(r.get("skipped") for r in again["runs"])
+    assert {r["run_id"] for r in again["runs"]} == {r["run_id"] for r in doc["runs"]}
+    assert len(open_archive(tmp_path / "a").runs()) == 12
