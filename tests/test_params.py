@@ -32,9 +32,14 @@ def test_toml_override_and_later_file_wins(tmp_path):
     assert cfg.sources == (str(a), str(b))
 
 
-def test_digest_changes_with_a_parameter(cfg):
+def test_digest_changes_with_a_parameter_that_shapes_runs(cfg):
     assert load_config(overrides={"plant": {"k": 201.0}}).digest() != cfg.digest()
+    assert load_config(overrides={"sim": {"plant": {"k": 201.0}}}).digest() != cfg.digest()
+    assert load_config(overrides={"protocol": {"tracking": {"r1_m": 0.012}}}).digest() != cfg.digest()
     assert load_config().digest() == cfg.digest()
+    # what only selects runs or configures other stages does not invalidate archived runs
+    assert load_config(overrides={"protocol": {"repetitions": 5, "delay_factors": [1.0]}}).digest() == cfg.digest()
+    assert load_config(overrides={"link": {"heartbeat_s": 0.5}}).digest() == cfg.digest()
 
 
 def test_config_round_trips_through_toml(tmp_path, cfg):

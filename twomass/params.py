@@ -254,8 +254,16 @@ class Config:
         return d
 
     def digest(self) -> str:
-        """Short sha256 of the canonical parameter set (identifies a configuration)."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        """Short sha256 of every parameter that shapes a run (identifies a configuration).
+
+        Left out: what only selects or names runs (the delay factors, the number
+        of repetitions and the base seed, which the plan key holds), and the
+        settings of identification and of the host-target link.
+        """
+        d = self.to_dict()
+        proto = {k: v for k, v in d["protocol"].items() if k not in ("delay_factors", "repetitions", "seed")}
+        shaping = {k: d[k] for k in ("plant", "rig", "actuator", "design", "sim")} | {"protocol": proto}
+        blob = json.dumps(shaping, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def to_toml(self) -> str:
