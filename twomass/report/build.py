@@ -295,7 +295,7 @@ def _index_html(rep: Report, cfg: Config, cells: Sequence[Cell], compare_paper: 
         "<!DOCTYPE html><html><head><meta charset='utf-8'><title>twomass report</title><style>",
         "body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}",
         "table.cmp{border-collapse:collapse}table.cmp td,table.cmp th{border:1px solid #bbb;padding:3px 8px;text-align:right}",
-        "table.cmp td:nth-child(-n+4){text-align:left}.missing{color:#999}.paper{color:#666;font-size:85%}",
+        "table.cmp td:nth-child(-n+4),table.cmp th:nth-child(-n+4){text-align:left}.missing{color:#999}.paper{color:#666;font-size:85%}",
         "figure{margin:1.5em 0}img{max-width:100%}code{font-size:90%}table.runs{font-size:80%;border-collapse:collapse}",
         "table.runs td{border-bottom:1px solid #ddd;padding:1px 6px}",
         "</style></head><body>",
@@ -306,7 +306,7 @@ def _index_html(rep: Report, cfg: Config, cells: Sequence[Cell], compare_paper: 
         "<h2>Quantitative evaluation</h2>",
         render.to_html_table(cells, compare_paper),
         "<p>Green: best, orange: worst of the six cells of each experiment and metric (smaller is better)"
-        + (" ; in parentheses the paper's measured value." if compare_paper else ".") + "</p>",
+        + ("; in parentheses the paper's measured value." if compare_paper else ".") + "</p>",
     ]
     if rep.missing:
         parts.append("<p><b>Missing cells.</b> These commands would fill them:</p><pre>" + esc("\n".join(rep.commands)) + "</pre>")
