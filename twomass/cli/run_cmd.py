@@ -26,6 +26,32 @@ def _row(r) -> dict:
                               "e_rms_mm", "e_max_mm", "u_max_V", "status")} | ({"skipped": True} if r.skipped else {})
 
 
+def _execute(cfg, plans, docs, arch, driver, target, workers, resume, as_json, title) -> list:
+    """Run the plans with a progress bar and one printed line per finished run."""
+    from ..campaign import execute_plans
+
+    results = []
+    with progress(not as_json) as bar:
+        task = bar.add_task(title, total=len(plans))
+
+        def done(r):
+            results.append(r)
+            bar.advance(task)
+            if not as_json:
+                bar.console.print(_line(r))
+
+        execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=resume, on_result=done)
+    return results
+
+
+def _exit_if_failed(results: list, as_json: bool) -> None:
+    failed = [r for r in results if isinstance(r, dict)]
+    if failed:
+        if not as_json:
+            err_console().print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0]['error']}")
+        raise typer.Exit(1)
+
+
 def _archive(path):
     from ..archive import open as open_archive
 
@@ -48,7 +74,7 @@ def register(app: typer.Typer) -> None:
         as_json: bool = typer.Option(False, "--json", help="Print the runs as JSON."),
     ) -> None:
         """Run one protocol's plans, archive every run, print one line per run."""
-        from ..campaign import execute_plans, prepare_protocol
+        from ..campaign import prepare_protocol
         from ..drivers import check_driver
         from ..errors import InputError
 
@@ -62,24 +88,10 @@ def register(app: typer.Typer) -> None:
         check_driver(driver, target)
         plans, docs = prepare_protocol(cfg, protocol, split_list(controller), factors, reps, seed, amplitude)
         arch = _archive(archive)
-        results = []
-        with progress(not as_json) as bar:
-            task = bar.add_task(f"{protocol} runs", total=len(plans))
-
-            def done(r):
-                results.append(r)
-                bar.advance(task)
-                if not as_json:
-                    bar.console.print(_line(r))
-
-            execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=False, on_result=done)
+        results = _execute(cfg, plans, docs, arch, driver, target, workers, False, as_json, f"{protocol} runs")
         if as_json:
             emit_json({"runs": [_row(r) for r in results]})
-        failed = [r for r in results if isinstance(r, dict)]
-        if failed:
-            if not as_json:
-                err_console().print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0]['error']}")
-            raise typer.Exit(1)
+        _exit_if_failed(results, as_json)
 
     @app.command("campaign")
     def campaign(
@@ -93,7 +105,7 @@ def register(app: typer.Typer) -> None:
         """The whole paper: both controllers, both protocols, three delays, three repetitions; then evaluate and report.
 
         Runs already complete in the archive are not repeated (a killed campaign resumes)."""
-        from ..campaign import execute_plans, prepare_campaign
+        from ..campaign import prepare_campaign
         from ..drivers import check_driver
         from ..errors import InputError
 
@@ -103,25 +115,11 @@ def register(app: typer.Typer) -> None:
         check_driver(driver, target)
         plans, docs = prepare_campaign(cfg)
         arch = _archive(archive)
-        results = []
-        with progress(not as_json) as bar:
-            task = bar.add_task("campaign runs", total=len(plans))
-
-            def done(r):
-                results.append(r)
-                bar.advance(task)
-                if not as_json:
-                    bar.console.print(_line(r))
-
-            execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=True, on_result=done)
+        results = _execute(cfg, plans, docs, arch, driver, target, workers, True, as_json, "campaign runs")
         report = _report_after_campaign(cfg, arch, out, as_json)
         if as_json:
             emit_json({"runs": [_row(r) for r in results], "report": report})
-        failed = [r for r in results if isinstance(r, dict)]
-        if failed:
-            if not as_json:
-                err_console().print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0]['error']}")
-            raise typer.Exit(1)
+        _exit_if_failed(results, as_json)
 
 
 def _report_after_campaign(cfg, arch, out, as_json):
