@@ -211,13 +211,20 @@ class SimParams:
 
 @dataclass(frozen=True)
 class IdentifyParams:
+    """Identification experiments (``twomass identify``, paper Sec. 2 and 4)."""
+
     ku_grid_mm: tuple[float, ...] = _f(_length(3), doc="start, stop, step [mm]")
-    settle_window_s: float = _f(_positive, doc="steady-state window [s]")
-    settle_tolerance_m: float = _f(_positive, doc="steady-state tolerance on y [m]")
-    settle_max_s: float = _f(_positive, doc="time allowed to settle per grid point [s]")
+    ku_transition_s: float = _f(_positive, doc="duration of the move to each grid point [s]")
+    settle_window_s: float = _f(_positive, doc="steady-state window, rounded to whole jitter periods [s]")
+    settle_tolerance_m: float = _f(_positive, doc="steady-state tolerance on |r - y| and on the spread of y [m]")
+    settle_tolerance_V: float = _f(_positive, doc="steady-state tolerance on the drift of the mean command [V]")
+    settle_max_s: float = _f(_positive, doc="time allowed to settle per grid point after the move [s]")
     eigen_pulse_V: float = _f(_positive, doc="doublet amplitude [V]")
     eigen_record_s: float = _f(_positive, doc="free oscillation recorded [s]")
     gain_step_m: float = _f(_positive, doc="closed-loop step for k_m [m]")
+    gain_transition_s: float = _f(_positive, doc="duration of the k_m step (transition polynomial) [s]")
+    gain_hold_s: float = _f(_nonneg, doc="hold before the k_m step [s]")
+    gain_record_s: float = _f(_positive, doc="response recorded after the k_m step [s]")
 
 
 @dataclass(frozen=True)

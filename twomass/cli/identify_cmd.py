@@ -1,3 +1,187 @@
+"""``twomass identify ku|eigen|gain|validate`` (library: :mod:`twomass.identify`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
 import typer
 
+from .common import config, console, emit_json, err_console, fmt
+
 app = typer.Typer(no_args_is_help=True)
+
+DEFAULT_OUT = Path("twomass-identified.toml")
+
+DRIVER_OPT = typer.Option("sim", "--driver", help="sim (the twin of [sim], [sim.plant]) or rig.")
+TARGET_OPT = typer.Option(None, "--target", help="HOST:PORT of the real-time target (driver rig).")
+ARCHIVE_OPT = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
+JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON.")
+PLOTS_OPT = typer.Option(None, "--plots", help="Write the figure (PNG and PDF) into this directory.")
+CONTROLLER_OPT = typer.Option("fo", "--controller", help="Controller with integral action: fo or hinf.")
+
+
+def _progress(enabled: bool):
+    """A transient rich progress bar on stderr: it leaves nothing behind, so an error stays one line."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=err_console(), disable=not enabled, transient=True)
+
+
+def _out(con, text: str) -> None:
+    """Print plain text (no rich markup: brackets in numbers and units stay as they are)."""
+    con.print(text, markup=False, highlight=False)
+
+
+def _check_driver(driver: str, target: Optional[str]) -> None:
+    from ..identify.common import check_driver
+
+    check_driver(driver, target)
+
+
+@app.command("ku")
+def ku(
+    grid: Optional[str] = typer.Option(None, "--grid", help="Reference grid START:STOP:STEP in mm (default [identify] ku_grid_mm)."),
+    driver: str = DRIVER_OPT,
+    target: Optional[str] = TARGET_OPT,
+    archive: Optional[Path] = ARCHIVE_OPT,
+    out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML to write ([actuator] u_ss_coeffs; other keys kept)."),
+    plots: Optional[Path] = PLOTS_OPT,
+    controller: str = CONTROLLER_OPT,
+    workers: int = typer.Option(1, "--workers", help="Parallel processes (driver sim)."),
+    as_json: bool = JSON_OPT,
+) -> None:
+    """Closed-loop steady states on a grid from both ends of the stroke; least-squares u_ss(x1), k_u, mean(k_u^-1).
+
+    One archived run (protocol identify-ku) per grid point and side."""
+    from ..identify.ku import grid_points, identify_ku, parse_grid
+
+    cfg = config()
+    grid_mm = parse_grid(grid) if grid is not None else None
+    pts = grid_points(cfg, grid_mm)
+    _check_driver(driver, target)
+    with _progress(not as_json) as bar:
+        task = bar.add_task("identify ku runs", total=2 * len(pts))
+        res = identify_ku(cfg, grid_mm, driver, target, archive, out, plots, controller, workers,
+                          on_run=lambda rec: bar.advance(task))
+    d = res.to_dict()
+    if as_json:
+        emit_json(d)
+    else:
+        _print_ku(d)
+    if d["unsettled"]:
+        err_console().print(f"warning: {len(d['unsettled'])} run(s) did not settle within identify.settle_max_s and "
+                            f"were left out of the fit: " + ", ".join(p["run_id"] for p in d["unsettled"]))
+
+
+def _print_ku(d: dict) -> None:
+    from rich.table import Table
+
+    con = console()
+    t = Table(title=f"steady states ({d['driver']}, {d['controller']})", title_justify="left")
+    for col in ("from", "r (mm)", "x1,ss = y_ss (mm)", "u_ss (V)", "residual (mV)", "settled at (s)"):
+        t.add_column(col, justify="right")
+    for p in d["points"]:
+        t.add_row(p["from"], f"{p['r_m'] * 1e3:.3f}", f"{p['x1_m'] * 1e3:.4f}", f"{p['u_ss_V']:.5f}",
+                  f"{p['residual_V'] * 1e3:.3f}", f"{p['t_settle_s']:.2f}")
+    con.print(t)
+    c, ci = d["u_ss_coeffs"], d["u_ss_ci95"]
+    _out(con, "u_ss(x1) = c0 + c1 x1 + c2 x1²  (x1 in m, V):")
+    for i in range(3):
+        _out(con, f"  c{i} = {c[i]:.6g}   95 % CI [{fmt(ci[i][0], 6)}, {fmt(ci[i][1], 6)}]")
+    _out(con, f"residual RMS {d['residual_rms_V'] * 1e3:.3f} mV over {len(d['points'])} points; "
+              f"mean(k_u⁻¹) = {d['ku_inv_mean']:.5f}; pre-compensation u_bias = {d['precompensation']['u_bias_V']:.4f} V, "
+              f"u_gain = {d['precompensation']['u_gain']:.5f}")
+    if "twin_u_ss_coeffs" in d:
+        _out(con, f"twin's truth {d['twin_u_ss_coeffs']}: max relative error over the stroke {d['twin_max_rel_error'] * 100:.3f} %")
+    if d["out"]:
+        _out(con, f"wrote {d['out']}  (use: twomass --config {d['out']} design|run ...)")
+    for f in d["figures"]:
+        _out(con, f"figure {f}")
+
+
+@app.command("eigen")
+def eigen(
+    driver: str = DRIVER_OPT,
+    target: Optional[str] = TARGET_OPT,
+    archive: Optional[Path] = ARCHIVE_OPT,
+    plots: Optional[Path] = PLOTS_OPT,
+    as_json: bool = JSON_OPT,
+) -> None:
+    """Open-loop symmetric doublet at mid-stroke; fit omega0 (imaginary part of the pole) and the damping."""
+    from ..identify.eigen import identify_eigen
+
+    cfg = config()
+    _check_driver(driver, target)
+    d = identify_eigen(cfg, driver, target, archive, plots).to_dict()
+    if as_json:
+        emit_json(d)
+        return
+    con = console()
+    _out(con, f"run {d['run_id']} ({d['driver']}), fit over t = {d['window_s'][0]:.3f} .. {d['window_s'][1]:.3f} s")
+    _out(con, f"ω0 = Im(p) = {d['omega0_rad_s']:.4f} ± {d['omega0_std_rad_s']:.2g} rad/s   (model {d['model_omega0_rad_s']:.4f}, "
+              f"{d['omega0_vs_model_pct']:+.2f} %)")
+    _out(con, f"ζ = {d['zeta']:.5f} ± {d['zeta_std']:.2g}   σ = {d['sigma_1_s']:.4f} 1/s   (model ζ0 {d['model_zeta']:.5f}, "
+              f"σ {d['model_sigma_1_s']:.4f}; {d['zeta_vs_model_pct']:+.1f} %)   |p| = {d['omega_n_rad_s']:.4f} rad/s")
+    if "twin_omega0_rad_s" in d:
+        _out(con, f"twin's truth: ω0 = {d['twin_omega0_rad_s']:.4f} rad/s, ζ = {d['twin_zeta']:.5f}")
+    _out(con, f"fit: NRMSE {d['nrmse_pct']:.3f} % (fit {d['fit_pct']:.2f} %), residual RMS {d['residual_rms_m'] * 1e6:.2f} µm")
+    for f in d["figures"]:
+        _out(con, f"figure {f}")
+
+
+@app.command("gain")
+def gain(
+    driver: str = DRIVER_OPT,
+    target: Optional[str] = TARGET_OPT,
+    archive: Optional[Path] = ARCHIVE_OPT,
+    out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML to write ([actuator] k_m; other keys kept)."),
+    plots: Optional[Path] = PLOTS_OPT,
+    controller: str = CONTROLLER_OPT,
+    as_json: bool = JSON_OPT,
+) -> None:
+    """Closed-loop step; least-squares k_m against the model re-simulated with the same plan.
+
+    Identify k_u first and pass it with --config: k_m absorbs any mismatch of the loop's low-frequency gain."""
+    from ..identify.gain import identify_gain
+
+    cfg = config()
+    _check_driver(driver, target)
+    d = identify_gain(cfg, driver, target, archive, out, plots, controller).to_dict()
+    if as_json:
+        emit_json(d)
+        return
+    con = console()
+    _out(con, f"run {d['run_id']} ({d['driver']}, {d['controller']})")
+    _out(con, f"k_m = {d['k_m']:.5f} ± {d['k_m_std']:.2g}   (model {d['model_k_m']:g})   NRMSE(y) {d['nrmse_y_pct']:.3f} %")
+    if "twin_k_m" in d:
+        _out(con, f"twin's truth: k_m = {d['twin_k_m']:g} (low-frequency equivalent on the model: {d['twin_k_m_equivalent']:.5f})")
+    if d["out"]:
+        _out(con, f"wrote {d['out']}  (use: twomass --config {d['out']} design|run ...)")
+    for f in d["figures"]:
+        _out(con, f"figure {f}")
+
+
+@app.command("validate")
+def validate(
+    run_id: str = typer.Argument(..., help="An archived run."),
+    archive: Optional[Path] = ARCHIVE_OPT,
+    plots: Optional[Path] = PLOTS_OPT,
+    as_json: bool = JSON_OPT,
+) -> None:
+    """Re-simulate an archived run on the model ([plant], [actuator] of --config); NRMSE of y and u, overlay figure."""
+    from ..archive import check_run_id
+    from ..identify.validate import validate_run
+
+    check_run_id(run_id)
+    d = validate_run(config(), run_id, archive, plots).to_dict()
+    if as_json:
+        emit_json(d)
+        return
+    con = console()
+    _out(con, f"run {d['run_id']} ({d['protocol']}, {d['controller']}, {d['n_samples']} samples) against the model:")
+    _out(con, f"  y: NRMSE {d['nrmse_y_pct']:.3f} % (fit {d['fit_y_pct']:.2f} %), RMS error {d['rms_error_y_m'] * 1e3:.4f} mm")
+    _out(con, f"  u: NRMSE {d['nrmse_u_pct']:.3f} % (fit {d['fit_u_pct']:.2f} %), RMS error {d['rms_error_u_V']:.4f} V")
+    for f in d["figures"]:
+        _out(con, f"figure {f}")
