@@ -14,7 +14,7 @@ from twomass.design import analyze_controller, analyze_printed, delay_margins, d
 from twomass.design.export import write_controller_files
 from twomass.design.fo import oustaloup, oustaloup_corners
 from twomass.design.hinf import generalized_plant, substitute_integrator, weights
-from twomass.paper import PAPER_ANALYSIS, printed_c_fo, printed_c_inf
+from twomass.paper import PAPER_ANALYSIS, printed_c_fo
 
 
 def _match(a, b):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import subprocess
 
@@ -249,3 +248,15 @@ def test_evaluate_cli(campaign_archive, tmp_path, cli):
     assert json.loads(out)["evaluated"] == [rid]
     code, _, err = cli("evaluate", "20261213T000000000000Z-tracking-fo-d1.000-r1-abcdef", "--archive", a.root)
     assert code == 2 and err.startswith("error: no run")
+
+
+def test_report_draws_the_uss_fit_once_identified(tmp_path, small_cfg):
+    from twomass.identify import identify_ku
+
+    a = open_archive(tmp_path / "a", create=True)
+    res = identify_ku(small_cfg, grid_mm=(4.0, 16.0, 6.0), archive=a)
+    stored = a.read_table("identify-ku")
+    assert len(stored) == 1 and json.loads(stored.iloc[0]["u_ss_coeffs"]) == pytest.approx(list(res.fit.coeffs))
+    rep = build_report(small_cfg, a, tmp_path / "rep")
+    png = tmp_path / "rep" / "u_ss_fit.png"
+    assert str(png) in rep.files and _not_blank(png)

@@ -77,7 +77,7 @@ def progress(enabled: bool = True):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=err_console(), disable=not enabled, transient=False)
+                    console=err_console(), disable=not enabled, transient=True)
 
 
 def fmt(v: Any, digits: int = 4) -> str:

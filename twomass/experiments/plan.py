@@ -156,17 +156,27 @@ class ExperimentPlan:
     def from_json(cls, blob: bytes | str) -> "ExperimentPlan":
         d = json.loads(blob)
         ctrl = None if d["controller_matrices"] is None else DiscreteController.from_dict(d["controller_matrices"])
+        return cls.from_description(d, np.asarray(d["r_m"], dtype=float), np.asarray(d["u_ff_V"], dtype=float),
+                                    np.asarray(d["d_V"], dtype=float), ctrl)
+
+    @classmethod
+    def from_description(cls, d: dict, r_m: np.ndarray, u_ff_V: np.ndarray, d_V: np.ndarray,
+                         controller: DiscreteController | None) -> "ExperimentPlan":
+        """Rebuild a plan from :meth:`describe`'s dict, the per-sample signals and the controller.
+
+        Raises ``KeyError``, ``TypeError`` or ``ValueError`` on an incomplete description.
+        """
         return cls(
-            protocol=d["protocol"],
-            controller_name=d["controller"],
-            controller=ctrl,
-            controller_x0=np.asarray(d["controller_x0"], dtype=float),
+            protocol=str(d["protocol"]),
+            controller_name=str(d["controller"]),
+            controller=controller,
+            controller_x0=np.asarray(d.get("controller_x0", []), dtype=float) if controller is not None else np.zeros(0),
             delay_factor=float(d["delay_factor"]),
             tau_s=float(d["tau_s"]),
             Ts_s=float(d["Ts_s"]),
-            r_m=np.asarray(d["r_m"], dtype=float),
-            u_ff_V=np.asarray(d["u_ff_V"], dtype=float),
-            d_V=np.asarray(d["d_V"], dtype=float),
+            r_m=np.ascontiguousarray(r_m, dtype=float),
+            u_ff_V=np.ascontiguousarray(u_ff_V, dtype=float),
+            d_V=np.ascontiguousarray(d_V, dtype=float),
             u_bias_V=float(d["u_bias_V"]),
             u_gain=float(d["u_gain"]),
             u_hold_V=float(d["u_hold_V"]),

@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from .. import __version__, model
+from .. import __version__
 from ..archive import Archive
 from ..design import CONTROLLERS, build_controller
 from ..errors import ArchiveError, InputError
