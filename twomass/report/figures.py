@@ -44,7 +44,7 @@ def save(fig, out_dir: Path, stem: str) -> list[Path]:
     paths = []
     for ext in ("png", "pdf"):
         p = out_dir / f"{stem}.{ext}"
-        fig.savefig(p, dpi=150 if ext == "png" else None, bbox_inches="tight")
+        fig.savefig(p, dpi=150 if ext == "png" else None)
         paths.append(p)
     plt.close(fig)
     return paths
@@ -59,7 +59,7 @@ def bode_open_loops(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path,
     w = _w()
     G = model.g_yu(cfg.plant)
     tau = model.nominal_delay(cfg.plant)
-    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 5.2))
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 5.2), layout="constrained")
     for name, c in ctrls.items():
         L = frequency_response(c.C_fb * G, w, tau)
         ax_m.semilogx(w, 20 * np.log10(np.abs(L)), color=COLORS.get(name), label=f"$L$ with {LABELS.get(name, name)}")
@@ -87,7 +87,7 @@ def feedforward_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir
     """``|F_FO| = |C_FO + G_yu^-1 e^{j w tau_n}|`` (the feedforward issued tau_n early) and ``|F_inf| = |C_inf,1|``."""
     w = _w()
     tau = model.nominal_delay(cfg.plant)
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), layout="constrained")
     for name, c in ctrls.items():
         F = frequency_response(c.C_r, w)
         if c.flatness_feedforward:
@@ -106,7 +106,7 @@ def sensitivity_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir
     w = _w()
     G = model.g_yu(cfg.plant)
     tau = model.nominal_delay(cfg.plant)
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), layout="constrained")
     for name, c in ctrls.items():
         S = syd_response(c.C_fb, G, tau, w)
         ax.loglog(w, np.abs(S), color=COLORS.get(name), label=f"$S_{{yd}}$ with {LABELS.get(name, name)}")
@@ -133,7 +133,7 @@ def time_responses(series: Sequence[dict], out_dir: Path, stem: str, title: str,
     ``signal`` is ``"y"`` (positions in mm, reference dotted) or ``"u"`` (command in V).
     """
     panels = sorted({s.get("panel", 0) for s in series}) or [0]
-    fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(6.4, 2.4 + 1.8 * len(panels)), squeeze=False)
+    fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(6.4, 2.4 + 1.8 * len(panels)), squeeze=False, layout="constrained")
     axes = axes[:, 0]
     drawn_ref = set()
     for s in series:
@@ -162,7 +162,7 @@ def uss_fit(points: Iterable[dict], coeffs: Sequence[float], x1_range_m: tuple[f
             true_coeffs: Sequence[float] | None = None) -> list[Path]:
     """``u_ss(x1)``: data points from both initial conditions and the least-squares fit (paper Fig. u_ss)."""
     pts = list(points)
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), layout="constrained")
     for side, marker, color in (("low", "^", "tab:blue"), ("high", "v", "tab:red")):
         xs = [p["x1_m"] * 1e3 for p in pts if p["from"] == side]
         us = [p["u_ss_V"] for p in pts if p["from"] == side]
@@ -183,7 +183,7 @@ def uss_fit(points: Iterable[dict], coeffs: Sequence[float], x1_range_m: tuple[f
 def overlay(t_s: np.ndarray, measured: Mapping[str, np.ndarray], simulated: Mapping[str, np.ndarray], out_dir: Path,
             stem: str, title: str) -> list[Path]:
     """Measured ('M.') against re-simulated ('S.') y and u of one run."""
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 4.8))
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 4.8), layout="constrained")
     ax_y.plot(t_s, measured["y_m"] * 1e3, "-", lw=1.0, label="M. y")
     ax_y.plot(t_s, simulated["y_m"] * 1e3, "--", lw=1.0, label="S. y")
     if "r_m" in measured:
