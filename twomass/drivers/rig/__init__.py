@@ -1,0 +1,13 @@
+"""Driver ``rig``: a real-time target over protocol v1 (docs/protocol.md), and its emulator.
+
+* :mod:`.protocol` -- frames and messages (shared by both sides);
+* :mod:`.client` -- the host: :class:`RigDriver`, :func:`ping`, :func:`measure_stream`;
+* :mod:`.emulator` -- the target on the simulated rig: :class:`Emulator`, :func:`start_emulator`.
+"""
+
+from .client import RigDriver, measure_stream, parse_target, ping
+from .emulator import DEFAULT_PORT, Emulator, EmulatorHandle, parse_fault, start_emulator
+from .protocol import VERSION, ProtocolError
+
+__all__ = ["RigDriver", "ping", "measure_stream", "parse_target", "Emulator", "EmulatorHandle", "start_emulator",
+           "parse_fault", "DEFAULT_PORT", "VERSION", "ProtocolError"]

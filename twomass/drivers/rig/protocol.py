@@ -1,0 +1,666 @@
+"""Wire protocol v1 between the host (driver ``rig``) and a real-time target.
+
+The normative description is ``docs/protocol.md``; this module is its
+reference implementation and is shared by the host driver
+(:mod:`twomass.drivers.rig.client`) and the target emulator
+(:mod:`twomass.drivers.rig.emulator`).
+
+Every frame is a 16-byte little-endian header followed by a payload::
+
+    offset  size  field
+    0       2     magic    b"TM"
+    2       1     version  protocol version (1)
+    3       1     type     message type (:class:`MsgType`)
+    4       4     seq      frame counter of the sending side, 0, 1, 2, ... per connection
+    8       4     length   payload length [bytes], at most the receiver's limit
+    12      4     crc32    zlib CRC-32 of header bytes 0..11 followed by the payload
+    16      ...   payload
+
+:class:`FrameDecoder` turns a byte stream into frames and raises
+:class:`ProtocolError` (and only that) on anything malformed; the message
+classes encode and decode the payloads.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import zlib
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any, Callable, ClassVar
+
+import numpy as np
+
+from ...errors import DriverError
+
+__all__ = [
+    "VERSION", "MAGIC", "HEADER_SIZE", "MAX_PAYLOAD", "MAX_ORDER", "MAX_DELAY_SAMPLES", "MAX_SAMPLES",
+    "MsgType", "ErrorCode", "Cause", "RunStatus", "ProtocolError",
+    "Frame", "FrameDecoder", "encode_frame",
+    "Hello", "Load", "Ready", "Start", "Samples", "Heartbeat", "Stop", "Abort", "Done", "Error",
+    "Message", "decode_message", "encode_message", "FLAG_REALTIME", "FLAG_SIMULATED", "ROLE_HOST", "ROLE_TARGET",
+]
+
+VERSION = 1
+MAGIC = b"TM"
+_HEAD = struct.Struct("<2sBBII")      # magic, version, type, seq, length (the CRC'd part)
+_CRC = struct.Struct("<I")
+HEADER_SIZE = _HEAD.size + _CRC.size  # 16 bytes
+MAX_PAYLOAD = 32 * 1024 * 1024        # default payload limit [bytes]: a LOAD of ~280 s at 5 kHz
+MAX_ORDER = 64                        # largest controller order a LOAD may carry
+MAX_DELAY_SAMPLES = 1 << 20           # largest input delay [samples] (~210 s at 5 kHz)
+MAX_SAMPLES = (1 << 31) - 1           # largest sample count / index
+
+ROLE_HOST = 0
+ROLE_TARGET = 1
+FLAG_REALTIME = 0x01   # HELLO flags: the target paces at Ts
+FLAG_SIMULATED = 0x02  # HELLO flags: the target is a simulation (x0 and seed are used)
+
+
+class MsgType(IntEnum):
+    """Frame types (header byte 3)."""
+
+    HELLO = 0x01
+    LOAD = 0x02
+    READY = 0x03
+    START = 0x04
+    SAMPLES = 0x05
+    HEARTBEAT = 0x06
+    STOP = 0x07
+    ABORT = 0x08
+    DONE = 0x09
+    ERROR = 0x0A
+
+
+class ErrorCode(IntEnum):
+    """Codes of an ERROR frame."""
+
+    BAD_FRAME = 1      # bad magic or CRC, sequence gap: the stream cannot be trusted, the sender closes
+    BAD_VERSION = 2    # protocol version not spoken
+    UNKNOWN_TYPE = 3   # a well-formed frame of an unknown type (ignored otherwise)
+    TOO_LARGE = 4      # payload length over the receiver's limit
+    BAD_STATE = 5      # a message not allowed in the current state
+    BAD_PLAN = 6       # LOAD refused (inconsistent, non-finite, outside the target's limits, wrong Ts)
+    BUSY = 7           # another host holds the target
+    SILENCE = 8        # the host went silent for longer than the target's silence timeout
+    INTERNAL = 9       # the target failed internally
+    BAD_MESSAGE = 10   # payload does not match the layout of its type
+
+
+class RunStatus(IntEnum):
+    """Final status carried by DONE."""
+
+    COMPLETE = 0
+    ABORTED = 1
+    FAILED = 2
+
+
+class Cause(IntEnum):
+    """Why a run ended (DONE)."""
+
+    COMPLETE = 0       # every sample of the plan was run
+    WATCHDOG = 1       # stroke watchdog: y left [y_min, y_max]
+    HOST_STOP = 2      # STOP from the host
+    HOST_ABORT = 3     # ABORT from the host
+    HOST_SILENCE = 4   # no byte from the host for the silence timeout
+    PROTOCOL = 5       # a malformed or out-of-state frame from the host
+    LINK_LOST = 6      # the host closed or reset the connection (never sent, recorded by the target)
+    TARGET_FAULT = 7   # the target failed (or an injected fault fired)
+
+
+class ProtocolError(DriverError):
+    """Malformed input on the link; ``code`` is the :class:`ErrorCode` to answer with."""
+
+    def __init__(self, message: str, code: ErrorCode = ErrorCode.BAD_FRAME) -> None:
+        super().__init__(message)
+        self.code = ErrorCode(code)
+        self.frames: list[Frame] = []  # set by FrameDecoder.feed: the good frames before the bad one
+
+
+# --------------------------------------------------------------------------
+# framing
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One decoded frame: ``type`` (int, maybe unknown), sender's ``seq``, raw ``payload``."""
+
+    type: int
+    seq: int
+    payload: bytes
+    version: int = VERSION
+
+
+def encode_frame(mtype: int, seq: int, payload: bytes = b"", version: int = VERSION) -> bytes:
+    """Header + payload of one frame, CRC filled in.
+
+    Parameters
+    ----------
+    mtype : int
+        Message type (0..255).
+    seq : int
+        Sender's frame counter (taken modulo 2**32).
+    payload : bytes
+        Message body.
+    version : int
+        Protocol version written into the header (only tests and faults change it).
+    """
+    head = _HEAD.pack(MAGIC, version & 0xFF, mtype & 0xFF, seq & 0xFFFFFFFF, len(payload))
+    crc = zlib.crc32(payload, zlib.crc32(head))
+    return b"".join((head, _CRC.pack(crc), payload))
+
+
+class FrameDecoder:
+    """Streaming frame parser: ``feed(bytes)`` returns the frames completed so far.
+
+    Checks, in this order and as soon as the bytes are there: magic, version,
+    payload length against ``max_payload``, CRC-32, and (``check_seq``) that the
+    sender's frame counter increases by one.  Any violation raises
+    :class:`ProtocolError`; the decoder then stays failed (a byte stream cannot
+    be resynchronised) and every later ``feed`` raises the same error.
+
+    Parameters
+    ----------
+    max_payload : int
+        Largest payload accepted [bytes].
+    check_seq : bool
+        Require ``seq`` = 0, 1, 2, ... (mod 2**32).
+    """
+
+    def __init__(self, max_payload: int = MAX_PAYLOAD, check_seq: bool = True) -> None:
+        self.max_payload = int(max_payload)
+        self.check_seq = check_seq
+        self._buf = bytearray()
+        self._expect = 0
+        self._error: ProtocolError | None = None
+        self.frames = 0
+        self.bytes = 0
+
+    @property
+    def failed(self) -> bool:
+        return self._error is not None
+
+    @property
+    def pending(self) -> int:
+        """Bytes received but not yet part of a complete frame."""
+        return len(self._buf)
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
+        """Add received bytes; return the frames they complete (possibly none).
+
+        Raises
+        ------
+        ProtocolError
+            On the first malformed frame; its ``frames`` attribute holds the
+            good frames that preceded it in this call.
+        """
+        if self._error is not None:
+            err = ProtocolError(str(self._error), self._error.code)
+            raise err
+        self._buf += data
+        self.bytes += len(data)
+        out: list[Frame] = []
+        try:
+            self._parse(out)
+        except ProtocolError as exc:
+            exc.frames = out
+            self._error = exc
+            self._buf = bytearray()
+            raise
+        return out
+
+    def _parse(self, out: list[Frame]) -> None:
+        buf = self._buf
+        pos = 0
+        while True:
+            self._check_prefix(buf, pos)
+            if len(buf) - pos < HEADER_SIZE:
+                break
+            _, version, mtype, seq, length = _HEAD.unpack_from(buf, pos)
+            if length > self.max_payload:
+                raise ProtocolError(f"frame of {length} bytes exceeds the limit of {self.max_payload} bytes", ErrorCode.TOO_LARGE)
+            end = pos + HEADER_SIZE + length
+            if len(buf) < end:
+                break
+            (crc,) = _CRC.unpack_from(buf, pos + _HEAD.size)
+            payload = bytes(buf[pos + HEADER_SIZE:end])
+            if zlib.crc32(payload, zlib.crc32(buf[pos:pos + _HEAD.size])) != crc:
+                raise ProtocolError(f"corrupt frame (CRC mismatch) at frame {self.frames}", ErrorCode.BAD_FRAME)
+            if self.check_seq and seq != self._expect:
+                raise ProtocolError(f"frame sequence gap: expected {self._expect}, got {seq}", ErrorCode.BAD_FRAME)
+            self._expect = (seq + 1) & 0xFFFFFFFF
+            self.frames += 1
+            out.append(Frame(type=mtype, seq=seq, payload=payload, version=version))
+            pos = end
+        if pos:
+            del buf[:pos]
+
+    @staticmethod
+    def _check_prefix(buf: bytearray, pos: int) -> None:
+        """Magic and version, checked on as many of the first 3 bytes as have arrived."""
+        have = len(buf) - pos
+        for i in range(min(have, 2)):
+            if buf[pos + i] != MAGIC[i]:
+                raise ProtocolError(f"not a twomass frame (bad magic byte 0x{buf[pos + i]:02x})", ErrorCode.BAD_FRAME)
+        if have >= 3 and buf[pos + 2] != VERSION:
+            raise ProtocolError(f"peer speaks protocol version {buf[pos + 2]}, this side speaks version {VERSION}",
+                                ErrorCode.BAD_VERSION)
+
+
+# --------------------------------------------------------------------------
+# payload primitives
+
+
+class _Reader:
+    """Reads little-endian fields from a payload; short or over-long payloads raise ProtocolError."""
+
+    def __init__(self, payload: bytes, what: str) -> None:
+        self.mv = memoryview(payload)
+        self.pos = 0
+        self.what = what
+
+    def _take(self, n: int) -> memoryview:
+        if n < 0 or self.pos + n > len(self.mv):
+            raise ProtocolError(f"{self.what}: payload too short ({len(self.mv)} bytes)", ErrorCode.BAD_MESSAGE)
+        v = self.mv[self.pos:self.pos + n]
+        self.pos += n
+        return v
+
+    def unpack(self, fmt: str) -> tuple:
+        s = struct.Struct("<" + fmt)
+        return s.unpack(self._take(s.size))
+
+    def one(self, fmt: str) -> Any:
+        return self.unpack(fmt)[0]
+
+    def f64s(self, n: int) -> np.ndarray:
+        return np.frombuffer(self._take(8 * n), dtype="<f8").astype(np.float64)
+
+    def text(self) -> str:
+        n = self.one("H")
+        return bytes(self._take(n)).decode("utf-8", errors="replace")
+
+    def end(self) -> None:
+        if self.pos != len(self.mv):
+            raise ProtocolError(f"{self.what}: {len(self.mv) - self.pos} unexpected trailing bytes", ErrorCode.BAD_MESSAGE)
+
+
+def _text(s: str) -> bytes:
+    """A string field: u16 byte length + UTF-8 (cut at 65535 bytes on a character boundary)."""
+    b = s.encode("utf-8")
+    if len(b) > 0xFFFF:
+        b = b[:0xFFFF].decode("utf-8", errors="ignore").encode("utf-8")
+    return struct.pack("<H", len(b)) + b
+
+
+def _f64(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+
+
+# --------------------------------------------------------------------------
+# messages
+
+
+@dataclass(frozen=True)
+class Hello:
+    """HELLO, both directions: who speaks, which version, the receive limit, the target's Ts.
+
+    ``flags``: :data:`FLAG_REALTIME`, :data:`FLAG_SIMULATED` (target only).
+    ``info`` is free text (the emulator sends a JSON object).
+    """
+
+    TYPE: ClassVar[MsgType] = MsgType.HELLO
+    version: int = VERSION
+    role: int = ROLE_HOST
+    flags: int = 0
+    max_payload: int = MAX_PAYLOAD
+    Ts_s: float = 0.0
+    name: str = ""
+    info: str = ""
+
+    def encode(self) -> bytes:
+        return struct.pack("<HBBId", self.version, self.role, self.flags, self.max_payload, self.Ts_s) + _text(self.name) + _text(self.info)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Hello":
+        r = _Reader(payload, "HELLO")
+        version, role, flags, max_payload, Ts = r.unpack("HBBId")
+        name, info = r.text(), r.text()
+        r.end()
+        return cls(version, role, flags, max_payload, Ts, name, info)
+
+
+# LOAD: fixed part (after which come the label, the matrices and the arrays)
+_LOAD_FIXED = struct.Struct("<IIIIQ" + "d" * 16)
+
+
+@dataclass(frozen=True, eq=False)
+class Load:
+    """LOAD: everything a target needs to run one plan (see docs/protocol.md, "LOAD").
+
+    Arrays are float64; the controller has inputs ``[r, y]`` and order ``nc``
+    (``nc = 0`` and ``D = 0``: open loop, the command is the feedforward).
+    """
+
+    TYPE: ClassVar[MsgType] = MsgType.LOAD
+    n_samples: int
+    delay_samples: int
+    seed: int
+    Ts_s: float
+    tau_s: float
+    u_bias_V: float
+    u_gain: float
+    u_hold_V: float
+    jitter_amplitude_V: float
+    jitter_freq_rad_s: float
+    jitter_phase_rad: float
+    u_min_V: float
+    u_max_V: float
+    y_min_m: float
+    y_max_m: float
+    x0: np.ndarray          # (4,) [m, m/s, m, m/s]
+    A: np.ndarray           # (nc, nc)
+    B: np.ndarray           # (nc, 2)
+    C: np.ndarray           # (1, nc)
+    D: np.ndarray           # (1, 2)
+    xc0: np.ndarray         # (nc,)
+    r_m: np.ndarray         # (N,)
+    u_ff_V: np.ndarray      # (N,)
+    d_V: np.ndarray         # (N,)
+    label: str = ""
+    flags: int = 0
+
+    @property
+    def order(self) -> int:
+        return int(self.xc0.size)
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_samples * self.Ts_s
+
+    @staticmethod
+    def size(n_samples: int, order: int, label: str = "") -> int:
+        """Payload size [bytes] of a LOAD with ``n_samples`` and a controller of ``order``."""
+        nc = order
+        return _LOAD_FIXED.size + 2 + len(label.encode("utf-8")) + 8 * (nc * nc + 2 * nc + nc + 2 + nc + 3 * n_samples)
+
+    def encode(self) -> bytes:
+        nc = self.order
+        fixed = _LOAD_FIXED.pack(self.n_samples, self.delay_samples, nc, self.flags, self.seed,
+                                 self.Ts_s, self.tau_s, self.u_bias_V, self.u_gain, self.u_hold_V,
+                                 self.jitter_amplitude_V, self.jitter_freq_rad_s, self.jitter_phase_rad,
+                                 self.u_min_V, self.u_max_V, self.y_min_m, self.y_max_m, *map(float, self.x0))
+        parts = [fixed, _text(self.label)]
+        parts += [_f64(np.reshape(M, -1)) for M in (self.A, self.B, self.C, self.D, self.xc0, self.r_m, self.u_ff_V, self.d_V)]
+        return b"".join(parts)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Load":
+        r = _Reader(payload, "LOAD")
+        vals = r.unpack(_LOAD_FIXED.format[1:])
+        n, nd, nc, flags, seed = vals[:5]
+        sc = vals[5:]
+        if not 1 <= n <= MAX_SAMPLES:
+            raise ProtocolError(f"LOAD: n_samples = {n} outside [1, {MAX_SAMPLES}]", ErrorCode.BAD_PLAN)
+        if nc > MAX_ORDER:
+            raise ProtocolError(f"LOAD: controller order {nc} > {MAX_ORDER}", ErrorCode.BAD_PLAN)
+        if nd > MAX_DELAY_SAMPLES:
+            raise ProtocolError(f"LOAD: delay of {nd} samples > {MAX_DELAY_SAMPLES}", ErrorCode.BAD_PLAN)
+        label = r.text()
+        expect = cls.size(n, nc, label)
+        if len(payload) != expect:
+            raise ProtocolError(f"LOAD: {len(payload)} bytes, the layout for N = {n}, nc = {nc} needs {expect}", ErrorCode.BAD_MESSAGE)
+        A = r.f64s(nc * nc).reshape(nc, nc)
+        B = r.f64s(2 * nc).reshape(nc, 2)
+        C = r.f64s(nc).reshape(1, nc)
+        D = r.f64s(2).reshape(1, 2)
+        xc0 = r.f64s(nc)
+        r_m, u_ff, d = r.f64s(n), r.f64s(n), r.f64s(n)
+        r.end()
+        return cls(n, nd, seed, *sc[:12], x0=np.array(sc[12:16]), A=A, B=B, C=C, D=D, xc0=xc0,
+                   r_m=r_m, u_ff_V=u_ff, d_V=d, label=label, flags=flags)
+
+    def problems(self) -> list[str]:
+        """What makes this plan unrunnable regardless of the target (empty: fine)."""
+        out = []
+        scal = {"Ts_s": self.Ts_s, "tau_s": self.tau_s, "u_bias_V": self.u_bias_V, "u_gain": self.u_gain,
+                "u_hold_V": self.u_hold_V, "jitter_amplitude_V": self.jitter_amplitude_V,
+                "jitter_freq_rad_s": self.jitter_freq_rad_s, "jitter_phase_rad": self.jitter_phase_rad,
+                "u_min_V": self.u_min_V, "u_max_V": self.u_max_V, "y_min_m": self.y_min_m, "y_max_m": self.y_max_m}
+        out += [f"{k} is not finite" for k, v in scal.items() if not math.isfinite(v)]
+        arrs = {"x0": self.x0, "A": self.A, "B": self.B, "C": self.C, "D": self.D, "xc0": self.xc0,
+                "r_m": self.r_m, "u_ff_V": self.u_ff_V, "d_V": self.d_V}
+        out += [f"{k} has non-finite entries" for k, v in arrs.items() if not np.all(np.isfinite(v))]
+        if self.flags:
+            out.append(f"unknown LOAD flags 0x{self.flags:08x}")
+        if not self.Ts_s > 0:
+            out.append("Ts_s must be > 0")
+        if not self.u_min_V < self.u_max_V:
+            out.append("u_min_V must be < u_max_V")
+        if not self.y_min_m < self.y_max_m:
+            out.append("y_min_m must be < y_max_m")
+        if self.jitter_amplitude_V < 0 or self.jitter_freq_rad_s < 0:
+            out.append("jitter amplitude and frequency must be >= 0")
+        return out
+
+
+@dataclass(frozen=True)
+class Ready:
+    """READY: the target accepted the LOAD (echoes its size, delay, CRC-32 and the batch size it will stream)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.READY
+    n_samples: int
+    delay_samples: int
+    block_samples: int
+    load_crc32: int
+    duration_s: float
+
+    def encode(self) -> bytes:
+        return struct.pack("<IIIId", self.n_samples, self.delay_samples, self.block_samples, self.load_crc32, self.duration_s)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Ready":
+        r = _Reader(payload, "READY")
+        v = r.unpack("IIIId")
+        r.end()
+        return cls(*v)
+
+
+@dataclass(frozen=True)
+class Start:
+    """START: run the loaded plan now (``flags`` reserved, 0)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.START
+    flags: int = 0
+
+    def encode(self) -> bytes:
+        return struct.pack("<I", self.flags)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Start":
+        r = _Reader(payload, "START")
+        v = r.one("I")
+        r.end()
+        return cls(v)
+
+
+_SAMPLES_HEAD = struct.Struct("<II")
+
+
+@dataclass(frozen=True, eq=False)
+class Samples:
+    """SAMPLES: samples ``k0 .. k0+n-1`` as four float64 columns r [m], y [m], u [V], d [V]."""
+
+    TYPE: ClassVar[MsgType] = MsgType.SAMPLES
+    k0: int
+    r_m: np.ndarray
+    y_m: np.ndarray
+    u_V: np.ndarray
+    d_V: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.y_m.size)
+
+    def encode(self) -> bytes:
+        n = self.y_m.size
+        return b"".join((_SAMPLES_HEAD.pack(self.k0, n), _f64(self.r_m), _f64(self.y_m), _f64(self.u_V), _f64(self.d_V)))
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Samples":
+        if len(payload) < _SAMPLES_HEAD.size:
+            raise ProtocolError("SAMPLES: payload too short", ErrorCode.BAD_MESSAGE)
+        k0, n = _SAMPLES_HEAD.unpack_from(payload)
+        if len(payload) != _SAMPLES_HEAD.size + 32 * n:
+            raise ProtocolError(f"SAMPLES: {len(payload)} bytes do not hold {n} samples", ErrorCode.BAD_MESSAGE)
+        cols = np.frombuffer(payload, dtype="<f8", offset=_SAMPLES_HEAD.size).reshape(4, n)
+        return cls(k0, cols[0], cols[1], cols[2], cols[3])
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """HEARTBEAT: ``counter`` and the sender's clock ``t_s`` [s]; outside a run the target echoes it."""
+
+    TYPE: ClassVar[MsgType] = MsgType.HEARTBEAT
+    counter: int = 0
+    t_s: float = 0.0
+
+    def encode(self) -> bytes:
+        return struct.pack("<Id", self.counter, self.t_s)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Heartbeat":
+        r = _Reader(payload, "HEARTBEAT")
+        v = r.unpack("Id")
+        r.end()
+        return cls(*v)
+
+
+@dataclass(frozen=True)
+class _Reason:
+    reason: str = ""
+
+    def encode(self) -> bytes:
+        return _text(self.reason)
+
+    @classmethod
+    def decode(cls, payload: bytes):
+        r = _Reader(payload, cls.TYPE.name)  # type: ignore[attr-defined]
+        s = r.text()
+        r.end()
+        return cls(s)
+
+
+@dataclass(frozen=True)
+class Stop(_Reason):
+    """STOP: end the run now (orderly); the target applies the safe output and answers DONE."""
+
+    TYPE: ClassVar[MsgType] = MsgType.STOP
+
+
+@dataclass(frozen=True)
+class Abort(_Reason):
+    """ABORT: end the run now (the host failed); the target applies the safe output and answers DONE."""
+
+    TYPE: ClassVar[MsgType] = MsgType.ABORT
+
+
+_DONE_FIXED = struct.Struct("<BBBBIIIddd")
+
+
+@dataclass(frozen=True)
+class Done:
+    """DONE: how the run ended, the output now applied and the real-time statistics."""
+
+    TYPE: ClassVar[MsgType] = MsgType.DONE
+    status: int
+    cause: int
+    safe_output: bool
+    realtime: bool
+    n_samples: int
+    deadline_misses: int
+    n_blocks: int
+    output_V: float
+    max_lateness_s: float
+    elapsed_s: float
+    reason: str = ""
+
+    def encode(self) -> bytes:
+        return _DONE_FIXED.pack(self.status, self.cause, int(self.safe_output), int(self.realtime), self.n_samples,
+                                self.deadline_misses, self.n_blocks, self.output_V, self.max_lateness_s,
+                                self.elapsed_s) + _text(self.reason)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Done":
+        r = _Reader(payload, "DONE")
+        v = list(r.unpack(_DONE_FIXED.format[1:]))
+        reason = r.text()
+        r.end()
+        v[2], v[3] = bool(v[2]), bool(v[3])
+        return cls(*v, reason=reason)
+
+    @property
+    def status_name(self) -> str:
+        try:
+            return RunStatus(self.status).name.lower()
+        except ValueError:
+            return "failed"
+
+    @property
+    def cause_name(self) -> str:
+        try:
+            return Cause(self.cause).name.lower()
+        except ValueError:
+            return f"cause-{self.cause}"
+
+
+@dataclass(frozen=True)
+class Error:
+    """ERROR: ``code`` (:class:`ErrorCode`) and a one-line text."""
+
+    TYPE: ClassVar[MsgType] = MsgType.ERROR
+    code: int
+    text: str = ""
+
+    def encode(self) -> bytes:
+        return struct.pack("<H", self.code) + _text(self.text)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> "Error":
+        r = _Reader(payload, "ERROR")
+        code = r.one("H")
+        text = r.text()
+        r.end()
+        return cls(code, text)
+
+    @property
+    def code_name(self) -> str:
+        try:
+            return ErrorCode(self.code).name
+        except ValueError:
+            return f"code {self.code}"
+
+
+Message = Hello | Load | Ready | Start | Samples | Heartbeat | Stop | Abort | Done | Error
+_DECODERS: dict[int, Callable[[bytes], Any]] = {
+    c.TYPE: c.decode for c in (Hello, Load, Ready, Start, Samples, Heartbeat, Stop, Abort, Done, Error)
+}
+
+
+def decode_message(frame: Frame) -> Message:
+    """The message in ``frame``; :class:`ProtocolError` for unknown types or malformed payloads."""
+    dec = _DECODERS.get(frame.type)
+    if dec is None:
+        raise ProtocolError(f"unknown message type 0x{frame.type:02x}", ErrorCode.UNKNOWN_TYPE)
+    try:
+        return dec(frame.payload)
+    except ProtocolError:
+        raise
+    except (struct.error, ValueError, OverflowError) as exc:  # defensive: layouts are checked above
+        raise ProtocolError(f"{MsgType(frame.type).name}: {exc}", ErrorCode.BAD_MESSAGE) from None
+
+
+def encode_message(msg: Message, seq: int) -> bytes:
+    """One frame carrying ``msg``."""
+    return encode_frame(msg.TYPE, seq, msg.encode())
+
