@@ -405,6 +405,9 @@ def test_cli_unreachable_rig(cli, tmp_path, cmd):
     assert_one_line_error(err)
     assert "127.0.0.1:1" in err
     assert not (tmp_path / "id.toml").exists()
+    from twomass.archive import open_archive
+
+    assert open_archive(tmp_path, create=True).runs().empty  # refused before anything was archived
 
 
 # --------------------------------------------------------------------------- static friction

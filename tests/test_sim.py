@@ -208,3 +208,32 @@ def test_session_reports_progress_in_blocks(cfg, ctrls):
     assert s.step(1000) == (0, 1000)
     assert s.step(500) == (1000, 1500)
     assert not s.done
+
+
+def test_kernel_runs_from_a_read_only_install(tmp_path):
+    """numba's cache falls back to a user directory when the package directory is not writable."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import twomass
+
+    from .test_archive import _read_only_command
+
+    pkg = Path(twomass.__file__).parent
+    script = ("from twomass.params import load_config; from twomass.design import build_controller; "
+              "from twomass.experiments import tracking_plan; from twomass.drivers.sim import SimDriver; "
+              "c = load_config(overrides={'protocol': {'tracking': {'horizon_s': 1.0}}}); d = SimDriver(c); "
+              "d.load(tracking_plan(c, build_controller(c, 'hinf'), 1.0, 1, 1)); n = sum(len(b) for b in d.run()); "
+              "print(n, d.end.status)")
+    # only through a private read-only mount: never change the permissions of the installed package
+    cmd = _read_only_command(pkg, [sys.executable, "-c", script]) if os.geteuid() == 0 else None
+    if cmd is None:
+        pytest.skip("needs a private mount namespace to make the installed package read-only")
+    env = {**os.environ, "HOME": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    env.pop("NUMBA_CACHE_DIR", None)
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == ["10000", "complete"]
+    assert any((tmp_path / "cache" / "twomass-numba").rglob("*.nbi"))

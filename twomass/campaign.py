@@ -15,6 +15,7 @@ from .archive import Archive, resolve_path
 from .archive import open as open_archive
 from .design import CONTROLLERS, build_controller
 from .design.export import controller_to_dict
+from .drivers import preflight
 from .engine import RunSummary, run_plans
 from .errors import InputError
 from .experiments import PROTOCOLS, campaign_plans
@@ -66,6 +67,7 @@ def execute_plans(cfg: Config, plans: list, docs: dict[str, bytes], archive: Arc
                   driver: str = "sim", target: str | None = None, workers: int = 1, resume: bool = False,
                   on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
     """Run prepared plans into the archive (created if missing)."""
+    preflight(driver, cfg, target)  # an unreachable target ends here, before anything is archived
     arch = archive if isinstance(archive, Archive) else open_archive(resolve_path(archive), create=True)
     opts = {"target": target} if driver == "rig" else {}
     return run_plans(plans, cfg, arch, driver, opts, workers=workers if driver == "sim" else 1, resume=resume,

@@ -75,7 +75,10 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     try:
         rv = app(args=args, prog_name="twomass", standalone_mode=False)
-        return int(rv) if isinstance(rv, int) else 0
+        code = int(rv) if isinstance(rv, int) else 0
+        if code == 130:  # typer turns Ctrl-C into a bare exit code
+            print("error: interrupted", file=sys.stderr)
+        return code
     except TwomassError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code

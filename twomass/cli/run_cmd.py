@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-from .common import config, emit_json, err_console, fmt, progress, split_list
+from .common import config, emit_json, fmt, progress, split_list
 
 
 def _line(r) -> str:
@@ -47,8 +48,8 @@ def _execute(cfg, plans, docs, arch, driver, target, workers, resume, as_json, t
 def _exit_if_failed(results: list, as_json: bool) -> None:
     failed = [r for r in results if isinstance(r, dict)]
     if failed:
-        if not as_json:
-            err_console().print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0]['error']}")
+        # one plain line (a rich console would wrap it)
+        print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0]['error']}", file=sys.stderr)
         raise typer.Exit(1)
 
 

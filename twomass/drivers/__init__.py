@@ -19,6 +19,7 @@ __all__ = [
     "STATUS_FAILED",
     "check_driver",
     "make_driver",
+    "preflight",
 ]
 
 DRIVERS = ("sim", "rig")
@@ -30,6 +31,22 @@ def check_driver(name: str, target: str | None = None) -> None:
         raise InputError(f"unknown driver '{name}' (choose from {', '.join(DRIVERS)})")
     if name == "rig" and not target:
         raise InputError("driver 'rig' needs --target HOST:PORT")
+
+
+def preflight(name: str, cfg: Config, target: str | None = None) -> dict | None:
+    """Check that the driver can run before any run is archived: for ``rig``, reach the target.
+
+    Raises
+    ------
+    InputError, DriverError
+        Unknown driver, missing target, or a target that does not answer protocol v1.
+    """
+    check_driver(name, target)
+    if name == "rig":
+        from .rig.client import ping
+
+        return ping(target, cfg, count=1)
+    return None
 
 
 def make_driver(name: str, cfg: Config, target: str | None = None, **opts):

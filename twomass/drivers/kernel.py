@@ -9,8 +9,34 @@ for the signal chain) and written as plain loops over the small matrices.
 
 from __future__ import annotations
 
+import os
+import tempfile
+from pathlib import Path
+
+import numba
 import numpy as np
 from numba import njit
+
+
+def _cache_dir() -> None:
+    """Compiled code is cached beside this file; where that is not writable (a system-wide
+    install) use the user's cache directory, else a temporary one."""
+    if os.environ.get("NUMBA_CACHE_DIR") or os.access(Path(__file__).parent, os.W_OK):
+        return
+    for base in (os.environ.get("XDG_CACHE_HOME"), str(Path.home() / ".cache"), tempfile.gettempdir()):
+        if not base:
+            continue
+        d = Path(base) / "twomass-numba"
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            continue
+        if os.access(d, os.W_OK):
+            numba.config.CACHE_DIR = str(d)
+            return
+
+
+_cache_dir()
 
 __all__ = ["step_block", "STATUS_RUNNING", "STATUS_WATCHDOG", "PARAM_NAMES", "pack_params"]
 

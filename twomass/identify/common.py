@@ -25,7 +25,7 @@ from ..campaign import controller_documents
 from ..design import build_controller
 from ..design.controller import Controller
 from ..design.export import atomic_write_bytes
-from ..drivers import check_driver, make_driver
+from ..drivers import check_driver, make_driver, preflight
 from ..drivers.sim import SimSession, Twin
 from ..engine import execute, run_plans
 from ..errors import ConfigError, DriverError, InputError, RunAborted, TwomassError
@@ -166,9 +166,11 @@ def nrmse_pct(measured: np.ndarray, simulated: np.ndarray) -> float:
 
 
 def open_driver(cfg: Config, name: str, target: str | None = None):
-    """A driver through :func:`twomass.drivers.make_driver`; an unavailable driver is a :class:`DriverError`."""
+    """A driver through :func:`twomass.drivers.make_driver`, reachable (:func:`~twomass.drivers.preflight`)
+    before anything is archived; an unavailable driver is a :class:`DriverError`."""
     check_driver(name, target)
     try:
+        preflight(name, cfg, target)
         return make_driver(name, cfg, target=target)
     except ImportError as exc:
         raise DriverError(f"driver '{name}' is not available in this installation ({exc})") from None
