@@ -331,3 +331,35 @@ def test_cli_list_show_export_json(tmp_path, short_cfg, short_ctrls, cli):
     code, _, err = cli("archive", "export", s.run_id, "--format", "xls", "--archive", a.root)
     assert code == 2
     assert_one_line_error(err)
+
+
+@pytest.mark.parametrize("chunk_size", [1024, 64 * 1024, 2 * 1024 * 1024])
+def test_bulk_message_path_writes_what_the_mcap_writer_writes(chunk_size):
+    """The batched message path is byte-identical to mcap's own add_message, chunking included."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from twomass.archive.mcapio import _BulkWriter
+
+    rng = np.random.default_rng(1)
+    datas = [json.dumps({"t_s": i * 2e-4, "y_m": float(v)}).encode() for i, v in enumerate(rng.normal(size=5000))]
+    times = [round(i * 2e-4 * 1e9) for i in range(len(datas))]
+    seqs = list(range(len(datas)))
+
+    def write(cls, bulk):
+        buf = io.BytesIO()
+        w = cls(buf, compression=CompressionType.ZSTD, chunk_size=chunk_size, enable_crcs=True)
+        w.start(profile="", library="twomass")
+        sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/samples", message_encoding="json", schema_id=sid)
+        if bulk:
+            for a in range(0, len(datas), 1234):  # in uneven batches, as the engine streams them
+                w.add_messages(cid, times[a:a + 1234], seqs[a:a + 1234], datas[a:a + 1234])
+        else:
+            for ts, q, d in zip(times, seqs, datas):
+                w.add_message(channel_id=cid, log_time=ts, data=d, publish_time=ts, sequence=q)
+        w.finish()
+        return buf.getvalue()
+
+    assert write(_BulkWriter, True) == write(Writer, False)

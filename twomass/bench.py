@@ -184,6 +184,35 @@ def _many_runs(root: Path, n: int, samples: int = 50) -> float:
     return time.perf_counter() - t0
 
 
+def _rig_numbers(cfg: Config, realtime: bool) -> dict:
+    """A 20 s tracking run over the link: in-process emulator (throughput) or, for ``realtime``, a
+    separate ``twomass rig serve --realtime`` process (deadline misses, host load)."""
+    import re
+
+    from .drivers.rig.client import measure_stream
+
+    if not realtime:
+        m = measure_stream(cfg, realtime=False, horizon_s=20.0)
+        return {"rig_stream_samples_per_s": m["samples_per_s"], "rig_load_s": m["load_s"], "rig_run_s": m["run_s"]}
+    proc = subprocess.Popen([sys.executable, "-m", "twomass", "rig", "serve", "--port", "0", "--realtime"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()
+        hit = re.search(r"listening on (\S+:\d+)", line)
+        if not hit:
+            return {"rig_realtime_error": line.strip()}
+        m = measure_stream(cfg, target=hit.group(1), horizon_s=20.0)
+        return {"rig_realtime_deadline_misses": m["deadline_misses"], "rig_realtime_blocks": m["blocks"],
+                "rig_realtime_max_lateness_s": m["max_lateness_s"], "rig_realtime_run_s": m["run_s"],
+                "rig_host_busy_fraction": m["host_busy_fraction"]}
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
 def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] | None = None) -> dict:
     """Run the benchmarks; returns the numbers (see the module docstring)."""
     say = progress or (lambda _msg: None)
@@ -240,5 +269,10 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
             out["report_1000_s"] = time.perf_counter() - t0
         else:
             out["campaign_s"] = None
+    say("rig link")
+    out.update(_rig_numbers(cfg, realtime=False))
+    if not quick:
+        say("rig realtime (20 s)")
+        out.update(_rig_numbers(cfg, realtime=True))
     out["peak_rss_MB"] = _peak_rss_mb()
     return out

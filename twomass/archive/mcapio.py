@@ -91,11 +91,76 @@ def _json_lines(cols: Mapping[str, np.ndarray]) -> list[bytes]:
     return joined.cast(pa.binary()).to_pylist()
 
 
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log time, publish time
+_MESSAGE_OPCODE = 0x05
+
+
+class _BulkWriter(Writer):
+    """mcap's Writer with a batch path for messages of one channel.
+
+    ``add_messages`` produces byte for byte what repeated ``add_message`` calls
+    produce (same records, same chunk boundaries, same indexes and statistics;
+    a test compares the two) while doing the per-message work in one pass.  It
+    reaches into the Writer's private chunk state, so it falls back to the
+    per-message path if that state is not there (another mcap version).
+    """
+
+    def add_messages(self, channel_id: int, log_times: list[int], sequences: list[int], datas: list[bytes]) -> None:
+        cb = getattr(self, "_Writer__chunk_builder", None)
+        stats = getattr(self, "_Writer__statistics", None)
+        limit = getattr(self, "_Writer__chunk_size", None)
+        finalize = getattr(self, "_Writer__finalize_chunk", None)
+        if cb is None or stats is None or limit is None or finalize is None or not hasattr(cb, "record_writer"):
+            for ts, seq, data in zip(log_times, sequences, datas):
+                self.add_message(channel_id=channel_id, log_time=ts, data=data, publish_time=ts, sequence=seq)
+            return
+        pack = _MESSAGE_HEADER.pack
+        n = len(datas)
+        i = 0
+        while i < n:
+            rw = cb.record_writer
+            count = rw.count
+            parts = []
+            index = []
+            j = i
+            while j < n:  # the Writer closes a chunk right after the message that takes it past the limit
+                data = datas[j]
+                index.append((log_times[j], count))
+                rec = pack(_MESSAGE_OPCODE, 22 + len(data), channel_id, sequences[j], log_times[j], log_times[j])
+                parts.append(rec)
+                parts.append(data)
+                count += 31 + len(data)
+                j += 1
+                if count > limit:
+                    break
+            rw.write(b"".join(parts))
+            lo, hi = min(log_times[i:j]), max(log_times[i:j])
+            if cb.num_messages == 0:
+                cb.message_start_time = lo
+            else:
+                cb.message_start_time = min(cb.message_start_time, lo)
+            cb.message_end_time = max(cb.message_end_time, hi)
+            if not cb.message_indices.get(channel_id):
+                cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            cb.message_indices[channel_id].records.extend(index)
+            cb.num_messages += j - i
+            if stats.message_count == 0:
+                stats.message_start_time = lo
+            else:
+                stats.message_start_time = min(lo, stats.message_start_time)
+            stats.message_end_time = max(hi, stats.message_end_time)
+            stats.channel_message_counts[channel_id] += j - i
+            stats.message_count += j - i
+            if count > limit:
+                finalize()
+            i = j
+
+
 class McapRunWriter:
     """Streams one run into an MCAP file (the caller owns the file object)."""
 
     def __init__(self, stream: IO[bytes], chunk_size: int = 2 * 1024 * 1024) -> None:
-        self._w = Writer(stream, compression=CompressionType.ZSTD, chunk_size=chunk_size, enable_crcs=True)
+        self._w = _BulkWriter(stream, compression=CompressionType.ZSTD, chunk_size=chunk_size, enable_crcs=True)
         self._w.start(profile="", library="twomass")
         sid = self._w.register_schema(name=_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(SAMPLE_SCHEMA).encode())
         self._cid = self._w.register_channel(topic=SAMPLE_TOPIC, message_encoding="json", schema_id=sid,
@@ -106,10 +171,8 @@ class McapRunWriter:
         """Append samples: ``k`` sample indices, ``cols`` arrays named as :data:`SAMPLE_FIELDS`."""
         lines = _json_lines(cols)
         t_ns = np.round(np.asarray(cols["t_s"], dtype=np.float64) * 1e9).astype(np.int64).tolist()
-        add = self._w.add_message
-        cid = self._cid
-        for seq, ts, data in zip(np.asarray(k, dtype=np.int64).tolist(), t_ns, lines):
-            add(channel_id=cid, log_time=ts, data=data, publish_time=ts, sequence=seq & 0xFFFFFFFF)
+        seqs = (np.asarray(k, dtype=np.int64) & 0xFFFFFFFF).tolist()
+        self._w.add_messages(self._cid, t_ns, seqs, lines)
         self.count += len(lines)
 
     def add_attachment(self, name: str, media_type: str, data: bytes, time_ns: int = 0) -> None:

@@ -18,8 +18,12 @@ LABELS = [
     ("list_1000_s", "archive list over 1000 runs (library)", "s"),
     ("list_1000_cli_s", "twomass archive list over 1000 runs (process)", "s"),
     ("report_1000_s", "report over 1000 runs", "s"),
-    ("rig_realtime_deadline_misses", "rig emulator --realtime: deadline misses in a 20 s run", ""),
-    ("rig_stream_samples_per_s", "rig link throughput (host side)", "samples/s"),
+    ("rig_stream_samples_per_s", "rig link: host receives (emulator not paced)", "samples/s"),
+    ("rig_run_s", "rig link: one 20 s run, START to DONE (not paced)", "s"),
+    ("rig_realtime_deadline_misses", "rig serve --realtime: deadline misses in a 20 s run", ""),
+    ("rig_realtime_blocks", "  out of blocks", ""),
+    ("rig_realtime_max_lateness_s", "  largest lateness of a block", "s"),
+    ("rig_host_busy_fraction", "  host busy fraction while streaming", ""),
     ("peak_rss_MB", "peak memory", "MB"),
 ]
 
