@@ -30,17 +30,18 @@ import socket
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
 from ..errors import ArchiveError, InputError
 from .ids import check_name, check_run_id, new_run_id
-from .mcapio import McapRunWriter, check_file, read_attachments, read_metadata
+
+if TYPE_CHECKING:  # pandas and the MCAP codec are imported where used: listing an archive needs neither
+    import pandas as pd
 
 __all__ = ["Archive", "RunWriter", "open_archive", "INDEX_SCHEMA", "SAMPLE_COLUMNS", "VerifyReport", "FORMAT_VERSION"]
 
@@ -199,27 +200,41 @@ class Archive:
             os.close(fd)
 
     # ------------------------------------------------------------------ reading
-    def index(self) -> pd.DataFrame:
-        """All finished runs (complete, aborted, failed), one row each, sorted by run id."""
+    def index_table(self) -> pa.Table:
+        """All finished runs (complete, aborted, failed), one row each, as an Arrow table."""
         if not self.index_path.exists():
-            return INDEX_SCHEMA.empty_table().to_pandas()
+            return INDEX_SCHEMA.empty_table()
         try:
-            return pq.read_table(self.index_path).to_pandas()
+            return pq.ParquetFile(self.index_path).read()  # (read_table would import pyarrow.dataset and pandas)
         except (OSError, pa.ArrowInvalid) as exc:
             raise ArchiveError(f"the run index {self.index_path} is unreadable: {exc}") from None
 
-    def runs(self, protocol: str | None = None, controller: str | None = None, delay_factor: float | None = None,
-             status: str | None = None, driver: str | None = None, repetition: int | None = None) -> pd.DataFrame:
-        """The index filtered by equality on the given columns (delay to 1e-9)."""
-        df = self.index()
+    def index(self) -> "pd.DataFrame":
+        """All finished runs (complete, aborted, failed), one row each."""
+        return self.index_table().to_pandas()
+
+    def runs_table(self, protocol: str | None = None, controller: str | None = None, delay_factor: float | None = None,
+                   status: str | None = None, driver: str | None = None, repetition: int | None = None) -> pa.Table:
+        """The index filtered by equality on the given columns (delay to 1e-9), as an Arrow table."""
+        t = self.index_table()
+        keep = np.ones(t.num_rows, dtype=bool)
         for col, val in (("protocol", protocol), ("controller", controller), ("status", status), ("driver", driver), ("repetition", repetition)):
             if val is not None:
-                df = df[df[col] == val]
+                keep &= np.asarray(t.column(col).to_numpy(zero_copy_only=False) == val)
         if delay_factor is not None:
-            df = df[np.isclose(df["delay_factor"].to_numpy(dtype=float), float(delay_factor), rtol=0, atol=1e-9)]
-        return df.reset_index(drop=True)
+            keep &= np.isclose(t.column("delay_factor").to_numpy(), float(delay_factor), rtol=0, atol=1e-9)
+        if keep.all():
+            return t
+        # selected with numpy: Table.filter would load pyarrow.compute and with it pandas (0.3 s per command)
+        return pa.table({name: pa.array(t.column(name).to_numpy(zero_copy_only=False)[keep], type=t.schema.field(name).type)
+                         for name in t.column_names})
 
-    def row(self, run_id: str) -> pd.Series:
+    def runs(self, protocol: str | None = None, controller: str | None = None, delay_factor: float | None = None,
+             status: str | None = None, driver: str | None = None, repetition: int | None = None) -> "pd.DataFrame":
+        """The index filtered by equality on the given columns (delay to 1e-9)."""
+        return self.runs_table(protocol, controller, delay_factor, status, driver, repetition).to_pandas()
+
+    def row(self, run_id: str) -> "pd.Series":
         check_run_id(run_id)
         df = self.index()
         hit = df[df["run_id"] == run_id]
@@ -232,6 +247,8 @@ class Archive:
 
     def metadata(self, run_id: str) -> dict[str, Any]:
         """The run's metadata record, read from its MCAP file."""
+        from .mcapio import read_metadata
+
         path = self.mcap_path(run_id)
         try:
             return read_metadata(path)
@@ -239,13 +256,15 @@ class Archive:
             raise ArchiveError(f"run {run_id}: cannot read {path.name}: {exc}") from None
 
     def attachments(self, run_id: str) -> dict[str, bytes]:
+        from .mcapio import read_attachments
+
         path = self.mcap_path(run_id)
         try:
             return read_attachments(path)
         except Exception as exc:
             raise ArchiveError(f"run {run_id}: cannot read {path.name}: {exc}") from None
 
-    def samples(self, run_id: str, columns: list[str] | None = None) -> pd.DataFrame:
+    def samples(self, run_id: str, columns: list[str] | None = None) -> "pd.DataFrame":
         """The run's samples from parquet: ``k, t_s, r_m, y_m, u_V, u_ff_V, d_V, x1_m``."""
         row = self.row(run_id)
         path = self.root / str(row["samples_file"])
@@ -256,7 +275,9 @@ class Archive:
         return tab.to_pandas()
 
     # ------------------------------------------------------------------ tables (metrics, ...)
-    def read_table(self, name: str) -> pd.DataFrame:
+    def read_table(self, name: str) -> "pd.DataFrame":
+        import pandas as pd
+
         path = self.table_path(name)
         if not path.exists():
             return pd.DataFrame()
@@ -265,8 +286,10 @@ class Archive:
         except (OSError, pa.ArrowInvalid) as exc:
             raise ArchiveError(f"table {name} is unreadable: {exc}") from None
 
-    def upsert_table(self, name: str, rows: pd.DataFrame, key: str = "run_id") -> None:
+    def upsert_table(self, name: str, rows: "pd.DataFrame", key: str = "run_id") -> None:
         """Insert or replace rows (by ``key``) of a derived table, atomically and under the lock."""
+        import pandas as pd
+
         path = self.table_path(name)
         with self._locked():
             old = self.read_table(name)
@@ -335,6 +358,8 @@ class Archive:
     def verify(self, deep: bool = False) -> VerifyReport:
         """Check every indexed run (MCAP CRCs, schema, message count = parquet rows = index, sha256)
         and list damaged files, orphans and leftovers.  Touches nothing."""
+        from .mcapio import check_file
+
         rep = VerifyReport()
         try:
             idx = self.index()
@@ -434,6 +459,8 @@ class RunWriter:
         except OSError as exc:
             raise ArchiveError(f"archive directory {archive.root} is read-only ({exc.strerror})") from None
         fcntl.flock(fd, fcntl.LOCK_EX)  # held until the index row exists: tells gc the writer is alive
+        from .mcapio import McapRunWriter
+
         self._file = os.fdopen(fd, "w+b")
         self._mcap = McapRunWriter(self._file)
         for name, (media_type, data) in attachments.items():

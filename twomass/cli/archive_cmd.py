@@ -32,10 +32,11 @@ def list_runs(
 ) -> None:
     """List archived runs (finished ones: complete, aborted, failed)."""
     a = _open(archive)
-    df = a.runs(protocol=protocol, controller=controller, delay_factor=delay, status=status, driver=driver)
-    rows = [{"run_id": r.run_id, "protocol": r.protocol, "controller": r.controller, "delay_factor": r.delay_factor,
-             "repetition": int(r.repetition), "seed": int(r.seed), "driver": r.driver, "status": r.status,
-             "samples": int(r.samples), "mcap": str(a.root / r.mcap)} for r in df.itertuples(index=False)]
+    t = a.runs_table(protocol=protocol, controller=controller, delay_factor=delay, status=status, driver=driver)
+    keys = ("run_id", "protocol", "controller", "delay_factor", "repetition", "seed", "driver", "status", "samples", "mcap")
+    rows = [dict(zip(keys, vals)) for vals in zip(*(t.column(k).to_pylist() for k in keys))]
+    for r in rows:
+        r["mcap"] = str(a.root / r["mcap"])
     if as_json:
         emit_json({"runs": rows})
         return
