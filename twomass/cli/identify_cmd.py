@@ -95,9 +95,14 @@ def _print_ku(d: dict) -> None:
               f"u_gain = {d['precompensation']['u_gain']:.5f}")
     if "twin_u_ss_coeffs" in d:
         _out(con, f"twin's truth {d['twin_u_ss_coeffs']}: max relative error over the stroke {d['twin_max_rel_error'] * 100:.3f} %")
-    if d["out"]:
+    _files(con, d)
+
+
+def _files(con, d: dict) -> None:
+    """The identified-parameters file and the figures a command wrote."""
+    if d.get("out"):
         _out(con, f"wrote {d['out']}  (use: twomass --config {d['out']} design|run ...)")
-    for f in d["figures"]:
+    for f in d.get("figures", []):
         _out(con, f"figure {f}")
 
 
@@ -127,8 +132,7 @@ def eigen(
     if "twin_omega0_rad_s" in d:
         _out(con, f"twin's truth: ω0 = {d['twin_omega0_rad_s']:.4f} rad/s, ζ = {d['twin_zeta']:.5f}")
     _out(con, f"fit: NRMSE {d['nrmse_pct']:.3f} % (fit {d['fit_pct']:.2f} %), residual RMS {d['residual_rms_m'] * 1e6:.2f} µm")
-    for f in d["figures"]:
-        _out(con, f"figure {f}")
+    _files(con, d)
 
 
 @app.command("gain")
@@ -157,10 +161,7 @@ def gain(
     _out(con, f"k_m = {d['k_m']:.5f} ± {d['k_m_std']:.2g}   (model {d['model_k_m']:g})   NRMSE(y) {d['nrmse_y_pct']:.3f} %")
     if "twin_k_m" in d:
         _out(con, f"twin's truth: k_m = {d['twin_k_m']:g} (low-frequency equivalent on the model: {d['twin_k_m_equivalent']:.5f})")
-    if d["out"]:
-        _out(con, f"wrote {d['out']}  (use: twomass --config {d['out']} design|run ...)")
-    for f in d["figures"]:
-        _out(con, f"figure {f}")
+    _files(con, d)
 
 
 @app.command("validate")
@@ -183,5 +184,4 @@ def validate(
     _out(con, f"run {d['run_id']} ({d['protocol']}, {d['controller']}, {d['n_samples']} samples) against the model:")
     _out(con, f"  y: NRMSE {d['nrmse_y_pct']:.3f} % (fit {d['fit_y_pct']:.2f} %), RMS error {d['rms_error_y_m'] * 1e3:.4f} mm")
     _out(con, f"  u: NRMSE {d['nrmse_u_pct']:.3f} % (fit {d['fit_u_pct']:.2f} %), RMS error {d['rms_error_u_V']:.4f} V")
-    for f in d["figures"]:
-        _out(con, f"figure {f}")
+    _files(con, d)
