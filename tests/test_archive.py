@@ -363,3 +363,22 @@ def test_bulk_message_path_writes_what_the_mcap_writer_writes(chunk_size):
         return buf.getvalue()
 
     assert write(_BulkWriter, True) == write(Writer, False)
+
+
+def test_killed_between_rename_and_index_row_leaves_an_orphan_that_gc_removes(tmp_path, short_cfg, short_ctrls):
+    """The window after the MCAP's rename and before the index row: files without a row are leftovers."""
+    root = tmp_path / "a"
+    a, _, good = _archive_one(root, short_cfg, short_ctrls["fo"])
+    w = a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 1.0, "repetition": 3})
+    ks = np.arange(100)
+    w.append({"k": ks, "t_s": ks * 2e-4, "r_m": ks * 0.0, "y_m": ks * 0.0, "u_V": ks * 0.0, "u_ff_V": ks * 0.0, "d_V": ks * 0.0})
+    a._append_index = lambda row: (_ for _ in ()).throw(KeyboardInterrupt())  # die exactly there
+    with pytest.raises(KeyboardInterrupt):
+        w.finish("complete")
+    assert (root / "runs" / f"{w.run_id}.mcap").exists()
+    rep = open_archive(root).verify()
+    assert rep.ok and rep.checked == 1
+    assert {e["problem"] for e in rep.leftovers} == {"orphan: no index row (the writer was killed before finishing)"}
+    assert list(open_archive(root).runs()["run_id"]) == [good.run_id]
+    removed = open_archive(root).gc()
+    assert len(removed) == 2 and not (root / "runs" / f"{w.run_id}.mcap").exists()

@@ -113,8 +113,9 @@ def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
 
 @dataclass
 class VerifyReport:
-    """What ``verify`` found: ``problems`` are damaged or inconsistent runs; ``leftovers`` are
-    remains of killed writes (removed by ``gc``)."""
+    """What ``verify`` found: ``problems`` are damaged or inconsistent finished runs (and an
+    unreadable index); ``leftovers`` are files of runs without an index row -- remains of killed
+    writes (partial files and orphans, removed by ``gc``) or runs still being written."""
 
     checked: int = 0
     problems: list[dict[str, str]] = field(default_factory=list)
@@ -400,14 +401,12 @@ class Archive:
                 for p in extra.values():
                     rep.leftovers.append({"file": str(p.relative_to(self.root)), "problem": "leftover temporary file"})
                 continue
+            # without an index row a run never finished: its files are leftovers, not damage
             live = self._writer_alive(files)
             for kind, p in files.items():
-                what = "being written" if live else ("leftover of a killed write" if "partial" in kind else "orphan: no index row (killed before the run was finished)")
-                entry = {"file": str(p.relative_to(self.root)), "problem": what}
-                if live or "partial" in kind:
-                    rep.leftovers.append(entry)
-                else:
-                    rep.problems.append(entry)
+                what = "being written" if live else ("leftover of a killed write" if "partial" in kind
+                                                      else "orphan: no index row (the writer was killed before finishing)")
+                rep.leftovers.append({"file": str(p.relative_to(self.root)), "problem": what})
         return rep
 
     def gc(self, dry_run: bool = False) -> list[str]:
