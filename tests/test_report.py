@@ -260,3 +260,38 @@ def test_report_draws_the_uss_fit_once_identified(tmp_path, small_cfg):
     rep = build_report(small_cfg, a, tmp_path / "rep")
     png = tmp_path / "rep" / "u_ss_fit.png"
     assert str(png) in rep.files and _not_blank(png)
+
+
+def test_run_missing_fills_exactly_the_missing_cells(campaign_archive, tmp_path, cli):
+    a = _copy(campaign_archive, tmp_path)
+    idx = a.index()
+    gone = idx[(idx.protocol == "disturbance") & (idx.controller == "fo") & np.isclose(idx.delay_factor, 0.9)]
+    idx.drop(gone.index).to_parquet(a.index_path, index=False)
+    f = tmp_path / "small.toml"
+    f.write_text("[protocol]\nrepetitions = 1\n[protocol.tracking]\nhorizon_s = 4.0\n[protocol.disturbance]\nstart_s = 1.0\nhorizon_s = 4.0\n")
+    code, out, err = cli("--config", f, "report", "--archive", a.root, "--out", tmp_path / "r", "--run-missing", "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["missing"] == []
+    after = open_archive(a.root).index()
+    assert len(after) == len(idx)  # one run made, for the one missing cell
+    new = set(after.run_id) - set(idx.run_id)
+    assert len(new) == 1 and after[after.run_id.isin(new)].iloc[0]["protocol"] == "disturbance"
+
+
+def test_measured_and_simulated_runs_are_overlaid(campaign_archive, tmp_path, small_cfg):
+    """An imported measurement of an experiment is drawn as 'M.' beside the simulated 'S.' run."""
+    from twomass.archive.exchange import export_run, import_measurement
+    from twomass.report.build import _run_figures
+
+    a = _copy(campaign_archive, tmp_path)
+    sim = a.runs(protocol="tracking", controller="hinf", delay_factor=1.0).iloc[0]["run_id"]
+    csv = export_run(a, sim, "csv", tmp_path / "measured.csv")
+    row = import_measurement(a, csv, "tracking", "hinf", 1.0, eval_window_s=(1.0, 5.0))
+    evaluate_archive(a)
+    files, shown = _run_figures(small_cfg, a, metrics_table(a), None, tmp_path / "figs")
+    assert row["run_id"] in shown and sim in shown
+    rep = build_report(small_cfg, a, tmp_path / "rep", figures=False)
+    assert rep.source == "measured"  # the table prefers measured runs when there are any
+    cell = next(c for c in rep.cells if (c.experiment, c.controller, c.delay_factor, c.metric) == ("tracking", "hinf", 1.0, "e_rms_mm"))
+    assert cell.run_ids == [row["run_id"]]
