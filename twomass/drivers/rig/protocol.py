@@ -23,6 +23,7 @@ classes encode and decode the payloads.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 import zlib
@@ -446,43 +447,42 @@ class Load:
 
 
 @dataclass(frozen=True)
-class Ready:
+class _Fixed:
+    """A message whose payload is its fields packed little-endian as ``FMT`` (no variable part)."""
+
+    FMT: ClassVar[str] = ""
+
+    def encode(self) -> bytes:
+        return struct.pack("<" + self.FMT, *dataclasses.astuple(self))
+
+    @classmethod
+    def decode(cls, payload: bytes):
+        r = _Reader(payload, cls.TYPE.name)  # type: ignore[attr-defined]
+        v = r.unpack(cls.FMT)
+        r.end()
+        return cls(*v)
+
+
+@dataclass(frozen=True)
+class Ready(_Fixed):
     """READY: the target accepted the LOAD (echoes its size, delay, CRC-32 and the batch size it will stream)."""
 
     TYPE: ClassVar[MsgType] = MsgType.READY
+    FMT: ClassVar[str] = "IIIId"
     n_samples: int
     delay_samples: int
     block_samples: int
     load_crc32: int
     duration_s: float
 
-    def encode(self) -> bytes:
-        return struct.pack("<IIIId", self.n_samples, self.delay_samples, self.block_samples, self.load_crc32, self.duration_s)
-
-    @classmethod
-    def decode(cls, payload: bytes) -> "Ready":
-        r = _Reader(payload, "READY")
-        v = r.unpack("IIIId")
-        r.end()
-        return cls(*v)
-
 
 @dataclass(frozen=True)
-class Start:
+class Start(_Fixed):
     """START: run the loaded plan now (``flags`` reserved, 0)."""
 
     TYPE: ClassVar[MsgType] = MsgType.START
+    FMT: ClassVar[str] = "I"
     flags: int = 0
-
-    def encode(self) -> bytes:
-        return struct.pack("<I", self.flags)
-
-    @classmethod
-    def decode(cls, payload: bytes) -> "Start":
-        r = _Reader(payload, "START")
-        v = r.one("I")
-        r.end()
-        return cls(v)
 
 
 _SAMPLES_HEAD = struct.Struct("<II")
@@ -518,22 +518,13 @@ class Samples:
 
 
 @dataclass(frozen=True)
-class Heartbeat:
+class Heartbeat(_Fixed):
     """HEARTBEAT: ``counter`` and the sender's clock ``t_s`` [s]; outside a run the target echoes it."""
 
     TYPE: ClassVar[MsgType] = MsgType.HEARTBEAT
+    FMT: ClassVar[str] = "Id"
     counter: int = 0
     t_s: float = 0.0
-
-    def encode(self) -> bytes:
-        return struct.pack("<Id", self.counter, self.t_s)
-
-    @classmethod
-    def decode(cls, payload: bytes) -> "Heartbeat":
-        r = _Reader(payload, "HEARTBEAT")
-        v = r.unpack("Id")
-        r.end()
-        return cls(*v)
 
 
 @dataclass(frozen=True)
