@@ -404,6 +404,15 @@ def test_a_second_host_is_told_busy(short_cfg, plan):
         assert emu.emulator.refused == 1 and emu.runs[-1].cause == "host_abort"
 
 
+def test_a_host_that_reconnects_at_once_is_not_told_busy(emu, short_cfg):
+    # One connection per run: the host closes and connects again at once (a ping,
+    # then the run).  The target must take the old host's end before the new host;
+    # CI once saw BUSY here (about 2 % of back-to-back connects before the fix).
+    for _ in range(300):
+        assert ping(emu.target, short_cfg, count=1)["protocol_version"] == P.VERSION
+    assert emu.emulator.refused == 0
+
+
 def test_bad_stream_during_a_run_aborts_it_safely(short_cfg, plan):
     with start_emulator(short_cfg, realtime=True) as emu:
         h = RawHost(emu.target)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import select
 import selectors
 import socket
 import threading
@@ -456,11 +457,16 @@ class _Session:
         """Wait up to ``timeout`` for input, read what is there and act on every complete frame."""
         if not self.open:
             return
-        for key, _ in self.sel.select(max(0.0, timeout)):
-            if key.data == "listener":
-                self.emu.refuse_waiting()
-                continue
+        ready = {key.data for key, _ in self.sel.select(max(0.0, timeout))}
+        if "conn" in ready:
             self._read()
+        if "listener" in ready and self.open:
+            # A host that closes and at once reconnects (one connection per run) sends
+            # its FIN before the new SYN: read that end first, so it is not told BUSY.
+            if select.select([self.conn], [], [], 0)[0]:
+                self._read()
+            if self.open:
+                self.emu.refuse_waiting()
 
     def _read(self) -> None:
         try:
