@@ -7,14 +7,13 @@ archive, and for the campaign evaluates and reports.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 from .archive import Archive, resolve_path
 from .archive import open as open_archive
 from .design import CONTROLLERS, build_controller
-from .design.export import controller_to_dict
+from .design.export import controller_documents
 from .drivers import preflight
 from .engine import RunSummary, run_plans
 from .errors import InputError
@@ -35,12 +34,6 @@ def expand_controllers(names: Iterable[str]) -> list[str]:
         else:
             raise InputError(f"unknown controller '{n}' (choose from {', '.join(CONTROLLERS)}, all)")
     return out
-
-
-def controller_documents(cfg: Config, ctrls: dict) -> dict[str, bytes]:
-    """The controller JSON attached to every run (continuous and discrete forms)."""
-    return {n: json.dumps(controller_to_dict(c, c.discretize(cfg.rig.Ts_s), {"config_digest": cfg.digest()}), indent=1).encode()
-            for n, c in ctrls.items()}
 
 
 def prepare_protocol(cfg: Config, protocol: str, controllers: Sequence[str], delay_factors: Sequence[float] | None = None,

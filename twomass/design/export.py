@@ -6,15 +6,17 @@ import json
 import os
 import tempfile
 from pathlib import Path
+from typing import Mapping
 
 import control as ct
 import numpy as np
 import scipy.io
 
+from ..params import Config
 from .analysis import zpk_of
 from .controller import Controller, DiscreteController
 
-__all__ = ["controller_to_dict", "write_controller_files", "atomic_write_bytes"]
+__all__ = ["controller_to_dict", "controller_documents", "write_controller_files", "atomic_write_bytes"]
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -65,6 +67,12 @@ def controller_to_dict(ctrl: Controller, disc: DiscreteController, extra: dict |
         "discrete": disc.to_dict(),
         **(extra or {}),
     }
+
+
+def controller_documents(cfg: Config, ctrls: Mapping[str, Controller]) -> dict[str, bytes]:
+    """The controller JSON attached to every run, by controller name (continuous form and Tustin at ``cfg.rig.Ts_s``)."""
+    return {n: json.dumps(controller_to_dict(c, c.discretize(cfg.rig.Ts_s), {"config_digest": cfg.digest()}), indent=1).encode()
+            for n, c in ctrls.items()}
 
 
 def write_controller_files(ctrl: Controller, disc: DiscreteController, out_dir: Path, extra: dict | None = None) -> tuple[Path, Path]:

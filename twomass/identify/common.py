@@ -21,10 +21,9 @@ import numpy as np
 
 from ..archive import Archive, resolve_path
 from ..archive import open as open_archive
-from ..campaign import controller_documents
 from ..design import build_controller
 from ..design.controller import Controller
-from ..design.export import atomic_write_bytes
+from ..design.export import atomic_write_bytes, controller_documents
 from ..drivers import check_driver, make_driver, preflight
 from ..drivers.sim import SimSession, Twin
 from ..engine import execute, run_plans

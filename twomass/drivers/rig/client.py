@@ -17,7 +17,6 @@ import json
 import selectors
 import socket
 import statistics
-import tempfile
 import time
 import zlib
 from collections import deque
@@ -520,7 +519,7 @@ def ping(target: str, cfg: Config | None = None, count: int = 3) -> dict[str, An
 
 
 def measure_stream(cfg: Config | None = None, target: str | None = None, realtime: bool = False,
-                   horizon_s: float = 20.0, controller: str = "fo", through_engine: bool = False) -> dict[str, Any]:
+                   horizon_s: float = 20.0, controller: str = "fo") -> dict[str, Any]:
     """Time one tracking run over the link (an emulator in this process unless ``target`` is given).
 
     Parameters
@@ -535,16 +534,13 @@ def measure_stream(cfg: Config | None = None, target: str | None = None, realtim
         Tracking horizon [s] (the run lasts ``start_s + horizon_s``).
     controller : str
         ``"fo"`` or ``"hinf"``.
-    through_engine : bool
-        Also run the plan through :func:`twomass.engine.execute` into a temporary archive.
 
     Returns
     -------
     dict
         ``n_samples``, ``plan_s`` (plan duration), ``load_s`` (connect + upload), ``run_s`` (START to DONE),
         ``samples_per_s``, ``speedup`` (plan duration / run time), the target's ``deadline_misses``,
-        ``max_lateness_s`` and ``blocks``, the host's ``host_busy_fraction`` and ``host_max_gap_s``,
-        and with ``through_engine`` the wall time ``engine_s`` of an archived run.
+        ``max_lateness_s`` and ``blocks``, the host's ``host_busy_fraction`` and ``host_max_gap_s``.
     """
     from ...design import build_controller
     from ...experiments import tracking_plan
@@ -573,20 +569,7 @@ def measure_stream(cfg: Config | None = None, target: str | None = None, realtim
             "blocks": info.get("blocks"), "host_busy_fraction": info.get("host_busy_fraction"),
             "host_max_gap_s": info.get("host_max_gap_s"),
         }
-        if through_engine:
-            out["engine_s"] = _engine_run_s(run_cfg, plan, where)
         return out
     finally:
         if handle is not None:
             handle.stop()
-
-
-def _engine_run_s(cfg: Config, plan: ExperimentPlan, target: str) -> float:
-    from ...archive import open_archive
-    from ...engine import execute
-
-    with tempfile.TemporaryDirectory(prefix="twomass-bench-") as d:
-        arch = open_archive(d, create=True)
-        t = time.monotonic()
-        execute(plan, RigDriver(cfg, target), arch, cfg)
-        return time.monotonic() - t
