@@ -38,7 +38,16 @@ __all__ = [
     "LinkParams",
     "load_config",
     "default_config",
+    "MAX_SEED",
+    "MAX_REPETITIONS",
+    "MAX_RUN_SAMPLES",
 ]
+
+# Request limits: sanity bounds that keep one command from exhausting memory or
+# running for days by a typo; they are not physics.
+MAX_SEED = 2**63 - 1          # seeds are stored as int64 in the archive
+MAX_REPETITIONS = 1000        # repetitions per (protocol, controller, delay)
+MAX_RUN_SAMPLES = 20_000_000  # samples in one run: 4000 s at Ts = 2e-4 s (about 1 GB of signals)
 
 
 # --------------------------------------------------------------------------
