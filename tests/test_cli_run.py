@@ -65,8 +65,18 @@ def test_run_seed_option(cli, small, tmp_path):
     (["run", "disturbance", "--amplitude", "5"], "saturate"),
     (["run", "disturbance", "--amplitude", "-1"], "amplitude"),
     (["run", "tracking", "--driver", "usb"], "unknown driver"),
+    # found by a bad-input sweep: these crashed (MemoryError, OverflowError), hung, or ran nothing with exit 0
+    (["run", "tracking", "--delay", "1e9"], "not shorter than the 4 s run"),
+    (["run", "disturbance", "--delay", "20"], "not shorter than the 4 s run"),
+    (["run", "tracking", "--seed", "-5"], "seed must be in 0.."),
+    (["run", "tracking", "--seed", "99999999999999999999999"], "seed must be in 0.."),
+    (["run", "tracking", "--reps", "1000000000"], "--reps must be in 1..1000"),
+    (["run", "tracking", "--delay", ","], "no delay factors"),
+    (["run", "tracking", "--controller", ","], "no controller"),
+    (["campaign", "--out", "small.toml"], "not a directory"),
 ])
 def test_run_bad_input_one_line_exit_2(cli, small, tmp_path, args, words):
+    args = [str(small) if a == "small.toml" else a for a in args]
     code, out, err = cli("--config", small, *args, "--archive", tmp_path / "a")
     assert code == 2, err
     assert_one_line_error(err)

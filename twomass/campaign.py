@@ -18,7 +18,7 @@ from .drivers import preflight
 from .engine import RunSummary, run_plans
 from .errors import InputError
 from .experiments import PROTOCOLS, campaign_plans
-from .params import Config
+from .params import MAX_REPETITIONS, Config
 
 __all__ = ["fill_missing", "prepare_protocol", "prepare_campaign", "execute_plans", "run_protocol", "run_campaign", "controller_documents", "expand_controllers"]
 
@@ -43,8 +43,8 @@ def prepare_protocol(cfg: Config, protocol: str, controllers: Sequence[str], del
     if protocol not in PROTOCOLS:
         raise InputError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
     names = expand_controllers(controllers)
-    if repetitions is not None and repetitions < 1:
-        raise InputError(f"--reps must be >= 1, got {repetitions}")
+    if repetitions is not None and not 1 <= repetitions <= MAX_REPETITIONS:
+        raise InputError(f"--reps must be in 1..{MAX_REPETITIONS}, got {repetitions}")
     ctrls = {n: build_controller(cfg, n) for n in names}
     plans = campaign_plans(cfg, ctrls, [protocol], delay_factors, repetitions, seed, amplitude_V)
     return plans, controller_documents(cfg, ctrls)

@@ -12,7 +12,7 @@ from ..design.controller import Controller, DiscreteController
 from ..design.feedforward import flatness_feedforward
 from ..design.sensitivity import disturbance_responses
 from ..errors import InputError
-from ..params import Config
+from ..params import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED, Config
 from .plan import ExperimentPlan, Limits
 from .signals import bandlimited_noise, transition
 
@@ -32,10 +32,27 @@ __all__ = [
 PROTOCOLS = ("tracking", "disturbance")
 
 
-def check_delay_factor(f: float) -> float:
+def check_delay_factor(f: float, cfg: Config | None = None, duration_s: float | None = None) -> float:
+    """A delay factor ``tau / tau_n`` > 0 and, given the run's ``duration_s`` [s], a delay shorter than the run."""
     if not np.isfinite(f) or f <= 0:
         raise InputError(f"delay factor must be > 0, got {f:g}")
+    if cfg is not None and duration_s is not None:
+        tau_s = f * model.nominal_delay(cfg.plant)
+        if tau_s >= duration_s:
+            raise InputError(f"delay factor {f:g} gives tau = {tau_s:.4g} s, not shorter than the {duration_s:g} s run")
     return float(f)
+
+
+def check_seeds(seed: int, repetitions: int) -> None:
+    """Seeds ``seed + 1 .. seed + repetitions`` must lie in ``0 .. MAX_SEED`` (stored as int64)."""
+    if seed < 0 or seed + repetitions > MAX_SEED:
+        raise InputError(f"seed must be in 0..{MAX_SEED - repetitions} for {repetitions} repetition(s), got {seed}")
+
+
+def run_duration_s(cfg: Config, protocol: str) -> float:
+    """Length [s] of a run of ``protocol`` (``tracking`` or ``disturbance``)."""
+    p = cfg.protocol.tracking if protocol == "tracking" else cfg.protocol.disturbance
+    return p.start_s + p.horizon_s
 
 
 def limits_from(cfg: Config) -> Limits:
@@ -59,7 +76,7 @@ def _initial_controller_state(cfg: Config, disc: DiscreteController | None, r0_m
 def _plan(cfg: Config, protocol: str, ctrl_name: str, disc: DiscreteController | None, delay_factor: float,
           r: np.ndarray, u_ff: np.ndarray, d: np.ndarray, x0: Sequence[float], eval_window: tuple[float, float],
           seed: int, repetition: int, info: dict, jitter: bool = True, precompensate: bool = True) -> ExperimentPlan:
-    delay_factor = check_delay_factor(delay_factor)
+    delay_factor = check_delay_factor(delay_factor, cfg, r.size * cfg.rig.Ts_s)
     pre = model.precompensation(cfg)
     xc0, u_hold = _initial_controller_state(cfg, disc, float(r[0]), float(x0[0]))
     return ExperimentPlan(
@@ -91,6 +108,8 @@ def _plan(cfg: Config, protocol: str, ctrl_name: str, disc: DiscreteController |
 
 def _grid(cfg: Config, duration_s: float) -> np.ndarray:
     n = int(round(duration_s / cfg.rig.Ts_s))
+    if not 1 <= n <= MAX_RUN_SAMPLES:
+        raise InputError(f"a run of {duration_s:g} s at Ts = {cfg.rig.Ts_s:g} s has {n} samples (allowed 1..{MAX_RUN_SAMPLES})")
     return np.arange(n) * cfg.rig.Ts_s
 
 
@@ -176,8 +195,8 @@ def disturbance_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetit
     amp = dp.amplitude_V if amplitude_V is None else float(amplitude_V)
     if not np.isfinite(amp) or amp <= 0:
         raise InputError(f"disturbance amplitude must be > 0 V, got {amp:g}")
-    delay_factor = check_delay_factor(delay_factor)
     t = _grid(cfg, dp.start_s + dp.horizon_s)
+    delay_factor = check_delay_factor(delay_factor, cfg, t.size * cfg.rig.Ts_s)
     k0 = int(round(dp.start_s / cfg.rig.Ts_s))
     rng = np.random.default_rng(seed)
     shape = bandlimited_noise(t.size - k0, cfg.rig.Ts_s, (dp.band_low_rad_s, dp.band_high_rad_s), 1.0, rng)
@@ -232,14 +251,21 @@ def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols
     factors = list(cfg.protocol.delay_factors if delay_factors is None else delay_factors)
     reps = cfg.protocol.repetitions if repetitions is None else int(repetitions)
     base = cfg.protocol.seed if seed is None else int(seed)
-    if reps < 1:
-        raise InputError(f"repetitions must be >= 1, got {reps}")
-    for f in factors:
-        check_delay_factor(f)
-    plans = []
+    if not 1 <= reps <= MAX_REPETITIONS:
+        raise InputError(f"repetitions must be in 1..{MAX_REPETITIONS}, got {reps}")
+    if not factors:
+        raise InputError("no delay factors given")
+    check_seeds(base, reps)
+    protocols = list(protocols)
     for protocol in protocols:
         if protocol not in PROTOCOLS:
             raise InputError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
+        for f in factors:
+            check_delay_factor(f, cfg, run_duration_s(cfg, protocol))
+    if not controllers:
+        raise InputError("no controller given")
+    plans = []
+    for protocol in protocols:
         for name, ctrl in controllers.items():
             disc = ctrl.discretize(cfg.rig.Ts_s)
             for f in factors:
