@@ -47,7 +47,7 @@ def run_twomass(*args: str, env: dict | None = None, timeout: float = 600, cwd: 
 
 
 def assert_one_line_error(stderr: str) -> None:
-    lines = [ln for ln in stderr.strip().splitlines() if ln.strip()]
+    lines = stderr.splitlines()  # blank lines count: an error is exactly one line
     assert len(lines) == 1, stderr
     assert lines[0].startswith("error: "), stderr
     assert "Traceback" not in stderr

@@ -389,11 +389,30 @@ def test_cli_eigen_and_gain_json(ku_cli, cli, tmp_path):
     ("identify", "ku", "--driver", "rig"),
     ("identify", "eigen", "--driver", "nope"),
     ("identify", "validate", "not/a/run"),
+    ("identify", "ku", "--grid", "2:18:1e-9"),  # 16e9 points: ran out of memory before the limit
+    ("identify", "ku", "--controller", "pid"),  # printed an empty line before the error
 ])
 def test_cli_input_errors(cli, tmp_path, args):
     code, out, err = cli(*args, "--archive", tmp_path)
     assert code == 2
     assert_one_line_error(err)
+
+
+@pytest.mark.parametrize("cmd", [("ku", "--plots"), ("eigen", "--plots"), ("gain", "--plots"), ("validate", "20261213T000000000000Z-tracking-fo-d1.000-r1-abcdef", "--plots"),
+                                 ("ku", "--out", "DIR"), ("gain", "--out", "DIR")])
+def test_cli_output_path_refused_before_any_run(cli, tmp_path, cmd):
+    # --plots naming a file failed with FileExistsError only after all the runs
+    afile = tmp_path / "a-file.txt"
+    afile.write_text("keep")
+    args = [str(tmp_path) if a == "DIR" else a for a in cmd]
+    if args[-1] == "--plots":
+        args.append(str(afile))
+    code, out, err = cli("identify", *args, "--archive", tmp_path / "arch")
+    assert code == 2, err
+    assert_one_line_error(err)
+    assert ("not a directory" in err) or ("is a directory" in err) or ("does not exist" in err)
+    assert afile.read_text() == "keep"
+    assert not (tmp_path / "arch" / "runs").exists() or not any((tmp_path / "arch" / "runs").iterdir())
 
 
 @pytest.mark.parametrize("cmd", [("ku", "--grid", GRID), ("eigen",), ("gain",)])

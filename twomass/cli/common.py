@@ -73,11 +73,16 @@ def err_console():
 
 
 def progress(enabled: bool = True):
-    """A rich progress bar on stderr (quiet when not a terminal or disabled)."""
+    """A transient rich progress bar on stderr; off when disabled or when stderr is not a terminal.
+
+    Transient: it leaves nothing behind, so an error stays one line (off a
+    terminal rich would still print an empty line when it stops).
+    """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    con = err_console()
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=err_console(), disable=not enabled, transient=True)
+                    console=con, disable=not (enabled and con.is_terminal), transient=True)
 
 
 def fmt(v: Any, digits: int = 4) -> str:

@@ -36,6 +36,11 @@ def register(app: typer.Typer) -> None:
         names = list(CONTROLLERS) if controller == "all" else [controller]
         if any(n not in CONTROLLERS for n in names):
             raise InputError(f"unknown controller '{controller}' (choose from fo, hinf, all)")
+        from ..outputs import ensure_out_dir
+
+        ensure_out_dir(out, "--out")
+        if plots is not None:
+            ensure_out_dir(plots, "--plots")
         result = design_stage(cfg, names, out_dir=out)
         if plots is not None:
             from ..paper import printed_c_fo, printed_c_inf

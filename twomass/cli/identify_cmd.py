@@ -8,6 +8,7 @@ from typing import Optional
 import typer
 
 from .common import config, console, emit_json, err_console, fmt
+from .common import progress as _progress
 
 app = typer.Typer(no_args_is_help=True)
 
@@ -19,14 +20,6 @@ ARCHIVE_OPT = typer.Option(None, "--archive", help="Archive directory (default $
 JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON.")
 PLOTS_OPT = typer.Option(None, "--plots", help="Write the figure (PNG and PDF) into this directory.")
 CONTROLLER_OPT = typer.Option("fo", "--controller", help="Controller with integral action: fo or hinf.")
-
-
-def _progress(enabled: bool):
-    """A transient rich progress bar on stderr: it leaves nothing behind, so an error stays one line."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=err_console(), disable=not enabled, transient=True)
 
 
 def _out(con, text: str) -> None:

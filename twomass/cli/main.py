@@ -70,6 +70,13 @@ def _usage_message(exc: BaseException) -> str | None:
     return msg
 
 
+def _printable(line: str) -> str:
+    """One line that any stderr encoding can print (undecodable input bytes come back as ``\\xff`` escapes)."""
+    line = " ".join(line.splitlines())
+    enc = getattr(sys.stderr, "encoding", None) or "utf-8"
+    return line.encode(enc, "backslashreplace").decode(enc, "replace")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``twomass`` console script; returns the exit code."""
     args = sys.argv[1:] if argv is None else list(argv)
@@ -80,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             print("error: interrupted", file=sys.stderr)
         return code
     except TwomassError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(_printable(f"error: {exc}"), file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
@@ -90,14 +97,15 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         msg = _usage_message(exc)
         if msg is not None:
-            print(f"error: {msg}", file=sys.stderr)
+            print(_printable(f"error: {msg}"), file=sys.stderr)
             return int(getattr(exc, "exit_code", 2)) or 2
         if type(exc).__name__ == "Abort":
             print("error: aborted", file=sys.stderr)
             return 1
         if os.environ.get("TWOMASS_DEBUG"):
             raise
-        print(f"error: internal error: {type(exc).__name__}: {exc} (run with TWOMASS_DEBUG=1 for the traceback)", file=sys.stderr)
+        print(_printable(f"error: internal error: {type(exc).__name__}: {exc} (run with TWOMASS_DEBUG=1 for the traceback)"),
+              file=sys.stderr)
         return 1
 
 

@@ -70,8 +70,12 @@ def register(app: typer.Typer) -> None:
         from ..campaign import fill_missing
         from ..report.build import build_report
 
+        from ..outputs import ensure_out_dir
+
         cfg = config()
         arch = open_archive(archive, create=run_missing)
+        if out is not None:
+            ensure_out_dir(out, "--out")
         if run_missing:
             fill_missing(cfg, arch, driver="sim")
         rep = build_report(cfg, arch, out, compare_paper=compare_paper, driver=driver, any_config=any_config)

@@ -114,6 +114,10 @@ def register(app: typer.Typer) -> None:
         if workers < 1:
             raise InputError("--workers must be >= 1")
         check_driver(driver, target)
+        if out is not None:
+            from ..outputs import ensure_out_dir
+
+            ensure_out_dir(out, "--out")
         plans, docs = prepare_campaign(cfg)
         arch = _archive(archive)
         results = _execute(cfg, plans, docs, arch, driver, target, workers, True, as_json, "campaign runs")

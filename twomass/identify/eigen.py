@@ -43,6 +43,7 @@ from numpy.polynomial import polynomial as P
 from scipy.optimize import least_squares
 
 from .. import model
+from ..outputs import ensure_out_dir
 from ..archive import Archive
 from ..experiments import open_loop_plan
 from ..experiments.plan import ExperimentPlan
@@ -281,6 +282,8 @@ def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
     IdentificationError
         If the load reaches an end stop or no decaying oscillation is found.
     """
+    if plots is not None:
+        ensure_out_dir(plots, "--plots")
     plan = eigen_plan(cfg)
     (rec,) = run_and_fetch(cfg, [plan], None, archive, driver, target, 1, on_run)
     t0 = float(plan.info["fit_start_s"])

@@ -39,6 +39,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .. import model
+from ..outputs import ensure_out_dir, ensure_out_file
 from ..archive import Archive
 from ..design.controller import Controller
 from ..errors import InputError
@@ -207,6 +208,10 @@ def identify_gain(cfg: Config, driver: str = "sim", target: str | None = None,
     """
     if controller not in ("fo", "hinf"):
         raise InputError(f"unknown controller '{controller}' (choose from fo, hinf)")
+    if plots is not None:
+        ensure_out_dir(plots, "--plots")
+    if out is not None:
+        ensure_out_file(out, "--out")
     ctrl = controller_for(cfg, controller)
     plan = gain_plan(cfg, ctrl)
     (rec,) = run_and_fetch(cfg, [plan], {controller: ctrl}, archive, driver, target, 1, on_run)

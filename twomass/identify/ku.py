@@ -46,6 +46,7 @@ import numpy as np
 from scipy import stats
 
 from .. import model
+from ..outputs import ensure_out_dir, ensure_out_file
 from ..archive import Archive
 from ..design import flatness_feedforward
 from ..design.controller import Controller
@@ -74,6 +75,9 @@ def parse_grid(text: str) -> tuple[float, float, float]:
     return vals  # type: ignore[return-value]
 
 
+MAX_KU_POINTS = 200  # grid points of one ku identification (each is two closed-loop runs)
+
+
 def grid_points(cfg: Config, grid_mm: Sequence[float] | None = None) -> np.ndarray:
     """The reference positions [m] of the grid ``start:stop:step`` [mm] (stop included).
 
@@ -92,6 +96,8 @@ def grid_points(cfg: Config, grid_mm: Sequence[float] | None = None) -> np.ndarr
     if stop < start:
         raise InputError(f"ku grid stop {stop:g} mm is below its start {start:g} mm")
     n = int(np.floor((stop - start) / step + 1e-9)) + 1
+    if n > MAX_KU_POINTS:
+        raise InputError(f"ku grid {start:g}:{stop:g}:{step:g} mm has {n} points (at most {MAX_KU_POINTS}: two runs each)")
     pts_mm = start + step * np.arange(n)
     lo, hi = cfg.rig.x1_min_m * 1e3, cfg.rig.x1_max_m * 1e3
     bad = pts_mm[(pts_mm <= lo) | (pts_mm >= hi)]
@@ -315,6 +321,10 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
         raise InputError(f"unknown controller '{controller}' (choose from fo, hinf)")
     grid = tuple(float(v) for v in (cfg.identify.ku_grid_mm if grid_mm is None else grid_mm))
     pts = grid_points(cfg, grid)
+    if plots is not None:
+        ensure_out_dir(plots, "--plots")
+    if out is not None:
+        ensure_out_file(out, "--out")
     idp = cfg.identify
     if idp.settle_max_s < idp.settle_window_s:
         raise InputError("identify.settle_max_s must be at least identify.settle_window_s")

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from ..outputs import ensure_out_dir
 from ..archive import Archive, resolve_path
 from ..archive import open as open_archive
 from ..design.controller import DiscreteController
@@ -131,6 +132,8 @@ def validate_run(cfg: Config, run_id: str, archive: Archive | str | Path | None 
     plots : path, optional
         Directory for the overlay figure ``validate_<run_id>`` (PNG and PDF).
     """
+    if plots is not None:
+        ensure_out_dir(plots, "--plots")
     arch = archive if isinstance(archive, Archive) else open_archive(resolve_path(archive), create=False)
     plan, meas = plan_from_run(arch, run_id)
     y_sim, u_sim, status = simulate(plan, model_twin(cfg))
