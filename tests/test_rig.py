@@ -569,9 +569,19 @@ def test_cli_ping(cli, emu):
     assert "cannot reach target" in err
     code, out, err = cli("rig", "ping", "--target", "nohost")
     assert code == 2 and "HOST:PORT" in err
+    # a bad-input sweep found these: an undecodable host crashed in the idna codec, a huge count hung
+    code, out, err = cli("rig", "ping", "--target", "\udcff:7700")
+    assert code == 2 and "not a valid host name" in err
+    assert_one_line_error(err)
+    code, out, err = cli("rig", "ping", "--target", emu.target, "--count", "1000000000")
+    assert code == 2 and "--count must be in 1..1000" in err
+    assert_one_line_error(err)
 
 
 def test_cli_serve_refuses_bad_options(cli):
+    code, _, err = cli("rig", "serve", "--block-ms", "1e12")  # a frame the host would count as a stall
+    assert code == 2 and "block length must be in (0, link.silence_timeout_s" in err
+    assert_one_line_error(err)
     code, _, err = cli("rig", "serve", "--fault", "explode")
     assert code == 2 and "unknown fault 'explode'" in err
     assert_one_line_error(err)

@@ -38,6 +38,9 @@ _RECV_BYTES = 1 << 20
 _ABORT_GRACE_S = 1.0
 
 
+MAX_PING_COUNT = 1000  # heartbeat round trips of one ping
+
+
 def parse_target(target: str) -> tuple[str, int]:
     """``"HOST:PORT"`` (or ``"[v6]:PORT"``) -> ``(host, port)``.
 
@@ -58,6 +61,10 @@ def parse_target(target: str) -> tuple[str, int]:
         port = -1
     if not host or not 1 <= port <= 65535:
         raise InputError(f"--target must be HOST:PORT (e.g. 127.0.0.1:7700), got '{target}'")
+    try:
+        host.encode("idna")
+    except UnicodeError:
+        raise InputError(f"--target host '{host}' is not a valid host name") from None
     return host, port
 
 
@@ -491,8 +498,8 @@ def ping(target: str, cfg: Config | None = None, count: int = 3) -> dict[str, An
     """
     lp = (cfg or load_config()).link
     host, port = parse_target(target)
-    if count < 1:
-        raise InputError(f"--count must be >= 1, got {count}")
+    if not 1 <= count <= MAX_PING_COUNT:
+        raise InputError(f"--count must be in 1..{MAX_PING_COUNT}, got {count}")
     t0 = time.monotonic()
     link, hello = _Link.open(host, port, lp)
     t_hello = time.monotonic() - t0

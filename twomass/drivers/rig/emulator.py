@@ -215,6 +215,9 @@ class Emulator:
         self.rt_priority = int(rt_priority)
         self.scheduling = "normal"
         self.faults = [f if isinstance(f, Fault) else parse_fault(f) for f in faults]
+        if not 0 < block_s <= self.cfg.link.silence_timeout_s:
+            # a frame must come well within the host's patience (it counts a gap as a stall)
+            raise InputError(f"block length must be in (0, link.silence_timeout_s = {self.cfg.link.silence_timeout_s:g}] s, got {block_s:g} s")
         self.block_samples = max(1, int(round(block_s / self.cfg.rig.Ts_s)))
         self.max_payload = int(max_payload)
         self.silence_timeout_s = self.cfg.link.silence_timeout_s
