@@ -74,6 +74,25 @@ def _all_positive(v: Iterable[float]) -> str | None:
     return None if all(x > 0 for x in v) else "entries must be > 0"
 
 
+def _in_range(lo: float, hi: float) -> Callable[[Any], str | None]:
+    return lambda v: None if lo <= v <= hi else f"must lie in {lo:g}..{hi:g}"
+
+
+def _at_most(hi: float) -> Callable[[Any], str | None]:
+    return lambda v: None if v <= hi else f"must be <= {hi:g}"
+
+
+def _nonempty(v: Iterable[Any]) -> str | None:
+    return None if len(tuple(v)) else "must not be empty"
+
+
+# Sanity bounds of the design (numerics, not physics).
+MAX_PADE_ORDER = 10      # Pade orders above ~10 are ill-conditioned and make hinfsyn take minutes
+MAX_OUSTALOUP_N = 20     # 2N+1 = 41 pole/zero pairs is far beyond any useful accuracy
+HINF_EXTRA_STATES = 6    # generalized plant: 4 plant states + W1 + W2 (+ the Pade states)
+TS_RANGE_S = (1e-6, 1e-2)  # real-time sample time: 1 MHz .. 100 Hz (the loops cross over at ~1.5 rad/s)
+
+
 def _f(*checks: Callable[[Any], str | None], doc: str = "") -> Any:
     """A dataclass field with validation checks and a docstring (units)."""
     return field(metadata={"checks": checks, "doc": doc})
@@ -97,7 +116,7 @@ class PlantParams:
 class RigParams:
     """The lab setup as the controllers see it."""
 
-    Ts_s: float = _f(_positive, doc="sample time [s]")
+    Ts_s: float = _f(_in_range(*TS_RANGE_S), doc="sample time [s]")
     u_min_V: float = _f(doc="lower input limit [V]")
     u_max_V: float = _f(doc="upper input limit [V]")
     x1_min_m: float = _f(doc="lower end stop of the active mass [m]")
@@ -117,6 +136,10 @@ class RigParams:
             raise ConfigError("config: rig.y_min_m must be < rig.y_max_m")
         if not self.u_min_V <= self.safe_output_V <= self.u_max_V:
             raise ConfigError("config: rig.safe_output_V must lie in [u_min_V, u_max_V]")
+        nyquist = math.pi / self.Ts_s
+        if not self.jitter_freq_rad_s < nyquist:
+            raise ConfigError(f"config: rig.jitter_freq_rad_s must be below the Nyquist frequency pi/rig.Ts_s = {nyquist:.4g} rad/s, "
+                              f"got {self.jitter_freq_rad_s:g}")
 
     @property
     def stroke_mid_m(self) -> float:
@@ -136,15 +159,15 @@ class ActuatorParams:
 class FODesignParams:
     """Ingredients of C_FO = K_PIL * F_pp * Q~^-1."""
 
-    pade_order: int = _f(_at_least(1), doc="Pade order of the delay whose NMP zero is compensated [-]")
+    pade_order: int = _f(_in_range(1, MAX_PADE_ORDER), doc="Pade order of the delay whose NMP zero is compensated [-]")
     nu: float = _f(_positive, doc="order nu of the partial compensator [-]")
     oustaloup_low_rad_s: float = _f(_positive, doc="Oustaloup band, lower edge [rad/s]")
     oustaloup_high_rad_s: float = _f(_positive, doc="Oustaloup band, upper edge [rad/s]")
-    oustaloup_N: int = _f(_at_least(1), doc="Oustaloup order: 2N+1 zero/pole pairs [-]")
+    oustaloup_N: int = _f(_in_range(1, MAX_OUSTALOUP_N), doc="Oustaloup order: 2N+1 zero/pole pairs [-]")
     fpp_gain: float = _f(_positive, doc="F_pp gain [s]")
     fpp_pole_rad_s: float = _f(_positive, doc="F_pp pole [rad/s]")
     kpil_gain: float = _f(_positive, doc="K_PIL gain [V/m]")
-    kpil_zeros_rad_s: tuple[float, ...] = _f(_all_positive, doc="K_PIL zeros [rad/s]")
+    kpil_zeros_rad_s: tuple[float, ...] = _f(_length(2), _all_positive, doc="K_PIL zeros z1, z2 [rad/s]")
     kpil_pole_rad_s: float = _f(_positive, doc="K_PIL lead pole [rad/s]")
 
     def __post_init__(self) -> None:
@@ -156,7 +179,7 @@ class FODesignParams:
 class HinfDesignParams:
     """Weights and steps of the 2DOF H-infinity design."""
 
-    pade_order: int = _f(_at_least(1), doc="Pade order of the delay in P [-]")
+    pade_order: int = _f(_in_range(1, MAX_PADE_ORDER), doc="Pade order of the delay in P [-]")
     w1_gain: float = _f(_positive, doc="W1 gain [-]")
     w1_zero_rad_s: float = _f(_positive, doc="W1 zero [rad/s]")
     w1_pole_rad_s: float = _f(_positive, doc="W1 pole, the near-integrator -eps [rad/s]")
@@ -165,6 +188,12 @@ class HinfDesignParams:
     w2_pole_rad_s: float = _f(_positive, doc="W2 pole [rad/s]")
     measurement_noise_weight: float = _f(_positive, doc="regularising noise on y in D21 [m]")
     reduced_order: int = _f(_at_least(1), doc="controller order after balanced truncation [-]")
+
+    def __post_init__(self) -> None:
+        full = self.pade_order + HINF_EXTRA_STATES
+        if self.reduced_order > full:
+            raise ConfigError(f"config: design.hinf.reduced_order must be <= design.hinf.pade_order + {HINF_EXTRA_STATES} = {full} "
+                              f"(the order of the full controller), got {self.reduced_order}")
 
 
 @dataclass(frozen=True)
@@ -198,11 +227,16 @@ class DisturbanceParams:
 
 @dataclass(frozen=True)
 class ProtocolParams:
-    delay_factors: tuple[float, ...] = _f(_all_positive, doc="tau / tau_n [-]")
-    repetitions: int = _f(_at_least(1), doc="repetitions per delay [-]")
-    seed: int = _f(_nonneg, doc="base seed [-]")
+    delay_factors: tuple[float, ...] = _f(_nonempty, _all_positive, doc="tau / tau_n [-]")
+    repetitions: int = _f(_in_range(1, MAX_REPETITIONS), doc="repetitions per delay [-]")
+    seed: int = _f(_in_range(0, MAX_SEED), doc="base seed [-]")
     tracking: TrackingParams
     disturbance: DisturbanceParams
+
+    def __post_init__(self) -> None:
+        if self.seed + self.repetitions > MAX_SEED:  # repetition i uses seed + i
+            raise ConfigError(f"config: protocol.seed must be <= {MAX_SEED} - protocol.repetitions = {MAX_SEED - self.repetitions}, "
+                              f"got {self.seed}")
 
 
 @dataclass(frozen=True)
@@ -258,6 +292,9 @@ class Config:
     link: LinkParams
     sources: tuple[str, ...] = field(default=(), compare=False)
 
+    def __post_init__(self) -> None:
+        _check_protocol_against_rig(self)
+
     @property
     def sim_plant(self) -> PlantParams:
         """Table 1 as the twin really is: ``[plant]`` with ``[sim.plant]`` on top."""
@@ -285,6 +322,51 @@ class Config:
     def to_toml(self) -> str:
         """The full configuration as TOML text (round-trips through :func:`load_config`)."""
         return dumps_toml(self.to_dict())
+
+
+def _nominal_delay_or_none(plant: PlantParams) -> float | None:
+    """``tau_n`` of the plant, or None if it cannot be computed (the design stage reports that)."""
+    import numpy as np
+
+    from .model import nominal_delay  # the model builds on these parameters
+
+    try:
+        with np.errstate(all="ignore"):
+            tau = float(nominal_delay(plant))
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return None
+    return tau if math.isfinite(tau) and tau > 0 else None
+
+
+def _check_protocol_against_rig(cfg: Config) -> None:
+    """Cross-field checks: run lengths vs ``rig.Ts_s``, delays vs run lengths, references vs the stroke."""
+    rig, proto = cfg.rig, cfg.protocol
+    runs = {
+        "tracking": (proto.tracking.start_s, proto.tracking.horizon_s),
+        "disturbance": (proto.disturbance.start_s, proto.disturbance.horizon_s),
+    }
+    for name, (start, horizon) in runs.items():
+        n = round((start + horizon) / rig.Ts_s)
+        if not 1 <= n <= MAX_RUN_SAMPLES:
+            raise ConfigError(f"config: (protocol.{name}.start_s + protocol.{name}.horizon_s) / rig.Ts_s must be in "
+                              f"1..{MAX_RUN_SAMPLES} samples, got {start + horizon:g} s / {rig.Ts_s:g} s = {n}")
+    tau_n = _nominal_delay_or_none(cfg.plant)
+    if tau_n is not None:
+        shortest = min(runs, key=lambda k: sum(runs[k]))
+        duration = sum(runs[shortest])
+        for i, f in enumerate(proto.delay_factors):
+            if not f * tau_n < duration:
+                raise ConfigError(f"config: 'protocol.delay_factors[{i}]' = {f:g} gives tau = {f * tau_n:.4g} s, not shorter than "
+                                  f"the {duration:g} s {shortest} run (protocol.{shortest}.start_s + horizon_s; tau_n = {tau_n:.4g} s)")
+    lo, hi = rig.y_min_m, rig.y_max_m
+    refs = {
+        "protocol.tracking.r0_m": proto.tracking.r0_m,
+        "protocol.tracking.r1_m": proto.tracking.r1_m,
+        "protocol.disturbance.x0[2]": proto.disturbance.x0[2],
+    }
+    for key, v in refs.items():
+        if not lo <= v <= hi:
+            raise ConfigError(f"config: '{key}' must lie inside the stroke rig.y_min_m..rig.y_max_m = {lo:g}..{hi:g} m, got {v:g}")
 
 
 def _asdict(obj: Any) -> Any:
@@ -353,9 +435,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             raise ConfigError(f"config: '{where}' must be finite, got {value}")
         return value
     if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer():
-                return int(value)
+        if isinstance(value, bool) or not isinstance(value, int):  # no floats: 1.0 is not an integer here
             raise ConfigError(f"config: '{where}' must be an integer, got {value!r}")
         return value
     if origin is tuple:
