@@ -203,3 +203,45 @@ def test_steady_state_start_is_at_rest(cfg, ctrls):
     e = np.array([0.005, 0.005])
     assert disc.A @ x + disc.B @ e == pytest.approx(x, abs=1e-9)
     assert (disc.C @ x + disc.D @ e).item() == pytest.approx(0.3, abs=1e-9)
+
+
+# ------------------------------------------------------- numerical failures
+@pytest.mark.parametrize(
+    "overrides, controller, match",
+    [
+        ({"plant": {"k": 1e300}}, "fo", "cannot design C_FO with these parameters: numerical failure"),
+        ({"plant": {"m": 1e-300}}, "fo", "cannot design C_FO with these parameters: the plant has no low-damped pole pair"),
+        ({"plant": {"m": 1e-300}}, "hinf", "cannot design C_inf with these parameters"),
+        ({"plant": {"k": 1e26}}, "hinf", "cannot design C_inf with these parameters: hinfsyn failed"),
+    ],
+)
+def test_numerical_failures_are_design_errors(overrides, controller, match):
+    from twomass.design import build_controller
+    from twomass.errors import DesignError
+    from twomass.params import load_config
+
+    with pytest.raises(DesignError, match=match) as exc:
+        build_controller(load_config(overrides=overrides), controller)
+    assert "\n" not in str(exc.value)
+
+
+def test_no_gain_crossover_is_a_design_error_without_warnings(recwarn):
+    from twomass.design import design_stage
+    from twomass.errors import DesignError
+    from twomass.params import load_config
+
+    with pytest.raises(DesignError, match="cannot design C_FO with these parameters: the open loop has no gain crossover"):
+        design_stage(load_config(overrides={"plant": {"k": 1e26}}), ["fo"])
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+@pytest.mark.parametrize("text", ["[plant]\nk = 1e300\n", "[plant]\nm = 1e-300\n", "[plant]\nk = 99999999999999999999999999\n"])
+def test_cli_design_failure_is_one_line(tmp_path, text):
+    from .conftest import assert_one_line_error, run_twomass
+
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    res = run_twomass("--config", f, "design", "--out", tmp_path / "d", timeout=120)
+    assert res.returncode == 2
+    assert_one_line_error(res.stderr)
+    assert "cannot design" in res.stderr and "internal error" not in res.stderr

@@ -118,7 +118,8 @@ def design_hinf(cfg: Config) -> HinfDesign:
     try:
         K, _, gamma, _ = ct.hinfsyn(P, 2, 1)
     except Exception as exc:  # slycot raises its own error types
-        raise DesignError(f"hinfsyn failed: {str(exc).strip().splitlines()[0]}") from None
+        reason = " ".join(str(exc).split()) or type(exc).__name__  # slycot's messages span several lines
+        raise DesignError(f"hinfsyn failed: {reason[:200]}") from None
     K = ct.ss(K.A, K.B, K.C, K.D, inputs=["r", "y"], outputs=["u"], name="C_inf")
     Ki, lam = substitute_integrator(K, -h.w1_pole_rad_s)
     if h.reduced_order < 1 or h.reduced_order > Ki.nstates:

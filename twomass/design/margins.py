@@ -14,6 +14,8 @@ from typing import Callable
 import numpy as np
 from scipy.optimize import brentq
 
+from ..errors import DesignError
+
 __all__ = ["Margins", "delay_margins", "frequency_response", "default_grid"]
 
 
@@ -86,7 +88,7 @@ def delay_margins(L0, tau_s: float, w_rad_s: np.ndarray | None = None) -> Margin
 
     gidx = np.where(np.diff(np.sign(np.log(mag))) != 0)[0]
     if len(gidx) == 0:
-        raise ValueError("the open loop has no gain crossover in the frequency range")
+        raise DesignError(f"the open loop has no gain crossover in {w[0]:g}..{w[-1]:g} rad/s")
     wcs = _refine(lmag, w, gidx)
 
     def phase(x: float) -> float:

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import warnings
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
+
+import numpy as np
 
 from .. import model
-from ..errors import InputError
+from ..errors import DesignError, InputError
 from ..paper import PAPER_ANALYSIS, PRINTED_TAU_N_S, printed_c_fo, printed_c_inf, printed_g_yu
 from ..params import Config
 from .analysis import ControllerAnalysis, _pairs, analyze
@@ -18,15 +22,75 @@ from .hinf import design_hinf
 __all__ = ["CONTROLLERS", "build_controller", "analyze_controller", "analyze_printed", "plant_summary", "design_stage"]
 
 CONTROLLERS = ("fo", "hinf")
+LABELS = {"fo": "C_FO", "hinf": "C_inf"}
+
+# What numerical code raises when the parameters are valid one by one but the
+# design cannot be computed with them (overflow, singular or non-finite matrices,
+# a loop without gain crossover, ...).
+_NUMERICAL_FAILURES = (ArithmeticError, np.linalg.LinAlgError, ValueError, DesignError)
+
+
+@contextmanager
+def _design_numerics(what: str) -> Iterator[None]:
+    """Turn a numerical failure of the design of ``what`` into one :class:`DesignError`.
+
+    numpy's RuntimeWarnings are held back while the design runs: dropped when it
+    fails (the DesignError says what went wrong), re-issued when it succeeds.
+    """
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            yield
+        except _NUMERICAL_FAILURES as exc:
+            reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            if not isinstance(exc, DesignError):
+                reason = f"numerical failure ({type(exc).__name__}: {reason})"
+            raise DesignError(f"cannot design {what} with these parameters: {reason}") from None
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
+
+
+def _check_finite(what: str, **arrays: object) -> None:
+    for key, a in arrays.items():
+        if not np.all(np.isfinite(np.asarray(a, dtype=complex))):
+            raise DesignError(f"non-finite {key} in {what}")
+
+
+def _nominal_delay(cfg: Config) -> float:
+    """``tau_n = 2 pi / omega0``, refused when the plant has no oscillating pole pair."""
+    w0 = model.omega0(cfg.plant)
+    if not (np.isfinite(w0) and w0 > 0):
+        raise DesignError(f"the plant has no low-damped pole pair (omega0 = {w0:g} rad/s), so tau_n = 2 pi / omega0 is undefined")
+    tau = 2.0 * np.pi / w0
+    if not np.isfinite(tau):
+        raise DesignError(f"tau_n = 2 pi / omega0 is not finite (omega0 = {w0:g} rad/s)")
+    return float(tau)
+
+
+def _build(cfg: Config, name: str) -> Controller:
+    _nominal_delay(cfg)
+    if name == "fo":
+        return from_error_feedback("fo", "C_FO", design_fo(cfg).C, flatness_feedforward=True)
+    return from_two_dof("hinf", "C_inf", design_hinf(cfg).K)
 
 
 def build_controller(cfg: Config, name: str) -> Controller:
-    """Design controller ``name`` (``"fo"`` or ``"hinf"``) from ``cfg``."""
-    if name == "fo":
-        return from_error_feedback("fo", "C_FO", design_fo(cfg).C, flatness_feedforward=True)
-    if name == "hinf":
-        return from_two_dof("hinf", "C_inf", design_hinf(cfg).K)
-    raise InputError(f"unknown controller '{name}' (choose from {', '.join(CONTROLLERS)})")
+    """Design controller ``name`` (``"fo"`` or ``"hinf"``) from ``cfg``.
+
+    Raises
+    ------
+    DesignError
+        ``cannot design C_FO with these parameters: ...`` when the design fails
+        numerically (overflow, singular matrices, non-finite results).
+    """
+    if name not in CONTROLLERS:
+        raise InputError(f"unknown controller '{name}' (choose from {', '.join(CONTROLLERS)})")
+    label = LABELS[name]
+    with _design_numerics(label):
+        ctrl = _build(cfg, name)
+        ss = ctrl.ss
+        _check_finite(label, A=ss.A, B=ss.B, C=ss.C, D=ss.D, numerator=ctrl.C_y.num[0][0], denominator=ctrl.C_y.den[0][0])
+    return ctrl
 
 
 def analyze_controller(cfg: Config, ctrl: Controller) -> ControllerAnalysis:
@@ -72,13 +136,19 @@ def design_stage(cfg: Config, names: Iterable[str] = CONTROLLERS, out_dir: Path 
     for n in names:
         if n not in CONTROLLERS:
             raise InputError(f"unknown controller '{n}' (choose from {', '.join(CONTROLLERS)})")
-    out: dict = {"plant": plant_summary(cfg), "controllers": {}}
+    ctrls = {name: build_controller(cfg, name) for name in names}  # first, so that a failure names the controller
+    with _design_numerics("the plant summary"):
+        _nominal_delay(cfg)
+        out: dict = {"plant": plant_summary(cfg), "controllers": {}}
     for name in names:
-        ctrl = build_controller(cfg, name)
-        an = analyze_controller(cfg, ctrl).to_dict()
+        ctrl = ctrls[name]
+        with _design_numerics(ctrl.label):
+            an = analyze_controller(cfg, ctrl).to_dict()
         entry = {**an, "label": ctrl.label, "paper": PAPER_ANALYSIS[name], "printed": analyze_printed(name).to_dict()}
         if out_dir is not None:
-            disc = ctrl.discretize(cfg.rig.Ts_s)
+            with _design_numerics(f"{ctrl.label} at Ts = {cfg.rig.Ts_s:g} s"):
+                disc = ctrl.discretize(cfg.rig.Ts_s)
+                _check_finite(ctrl.label, A=disc.A, B=disc.B, C=disc.C, D=disc.D)
             jpath, mpath = write_controller_files(ctrl, disc, Path(out_dir), extra={"analysis": an, "config_digest": cfg.digest()})
             entry["file"] = str(jpath)
             entry["mat_file"] = str(mpath)
