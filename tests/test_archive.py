@@ -365,8 +365,9 @@ def test_bulk_message_path_writes_what_the_mcap_writer_writes(chunk_size):
     assert write(_BulkWriter, True) == write(Writer, False)
 
 
-def test_killed_between_rename_and_index_row_leaves_an_orphan_that_gc_removes(tmp_path, short_cfg, short_ctrls):
-    """The window after the MCAP's rename and before the index row: files without a row are leftovers."""
+def test_killed_between_rename_and_index_row_keeps_the_complete_run(tmp_path, short_cfg, short_ctrls):
+    """The window after the MCAP's rename and before the index row: the MCAP is complete, so it is a run
+    the index lost, not a leftover -- verify reports it and gc refuses rather than delete it."""
     root = tmp_path / "a"
     a, _, good = _archive_one(root, short_cfg, short_ctrls["fo"])
     w = a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 1.0, "repetition": 3})
@@ -375,10 +376,16 @@ def test_killed_between_rename_and_index_row_leaves_an_orphan_that_gc_removes(tm
     a._append_index = lambda row: (_ for _ in ()).throw(KeyboardInterrupt())  # die exactly there
     with pytest.raises(KeyboardInterrupt):
         w.finish("complete")
-    assert (root / "runs" / f"{w.run_id}.mcap").exists()
+    mcap = root / "runs" / f"{w.run_id}.mcap"
+    assert mcap.exists()
     rep = open_archive(root).verify()
-    assert rep.ok and rep.checked == 1
-    assert {e["problem"] for e in rep.leftovers} == {"orphan: no index row (the writer was killed before finishing)"}
+    assert not rep.ok and rep.checked == 1 and rep.leftovers == []
+    assert [p["run_id"] for p in rep.problems] == [w.run_id] and "complete run without an index row" in rep.problems[0]["problem"]
     assert list(open_archive(root).runs()["run_id"]) == [good.run_id]
-    removed = open_archive(root).gc()
-    assert len(removed) == 2 and not (root / "runs" / f"{w.run_id}.mcap").exists()
+    before = sorted(p for p in root.rglob("*") if p.is_file())
+    with pytest.raises(ArchiveError, match="removed nothing"):
+        open_archive(root).gc()
+    res = run_twomass("archive", "gc", "--archive", root)
+    assert res.returncode == 2
+    assert_one_line_error(res.stderr)
+    assert sorted(p for p in root.rglob("*") if p.is_file()) == before and mcap.exists()

@@ -13,9 +13,16 @@ Layout::
 A run is *finished* once its index row exists; the row is written last, after
 the MCAP and the samples have been flushed and renamed into place.  Aborted
 and failed runs are finished too, with their status, reason and partial
-samples.  Anything of a run without an index row is a leftover of a killed
-write: ``verify`` lists it, ``gc`` removes it (never touching a run whose
-writer is still alive).
+samples.  A leftover of a killed write is what a writer leaves before its run
+is complete: the temporary ``.partial`` files, and samples or a damaged MCAP
+without an index row.  ``verify`` lists leftovers, ``gc`` removes them (never
+touching a run whose writer is still alive).  A *complete* MCAP without an
+index row is a run the index lost, not a leftover: ``verify`` reports it as a
+problem and ``gc`` refuses to run rather than delete it.
+
+Every parquet file is written with page checksums; ``verify`` reads each one
+completely with checksum verification (files written without checksums are
+still read, just without that check).
 """
 
 from __future__ import annotations
@@ -47,6 +54,8 @@ __all__ = ["Archive", "RunWriter", "open_archive", "INDEX_SCHEMA", "SAMPLE_COLUM
 
 FORMAT_VERSION = 1
 MARKER = "twomass-archive.json"
+LOCK = ".lock"
+_VERIFY_HINT = "run `twomass archive verify`"
 
 INDEX_SCHEMA = pa.schema([
     ("run_id", pa.string()),
@@ -102,13 +111,66 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _reason(exc: BaseException) -> str:
+    """The first line of an exception's message (or its type when it has none)."""
+    text = str(getattr(exc, "strerror", None) or exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """Read a parquet file completely, verifying page checksums where the file has them.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    columns : list of str, optional
+        Only these columns.
+
+    Returns
+    -------
+    pyarrow.Table
+
+    Raises
+    ------
+    OSError, pyarrow.ArrowException, ValueError
+        When the file is missing, truncated, corrupt or fails a checksum.
+    """
+    # ParquetFile, not pq.read_table: that would import pyarrow.dataset and pandas
+    with pq.ParquetFile(path, page_checksum_verification=True) as f:
+        return f.read(columns=columns)
+
+
+_PARQUET_ERRORS = (OSError, pa.ArrowException, ValueError, TypeError, KeyError)
+
+
 def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.partial")
     with open(tmp, "wb") as f:
-        pq.write_table(table, f, compression="zstd")
+        pq.write_table(table, f, compression="zstd", write_page_checksum=True)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _index_row_differs(row: Any, meta: Mapping[str, Any], run_id: str) -> str:
+    """What in an index row contradicts its run (file names, the MCAP's metadata record); '' if nothing."""
+    expect = {"mcap": f"runs/{run_id}.mcap",
+              "samples_file": f"samples/protocol={meta.get('protocol', row.protocol)}/controller={meta.get('controller', row.controller)}/{run_id}.parquet"}
+    for key, want in expect.items():
+        if getattr(row, key) != want:
+            return f"{key} is {getattr(row, key)!r}, expected {want!r}"
+    for key in ("protocol", "controller", "status", "driver", "repetition", "seed", "delay_factor", "started_utc", "finished_utc"):
+        if key not in meta:
+            continue
+        have, want = getattr(row, key), meta[key]
+        if key in ("repetition", "seed", "delay_factor"):
+            same = isinstance(want, (int, float)) and float(have) == float(want)
+        else:
+            same = have == str(want)
+        if not same:
+            return f"{key} is {have!r}, the run's MCAP says {want!r}"
+    return ""
 
 
 @dataclass
@@ -135,6 +197,8 @@ class Archive:
     def __init__(self, root: str | Path, create: bool = False) -> None:
         self.root = Path(root).expanduser()
         marker = self.root / MARKER
+        if self.root.exists() and not self.root.is_dir():
+            raise ArchiveError(f"no archive at {self.root} (it is a file, not a directory)")
         if create:
             self._create()
         elif not self.root.is_dir():
@@ -145,8 +209,11 @@ class Archive:
             info = json.loads(marker.read_text())
         except (OSError, ValueError) as exc:
             raise ArchiveError(f"cannot read {marker}: {exc}") from None
-        if info.get("format") != FORMAT_VERSION:
-            raise ArchiveError(f"{self.root}: archive format {info.get('format')!r} is not supported (expected {FORMAT_VERSION})")
+        if not isinstance(info, dict) or info.get("format") != FORMAT_VERSION:
+            fmt_ = info.get("format") if isinstance(info, dict) else None
+            raise ArchiveError(f"{self.root}: archive format {fmt_!r} is not supported (expected {FORMAT_VERSION})")
+        if create:  # opened for writing: refuse now if the index is damaged, before any run is made
+            self.check_index()
 
     # ------------------------------------------------------------------ layout
     @property
@@ -169,6 +236,55 @@ class Archive:
         check_name("table", name)
         return self.index_dir / f"{name}.parquet"
 
+    def _managed(self) -> list[tuple[Path, str]]:
+        """The paths the archive owns, each with what it is."""
+        return [(self.runs_dir, "run files (runs/)"), (self.samples_dir, "samples (samples/)"),
+                (self.index_dir, "index tables (index/)"), (self.root / MARKER, f"marker file ({MARKER})"),
+                (self.root / f".{MARKER}.partial", f"marker file ({MARKER})"), (self.root / LOCK, f"lock file ({LOCK})")]
+
+    def check_output_path(self, path: str | Path) -> Path:
+        """Refuse an output path that lies in the archive's managed files or directories.
+
+        Commands that write files a user names (export, report, ...) call this
+        first, so that no output can overwrite a run, the samples, an index
+        table, the marker or the lock file.  Symbolic links and ``..`` are
+        resolved before the comparison, and an existing file that is the same
+        file (a hard link) as a managed one is refused as well.
+
+        Parameters
+        ----------
+        path : str or Path
+            The output file or directory.
+
+        Returns
+        -------
+        Path
+            ``path`` unchanged, as a Path.
+
+        Raises
+        ------
+        InputError
+            If ``path`` is, or is inside, ``runs/``, ``samples/``, ``index/``,
+            the marker file or the lock file.
+        """
+        out = Path(path).expanduser()
+        target = out.resolve(strict=False)
+        for managed, what in self._managed():
+            m = managed.resolve(strict=False)
+            if target == m or m in target.parents:
+                raise InputError(f"refusing to write {out}: it is inside the archive's {what} at {self.root}")
+        if target.is_file():
+            st = target.stat()
+            if st.st_nlink > 1:
+                for managed, what in self._managed():
+                    files = [managed] if managed.is_file() else (managed.rglob("*") if managed.is_dir() else [])
+                    for f in files:
+                        with contextlib.suppress(OSError):
+                            fs = f.stat()
+                            if (fs.st_ino, fs.st_dev) == (st.st_ino, st.st_dev):
+                                raise InputError(f"refusing to write {out}: it is the same file as the archive's {f.relative_to(self.root)}")
+        return out
+
     def _create(self) -> None:
         try:
             for d in (self.root, self.runs_dir, self.samples_dir, self.index_dir):
@@ -190,9 +306,13 @@ class Archive:
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
         try:
-            fd = os.open(self.root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+            fd = os.open(self.root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        except IsADirectoryError:
+            raise ArchiveError(f"the archive's lock file {self.root / LOCK} is a directory (remove it)") from None
         except OSError as exc:
-            raise ArchiveError(f"archive directory {self.root} is read-only ({exc.strerror})") from None
+            if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+                raise ArchiveError(f"archive directory {self.root} is read-only ({exc.strerror})") from None
+            raise ArchiveError(f"cannot open the archive's lock file {self.root / LOCK}: {_reason(exc)}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
             yield
@@ -201,14 +321,62 @@ class Archive:
             os.close(fd)
 
     # ------------------------------------------------------------------ reading
+    def _read_index_file(self, path: Path, what: str, columns: list[str] | None = None) -> pa.Table:
+        """Read one parquet file of the archive, any failure as an :class:`ArchiveError` naming it."""
+        try:
+            return _read_parquet(path, columns)
+        except _PARQUET_ERRORS as exc:
+            raise ArchiveError(f"{what} {path} is unreadable ({_reason(exc)}); {_VERIFY_HINT}") from None
+
     def index_table(self) -> pa.Table:
-        """All finished runs (complete, aborted, failed), one row each, as an Arrow table."""
+        """All finished runs (complete, aborted, failed), one row each, as an Arrow table.
+
+        Returns
+        -------
+        pyarrow.Table
+            With :data:`INDEX_SCHEMA`; empty when the archive has no index yet.
+
+        Raises
+        ------
+        ArchiveError
+            If ``index/runs.parquet`` is unreadable, fails its checksums or has another schema.
+        """
         if not self.index_path.exists():
             return INDEX_SCHEMA.empty_table()
+        t = self._read_index_file(self.index_path, "the run index")
         try:
-            return pq.ParquetFile(self.index_path).read()  # (read_table would import pyarrow.dataset and pandas)
-        except (OSError, pa.ArrowInvalid) as exc:
-            raise ArchiveError(f"the run index {self.index_path} is unreadable: {exc}") from None
+            return t.cast(INDEX_SCHEMA)
+        except _PARQUET_ERRORS as exc:
+            raise ArchiveError(f"the run index {self.index_path} has an unexpected schema ({_reason(exc)}); {_VERIFY_HINT}") from None
+
+    def _final_mcaps(self) -> list[Path]:
+        if not self.runs_dir.is_dir():
+            return []
+        return sorted(p for p in self.runs_dir.iterdir() if p.name.endswith(".mcap") and not p.name.startswith("."))
+
+    def check_index(self) -> None:
+        """Refuse to work on an archive whose run index is unreadable, or missing while runs exist.
+
+        Raises
+        ------
+        ArchiveError
+            Naming the index file and suggesting ``twomass archive verify``.
+        """
+        self.index_table()
+        n = len(self._unindexed_without_index())
+        if n:
+            raise ArchiveError(f"the run index {self.index_path} is missing but {self.runs_dir} holds {n} run file(s); {_VERIFY_HINT}")
+
+    def _unindexed_without_index(self) -> list[Path]:
+        """With no index file: the finished MCAPs whose writer is gone (empty if the index exists).
+
+        A writer holds its lock from before the rename of its MCAP until its index row is
+        written, so a first run still between the two is not mistaken for a lost index.
+        """
+        if self.index_path.exists():
+            return []
+        dead = [m for m in self._final_mcaps() if not self._writer_alive({"mcap": m})]
+        return dead if dead and not self.index_path.exists() else []
 
     def index(self) -> "pd.DataFrame":
         """All finished runs (complete, aborted, failed), one row each."""
@@ -270,9 +438,9 @@ class Archive:
         row = self.row(run_id)
         path = self.root / str(row["samples_file"])
         try:
-            tab = pq.read_table(path, columns=columns or list(SAMPLE_COLUMNS))
-        except (OSError, pa.ArrowInvalid) as exc:
-            raise ArchiveError(f"run {run_id}: cannot read its samples: {exc}") from None
+            tab = _read_parquet(path, columns=columns or list(SAMPLE_COLUMNS))
+        except _PARQUET_ERRORS as exc:
+            raise ArchiveError(f"run {run_id}: cannot read its samples {row['samples_file']} ({_reason(exc)}); {_VERIFY_HINT}") from None
         return tab.to_pandas()
 
     # ------------------------------------------------------------------ tables (metrics, ...)
@@ -282,10 +450,7 @@ class Archive:
         path = self.table_path(name)
         if not path.exists():
             return pd.DataFrame()
-        try:
-            return pq.read_table(path).to_pandas()
-        except (OSError, pa.ArrowInvalid) as exc:
-            raise ArchiveError(f"table {name} is unreadable: {exc}") from None
+        return self._read_index_file(path, f"the table {name}").to_pandas()
 
     def upsert_table(self, name: str, rows: "pd.DataFrame", key: str = "run_id") -> None:
         """Insert or replace rows (by ``key``) of a derived table, atomically and under the lock."""
@@ -302,14 +467,18 @@ class Archive:
 
     # ------------------------------------------------------------------ writing
     def begin_run(self, meta: Mapping[str, Any], attachments: Mapping[str, tuple[str, bytes]] | None = None) -> "RunWriter":
-        """Start writing a run.  ``meta`` needs protocol, controller, delay_factor, repetition."""
+        """Start writing a run.  ``meta`` needs protocol, controller, delay_factor, repetition.
+
+        Refuses (:class:`ArchiveError`) before writing anything if the run index is damaged.
+        """
+        self.check_index()
         return RunWriter(self, meta, attachments or {})
 
     def _append_index(self, row: dict[str, Any]) -> None:
         with self._locked():
             new = pa.Table.from_pylist([row], schema=INDEX_SCHEMA)
             if self.index_path.exists():
-                old = pq.read_table(self.index_path).cast(INDEX_SCHEMA)
+                old = self.index_table()
                 if row["run_id"] in set(old.column("run_id").to_pylist()):
                     raise ArchiveError(f"run {row['run_id']} is already in the index")
                 new = pa.concat_tables([old, new])
@@ -356,17 +525,52 @@ class Archive:
                 os.close(fd)
         return False
 
-    def verify(self, deep: bool = False) -> VerifyReport:
-        """Check every indexed run (MCAP CRCs, schema, message count = parquet rows = index, sha256)
-        and list damaged files, orphans and leftovers.  Touches nothing."""
+    def _complete_orphan(self, files: Mapping[str, Path]) -> bool:
+        """True if a run without an index row has a complete, readable MCAP: a run the index lost."""
         from .mcapio import check_file
 
+        mcap = files.get("mcap")
+        return mcap is not None and check_file(mcap).ok
+
+    def verify(self, deep: bool = False) -> VerifyReport:
+        """Check the archive; touches nothing.
+
+        Checks the run index (readable, checksums, present when run files exist),
+        every other index table, and every indexed run: MCAP CRCs, schema,
+        sha256, message count = parquet rows = index, and the samples parquet read
+        completely with its page checksums.  Lists leftovers of killed writes.
+
+        Parameters
+        ----------
+        deep : bool
+            Also decode every MCAP message and compare the samples parquet with it value by value.
+
+        Returns
+        -------
+        VerifyReport
+        """
+        from .mcapio import SAMPLE_FIELDS, check_file, read_samples
+
         rep = VerifyReport()
+        index_rel = str(self.index_path.relative_to(self.root))
         try:
             idx = self.index()
         except ArchiveError as exc:
-            rep.problems.append({"file": str(self.index_path.relative_to(self.root)), "problem": str(exc)})
+            rep.problems.append({"file": index_rel, "problem": str(exc)})
             idx = INDEX_SCHEMA.empty_table().to_pandas()
+        else:
+            lost = self._unindexed_without_index()
+            if lost:
+                rep.problems.append({"file": index_rel, "problem": f"the run index is missing but runs/ holds {len(lost)} "
+                                     "run file(s) (restore it from a backup; gc refuses to run meanwhile)"})
+        if self.index_dir.is_dir():
+            for p in sorted(self.index_dir.glob("*.parquet")):
+                if p.name == self.index_path.name:
+                    continue
+                try:
+                    _read_parquet(p)
+                except _PARQUET_ERRORS as exc:
+                    rep.problems.append({"file": str(p.relative_to(self.root)), "problem": f"unreadable or corrupt ({_reason(exc)})"})
         indexed = set(idx["run_id"])
         for row in idx.itertuples(index=False):
             rep.checked += 1
@@ -387,22 +591,47 @@ class Archive:
                 continue
             spath = self.root / row.samples_file
             try:
-                nrows = pq.ParquetFile(spath).metadata.num_rows
-            except (OSError, pa.ArrowInvalid) as exc:
-                rep.problems.append({"run_id": rid, "problem": f"samples {row.samples_file}: unreadable ({exc})"})
+                stab = _read_parquet(spath, columns=list(SAMPLE_COLUMNS))
+            except _PARQUET_ERRORS as exc:
+                rep.problems.append({"run_id": rid, "problem": f"samples {row.samples_file}: unreadable or corrupt ({_reason(exc)})"})
                 continue
-            if nrows != chk.messages:
-                rep.problems.append({"run_id": rid, "problem": f"samples {row.samples_file}: {nrows} rows, MCAP has {chk.messages} messages"})
+            if stab.num_rows != chk.messages:
+                rep.problems.append({"run_id": rid, "problem": f"samples {row.samples_file}: {stab.num_rows} rows, MCAP has {chk.messages} messages"})
+                continue
             if chk.metadata is not None and chk.metadata.get("run_id") != rid:
                 rep.problems.append({"run_id": rid, "problem": f"{row.mcap}: metadata names run {chk.metadata.get('run_id')!r}"})
+                continue
+            differs = _index_row_differs(row, chk.metadata or {}, rid)
+            if differs:
+                rep.problems.append({"run_id": rid, "problem": f"index/runs.parquet: {differs}"})
+                continue
+            if deep:
+                try:
+                    msgs = read_samples(mpath)
+                except Exception as exc:  # noqa: BLE001 - a damaged file is a finding, not a crash
+                    rep.problems.append({"run_id": rid, "problem": f"{row.mcap}: cannot decode the messages ({_reason(exc)})"})
+                    continue
+                for name in SAMPLE_FIELDS:
+                    pv = stab.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
+                    mv = msgs[name]
+                    same = (pv == mv) | (np.isnan(pv) & np.isnan(mv))
+                    if not same.all():
+                        k = int(np.flatnonzero(~same)[0])
+                        rep.problems.append({"run_id": rid, "problem": f"samples {row.samples_file}: {name} differs from the MCAP "
+                                             f"at sample {k} ({pv[k]!r} vs {mv[k]!r}) in {int((~same).sum())} sample(s)"})
+                        break
         for rid, files in sorted(self._run_files().items()):
             if rid in indexed:
                 extra = {k: p for k, p in files.items() if k in ("partial", "samples_partial")}
                 for p in extra.values():
                     rep.leftovers.append({"file": str(p.relative_to(self.root)), "problem": "leftover temporary file"})
                 continue
-            # without an index row a run never finished: its files are leftovers, not damage
             live = self._writer_alive(files)
+            if not live and self._complete_orphan(files):
+                rep.problems.append({"run_id": rid, "problem": f"{files['mcap'].relative_to(self.root)}: a complete run without an index row "
+                                     "(the index lost it; gc will not remove it)"})
+                continue
+            # without an index row and without a complete MCAP a run never finished: its files are leftovers, not damage
             for kind, p in files.items():
                 what = "being written" if live else ("leftover of a killed write" if "partial" in kind
                                                       else "orphan: no index row (the writer was killed before finishing)")
@@ -410,21 +639,51 @@ class Archive:
         return rep
 
     def gc(self, dry_run: bool = False) -> list[str]:
-        """Remove the remains of killed writes (files of runs without an index row whose writer is gone)."""
-        removed = []
-        indexed = set(self.index()["run_id"])
+        """Remove the remains of killed writes: temporary files, and files of runs without an index
+        row and without a complete MCAP whose writer is gone.
+
+        Parameters
+        ----------
+        dry_run : bool
+            Only list what would be removed.
+
+        Returns
+        -------
+        list of str
+            The files removed (or that would be), relative to the archive root.
+
+        Raises
+        ------
+        ArchiveError
+            Removing nothing, if the run index is unreadable, or missing while run files exist,
+            or if a run without an index row has a complete MCAP (a run the index lost, not a leftover).
+        """
+        try:
+            self.check_index()
+            indexed = set(self.index_table().column("run_id").to_pylist())
+        except ArchiveError as exc:
+            raise ArchiveError(f"gc removed nothing: {exc}") from None
+        targets: list[Path] = []
+        kept: list[Path] = []
         for rid, files in sorted(self._run_files().items()):
             if rid in indexed:
-                targets = [p for k, p in files.items() if k in ("partial", "samples_partial")]
+                targets += [p for k, p in files.items() if k in ("partial", "samples_partial")]
             elif self._writer_alive(files):
                 continue
+            elif self._complete_orphan(files):
+                kept.append(files["mcap"])
             else:
-                targets = list(files.values())
-            for p in targets:
-                removed.append(str(p.relative_to(self.root)))
-                if not dry_run:
-                    with contextlib.suppress(FileNotFoundError):
-                        p.unlink()
+                targets += list(files.values())
+        if kept:
+            more = f" and {len(kept) - 1} more" if len(kept) > 1 else ""
+            raise ArchiveError(f"gc removed nothing: {kept[0].relative_to(self.root)}{more} is a complete run without an index row, "
+                               f"not a leftover; {_VERIFY_HINT}")
+        removed = []
+        for p in targets:
+            removed.append(str(p.relative_to(self.root)))
+            if not dry_run:
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
         return removed
 
 
