@@ -4,18 +4,25 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 
 from ..errors import InputError
+from ..params import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED
 from .ids import check_name
 from .store import SAMPLE_COLUMNS, Archive
 
-__all__ = ["export_run", "import_measurement", "read_measurement", "EXPORT_FORMATS", "COLUMN_ALIASES"]
+if TYPE_CHECKING:
+    from ..params import RigParams
+
+__all__ = ["export_run", "import_measurement", "read_measurement", "check_eval_window", "EXPORT_FORMATS", "COLUMN_ALIASES",
+           "MIN_IMPORT_SAMPLES"]
 
 EXPORT_FORMATS = ("csv", "parquet", "mat")
+MIN_IMPORT_SAMPLES = 10   # fewer samples (in the record and in its evaluation window) give no meaningful metrics
+_TS_TOLERANCE = 0.01      # the record's sample spacing must be within 1 % of the configured Ts
 
 # accepted column names -> archive column (SI units: s, m, V)
 COLUMN_ALIASES = {
@@ -34,10 +41,15 @@ def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None)
     """Write one run's samples as ``csv``, ``parquet`` or ``mat``; returns the file written."""
     if fmt not in EXPORT_FORMATS:
         raise InputError(f"unknown export format '{fmt}' (choose from {', '.join(EXPORT_FORMATS)})")
-    df = archive.samples(run_id)
     out = Path(out) if out is not None else Path(f"{run_id}.{fmt}")
-    if out.parent and not out.parent.exists():
+    archive.check_output_path(out)
+    if not out.parent.exists():
         raise InputError(f"output directory {out.parent} does not exist")
+    if not out.parent.is_dir():
+        raise InputError(f"cannot write {out}: {out.parent} is not a directory")
+    if out.is_dir():
+        raise InputError(f"cannot write {out}: it is a directory")
+    df = archive.samples(run_id)
     try:
         if fmt == "csv":
             df.to_csv(out, index=False, float_format="%.17g")
@@ -50,12 +62,47 @@ def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None)
             scipy.io.savemat(out, {**{c: df[c].to_numpy() for c in df.columns},
                                    "run_id": run_id, "metadata_json": json.dumps(meta)})
     except OSError as exc:
-        raise InputError(f"cannot write {out}: {exc.strerror}") from None
+        raise InputError(f"cannot write {out}: {exc.strerror or str(exc).strip() or type(exc).__name__}") from None
     return out
 
 
-def read_measurement(path: Path) -> pd.DataFrame:
-    """Read a CSV or ``.mat`` file with named columns into the archive's sample columns."""
+def _plausible_ranges(rig: "RigParams") -> dict[str, tuple[float, float]]:
+    """Per column, the values a measurement of this rig can hold: its limits widened by their span."""
+    def widen(lo: float, hi: float) -> tuple[float, float]:
+        return lo - (hi - lo), hi + (hi - lo)
+
+    y = widen(rig.y_min_m, rig.y_max_m)
+    u = widen(rig.u_min_V, rig.u_max_V)
+    return {"r_m": y, "y_m": y, "x1_m": widen(rig.x1_min_m, rig.x1_max_m), "u_V": u, "u_ff_V": u, "d_V": u}
+
+
+def read_measurement(path: Path, rig: "RigParams | None" = None) -> pd.DataFrame:
+    """Read and check a CSV or ``.mat`` file with named columns, as the archive's sample columns.
+
+    Parameters
+    ----------
+    path : Path
+        The measurement: columns t, r, y, u [, u_ff, d, x1] in s, m, V.
+    rig : RigParams, optional
+        The rig the measurement comes from (default: the default configuration's).  Its
+        sample time and its stroke and input limits (widened by their span) bound what
+        is accepted.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns :data:`SAMPLE_COLUMNS`, time starting at 0.
+
+    Raises
+    ------
+    InputError
+        On anything that is not a plausible, uniformly sampled numeric record of at
+        least :data:`MIN_IMPORT_SAMPLES` samples.
+    """
+    if rig is None:
+        from ..params import load_config
+
+        rig = load_config().rig
     path = Path(path)
     if not path.is_file():
         raise InputError(f"no such file: {path}")
@@ -88,22 +135,44 @@ def read_measurement(path: Path) -> pd.DataFrame:
     missing = [c for c in REQUIRED if c not in df.columns]
     if missing:
         raise InputError(f"{path.name}: missing column(s) {', '.join(missing)} (need t, r, y, u in s, m, V)")
-    try:
-        df = df.astype(float)
-    except (TypeError, ValueError):
-        raise InputError(f"{path.name}: columns must be numeric") from None
+    for c in df.columns:
+        if df[c].dtype.kind == "b":
+            raise InputError(f"{path.name}: column {c} holds booleans, not numbers")
+        if df[c].dtype.kind not in "iuf":
+            raise InputError(f"{path.name}: columns must be numeric (column {c} is not)")
+    df = df.astype(float)
     if len(df) < 2:
         raise InputError(f"{path.name}: needs at least two samples")
+    if len(df) > MAX_RUN_SAMPLES:
+        raise InputError(f"{path.name}: {len(df)} samples, more than the {MAX_RUN_SAMPLES} one run may hold")
     for c in REQUIRED:
         if not np.all(np.isfinite(df[c].to_numpy())):
             raise InputError(f"{path.name}: column {c} has missing or non-finite values")
     t = df["t_s"].to_numpy()
-    dt = np.diff(t)
+    with np.errstate(all="ignore"):
+        dt = np.diff(t)
+    if not np.all(np.isfinite(dt)):
+        raise InputError(f"{path.name}: time values are too large")
     if np.any(dt <= 0):
         raise InputError(f"{path.name}: time must increase strictly")
     Ts = float(np.median(dt))
     if np.max(np.abs(dt - Ts)) > 0.01 * Ts:
         raise InputError(f"{path.name}: samples are not uniformly spaced (Ts ~ {Ts:g} s)")
+    if abs(Ts - rig.Ts_s) > _TS_TOLERANCE * rig.Ts_s:
+        raise InputError(f"{path.name}: sample spacing {Ts:g} s is not the rig's Ts = {rig.Ts_s:g} s (is the time column in seconds?)")
+    if len(df) < MIN_IMPORT_SAMPLES:
+        raise InputError(f"{path.name}: needs at least {MIN_IMPORT_SAMPLES} samples, has {len(df)}")
+    for c, (lo, hi) in _plausible_ranges(rig).items():
+        if c not in df.columns:
+            continue
+        v = df[c].to_numpy()
+        bad = ~np.isnan(v) & ((v < lo) | (v > hi)) if c == "x1_m" else (v < lo) | (v > hi)
+        if c != "x1_m" and c not in REQUIRED and not np.all(np.isfinite(v)):
+            raise InputError(f"{path.name}: column {c} has missing or non-finite values")
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(f"{path.name}: column {c} = {v[i]:g} at row {i + 1} is outside the plausible range "
+                             f"[{lo:g}, {hi:g}] (the rig's limits widened by their span; units are s, m, V)")
     for c in ("u_ff_V", "d_V", "x1_m"):
         if c not in df.columns:
             df[c] = 0.0 if c != "x1_m" else np.nan
@@ -112,12 +181,72 @@ def read_measurement(path: Path) -> pd.DataFrame:
     return df[list(SAMPLE_COLUMNS)]
 
 
-def import_measurement(archive: Archive, path: Path, protocol: str, controller: str, delay_factor: float,
-                       repetition: int | None = None, eval_window_s: tuple[float, float] | None = None,
-                       tau_n_s: float | None = None, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Store a measurement recorded elsewhere as a complete run of driver ``import``.
+def check_eval_window(window: tuple[float | None, float | None] | None, t_s: np.ndarray, Ts_s: float) -> tuple[float, float]:
+    """The evaluation window of an imported record, checked against its time axis.
 
-    The eval window defaults to the whole record.  Returns the index row.
+    Parameters
+    ----------
+    window : (start, stop) or None
+        In seconds from the record's first sample; None (or a None end) means the record's start/end.
+    t_s : numpy.ndarray
+        The record's time axis, starting at 0.
+    Ts_s : float
+        Its sample time.
+
+    Returns
+    -------
+    (float, float)
+        ``start < stop``, finite, inside ``[0, t_end + Ts]`` and holding at least
+        :data:`MIN_IMPORT_SAMPLES` samples.
+
+    Raises
+    ------
+    InputError
+    """
+    end = float(t_s[-1] + Ts_s)
+    start, stop = window if window else (None, None)
+    start = 0.0 if start is None else float(start)
+    stop = end if stop is None else float(stop)
+    if not (np.isfinite(start) and np.isfinite(stop)):
+        raise InputError(f"evaluation window [{start:g}, {stop:g}] s must be finite")
+    if not start < stop:
+        raise InputError(f"evaluation window start {start:g} s must be before its stop {stop:g} s")
+    tol = 1e-9 * max(1.0, end)
+    if start < -tol or stop > end + tol:
+        raise InputError(f"evaluation window [{start:g}, {stop:g}] s is not inside the record [0, {end:g}] s "
+                         "(pass --eval-start/--eval-stop)")
+    n = int(np.count_nonzero((t_s >= start) & (t_s < stop)))
+    if n < MIN_IMPORT_SAMPLES:
+        raise InputError(f"evaluation window [{start:g}, {stop:g}] s holds {n} samples, fewer than {MIN_IMPORT_SAMPLES}")
+    return start, stop
+
+
+def _check_repetition(repetition: Any) -> int:
+    if isinstance(repetition, bool) or not isinstance(repetition, (int, np.integer)) or not 1 <= repetition <= MAX_REPETITIONS:
+        raise InputError(f"repetition must be an integer in 1..{MAX_REPETITIONS}, got {repetition!r}")
+    return int(repetition)
+
+
+def check_import(path: Path, protocol: str, controller: str, delay_factor: float, repetition: int | None = None,
+                 eval_window_s: tuple[float | None, float | None] | None = None, rig: "RigParams | None" = None,
+                 extra: dict[str, Any] | None = None) -> tuple[pd.DataFrame, tuple[float, float]]:
+    """Check everything about an import that does not need the archive, before anything is written.
+
+    Parameters
+    ----------
+    path, protocol, controller, delay_factor, repetition, eval_window_s, extra
+        As for :func:`import_measurement`.
+    rig : RigParams, optional
+        See :func:`read_measurement`.
+
+    Returns
+    -------
+    (pandas.DataFrame, (float, float))
+        The samples and the checked evaluation window.
+
+    Raises
+    ------
+    InputError
     """
     from ..experiments import PROTOCOLS
     from ..design import CONTROLLERS
@@ -130,13 +259,59 @@ def import_measurement(archive: Archive, path: Path, protocol: str, controller: 
         raise InputError(f"unknown controller '{controller}' (choose from {', '.join(CONTROLLERS)})")
     if not np.isfinite(delay_factor) or delay_factor <= 0:
         raise InputError(f"delay factor must be > 0, got {delay_factor:g}")
-    df = read_measurement(path)
+    if repetition is not None:
+        _check_repetition(repetition)
+    seed = (extra or {}).get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED):
+        raise InputError(f"seed must be an integer in 0..{MAX_SEED}, got {seed!r}")
+    df = read_measurement(path, rig)
+    t = df["t_s"].to_numpy()
+    Ts = float(np.median(np.diff(t)))
+    return df, check_eval_window(eval_window_s, t, Ts)
+
+
+def import_measurement(archive: Archive, path: Path, protocol: str, controller: str, delay_factor: float,
+                       repetition: int | None = None, eval_window_s: tuple[float | None, float | None] | None = None,
+                       tau_n_s: float | None = None, extra: dict[str, Any] | None = None,
+                       rig: "RigParams | None" = None) -> dict[str, Any]:
+    """Store a measurement recorded elsewhere as a complete run of driver ``import``.
+
+    Everything is checked (see :func:`check_import`) before anything is written.
+
+    Parameters
+    ----------
+    archive : Archive
+        Where to store it.
+    path : Path
+        CSV or ``.mat`` file (see :func:`read_measurement`).
+    protocol, controller : str
+        The experiment and the controller that ran it.
+    delay_factor : float
+        Delay factor tau/tau_n of the measurement, > 0.
+    repetition : int, optional
+        1..MAX_REPETITIONS; default one more than the archive's imports of this cell.
+    eval_window_s : (start, stop), optional
+        Evaluation window [s]; default (and for a None end) the whole record.
+    tau_n_s : float, optional
+        Nominal delay, to record tau.
+    extra : dict, optional
+        Further metadata (a ``seed`` must lie in 0..MAX_SEED).
+    rig : RigParams, optional
+        Bounds on Ts and on the values (default: the default configuration's rig).
+
+    Returns
+    -------
+    dict
+        The run's index row.
+    """
+    df, (start, stop) = check_import(path, protocol, controller, delay_factor, repetition, eval_window_s, rig, extra)
     if repetition is None:
         have = archive.runs(protocol=protocol, controller=controller, delay_factor=delay_factor, driver="import")
         repetition = int(have["repetition"].max()) + 1 if len(have) else 1
+        if repetition > MAX_REPETITIONS:
+            raise InputError(f"the archive already holds {MAX_REPETITIONS} repetitions of this import; pass --rep")
     t = df["t_s"].to_numpy()
     Ts = float(np.median(np.diff(t)))
-    start, stop = eval_window_s if eval_window_s else (0.0, float(t[-1] + Ts))
     meta = {
         "protocol": protocol, "controller": controller, "delay_factor": float(delay_factor),
         "tau_s": float(delay_factor * tau_n_s) if tau_n_s else float("nan"), "repetition": int(repetition),

@@ -130,7 +130,7 @@ def import_(file: Path = typer.Argument(..., help="CSV or .mat with named column
             archive: Optional[Path] = ARCHIVE_OPT, as_json: bool = typer.Option(False, "--json")) -> None:
     """Bring in a measurement recorded elsewhere as a run of driver 'import'."""
     from .. import model
-    from ..archive.exchange import import_measurement
+    from ..archive.exchange import check_import, import_measurement
     from .common import config
 
     cfg = config()
@@ -138,9 +138,10 @@ def import_(file: Path = typer.Argument(..., help="CSV or .mat with named column
         p = cfg.protocol.tracking if protocol == "tracking" else cfg.protocol.disturbance
         window = (p.start_s, p.start_s + p.horizon_s)
     else:
-        window = (eval_start or 0.0, eval_stop if eval_stop is not None else float("inf"))
+        window = (eval_start, eval_stop)  # a missing end is the record's start or end
+    check_import(file, protocol, controller, delay, repetition, window, cfg.rig)  # before the archive is even created
     row = import_measurement(_open(archive, create=True), file, protocol, controller, delay, repetition, window,
-                             tau_n_s=model.nominal_delay(cfg.plant), extra={"config_digest": cfg.digest()})
+                             tau_n_s=model.nominal_delay(cfg.plant), extra={"config_digest": cfg.digest()}, rig=cfg.rig)
     if as_json:
         emit_json({"run_id": row["run_id"], "samples": row["samples"], "status": row["status"]})
     else:
