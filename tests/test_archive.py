@@ -366,8 +366,9 @@ def test_bulk_message_path_writes_what_the_mcap_writer_writes(chunk_size):
 
 
 def test_killed_between_rename_and_index_row_keeps_the_complete_run(tmp_path, short_cfg, short_ctrls):
-    """The window after the MCAP's rename and before the index row: the MCAP is complete, so it is a run
-    the index lost, not a leftover -- verify reports it and gc refuses rather than delete it."""
+    """The window after the MCAP's rename and before the index row: the run never finished (the index row
+    is the commit), so verify passes and lists an orphan, and list does not show it; but its data are
+    complete, so gc keeps its files. (A SIGKILL mid-run can land here: CI once did.)"""
     root = tmp_path / "a"
     a, _, good = _archive_one(root, short_cfg, short_ctrls["fo"])
     w = a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 1.0, "repetition": 3})
@@ -379,13 +380,12 @@ def test_killed_between_rename_and_index_row_keeps_the_complete_run(tmp_path, sh
     mcap = root / "runs" / f"{w.run_id}.mcap"
     assert mcap.exists()
     rep = open_archive(root).verify()
-    assert not rep.ok and rep.checked == 1 and rep.leftovers == []
-    assert [p["run_id"] for p in rep.problems] == [w.run_id] and "complete run without an index row" in rep.problems[0]["problem"]
+    assert rep.ok and rep.checked == 1 and rep.problems == []
+    assert any(x["file"] == f"runs/{w.run_id}.mcap" and "complete run file without an index row" in x["problem"]
+               for x in rep.leftovers), rep.leftovers
     assert list(open_archive(root).runs()["run_id"]) == [good.run_id]
-    before = sorted(p for p in root.rglob("*") if p.is_file())
-    with pytest.raises(ArchiveError, match="removed nothing"):
-        open_archive(root).gc()
+    before = sorted(p for p in root.rglob("*") if p.is_file() and p.name != ".lock")
+    assert open_archive(root).gc() == []
     res = run_twomass("archive", "gc", "--archive", root)
-    assert res.returncode == 2
-    assert_one_line_error(res.stderr)
-    assert sorted(p for p in root.rglob("*") if p.is_file()) == before and mcap.exists()
+    assert res.returncode == 0, res.stderr
+    assert sorted(p for p in root.rglob("*") if p.is_file() and p.name != ".lock") == before and mcap.exists()

@@ -17,8 +17,11 @@ samples.  A leftover of a killed write is what a writer leaves before its run
 is complete: the temporary ``.partial`` files, and samples or a damaged MCAP
 without an index row.  ``verify`` lists leftovers, ``gc`` removes them (never
 touching a run whose writer is still alive).  A *complete* MCAP without an
-index row is a run the index lost, not a leftover: ``verify`` reports it as a
-problem and ``gc`` refuses to run rather than delete it.
+index row (a writer killed between its rename and the index row) is listed as
+an orphan too -- the run never finished -- but ``gc`` keeps it: it holds
+complete data.  A new archive starts with an empty index, so a missing or
+unreadable index is always damage: ``verify`` reports it, ``gc`` and writers
+refuse to work on it.
 
 Every parquet file is written with page checksums; ``verify`` reads each one
 completely with checksum verification (files written without checksums are
@@ -291,6 +294,11 @@ class Archive:
                 d.mkdir(parents=True, exist_ok=True)
             marker = self.root / MARKER
             if not marker.exists():
+                # A new archive starts with an empty run index, so that a missing index always
+                # means damage (never "no run finished yet"), and the marker comes last.
+                with self._locked():  # a concurrent creator may already have appended a row
+                    if not self.index_path.exists():
+                        _write_parquet_atomic(INDEX_SCHEMA.empty_table(), self.index_path)
                 tmp = self.root / f".{MARKER}.partial"
                 tmp.write_text(json.dumps({"format": FORMAT_VERSION, "created_utc": _utc_now(), "software": f"twomass {__version__}"}))
                 os.replace(tmp, marker)
@@ -553,16 +561,19 @@ class Archive:
 
         rep = VerifyReport()
         index_rel = str(self.index_path.relative_to(self.root))
+        index_ok = True
         try:
             idx = self.index()
         except ArchiveError as exc:
             rep.problems.append({"file": index_rel, "problem": str(exc)})
             idx = INDEX_SCHEMA.empty_table().to_pandas()
+            index_ok = False
         else:
             lost = self._unindexed_without_index()
             if lost:
                 rep.problems.append({"file": index_rel, "problem": f"the run index is missing but runs/ holds {len(lost)} "
                                      "run file(s) (restore it from a backup; gc refuses to run meanwhile)"})
+                index_ok = False
         if self.index_dir.is_dir():
             for p in sorted(self.index_dir.glob("*.parquet")):
                 if p.name == self.index_path.name:
@@ -627,9 +638,15 @@ class Archive:
                     rep.leftovers.append({"file": str(p.relative_to(self.root)), "problem": "leftover temporary file"})
                 continue
             live = self._writer_alive(files)
+            if not index_ok:
+                continue  # without a trustworthy index no run file is a leftover
             if not live and self._complete_orphan(files):
-                rep.problems.append({"run_id": rid, "problem": f"{files['mcap'].relative_to(self.root)}: a complete run without an index row "
-                                     "(the index lost it; gc will not remove it)"})
+                # the writer was killed after the MCAP's rename, before its index row: not a finished run
+                # (the index row is the commit), but complete data, so gc keeps it for the user to inspect
+                for kind, p in files.items():
+                    rep.leftovers.append({"file": str(p.relative_to(self.root)),
+                                          "problem": "orphan: a complete run file without an index row (the writer was killed "
+                                                     "before its index row; gc keeps it)"})
                 continue
             # without an index row and without a complete MCAP a run never finished: its files are leftovers, not damage
             for kind, p in files.items():
@@ -655,8 +672,7 @@ class Archive:
         Raises
         ------
         ArchiveError
-            Removing nothing, if the run index is unreadable, or missing while run files exist,
-            or if a run without an index row has a complete MCAP (a run the index lost, not a leftover).
+            Removing nothing, if the run index is unreadable, or missing while run files exist.
         """
         try:
             self.check_index()
@@ -664,20 +680,13 @@ class Archive:
         except ArchiveError as exc:
             raise ArchiveError(f"gc removed nothing: {exc}") from None
         targets: list[Path] = []
-        kept: list[Path] = []
         for rid, files in sorted(self._run_files().items()):
             if rid in indexed:
                 targets += [p for k, p in files.items() if k in ("partial", "samples_partial")]
-            elif self._writer_alive(files):
-                continue
-            elif self._complete_orphan(files):
-                kept.append(files["mcap"])
+            elif self._writer_alive(files) or self._complete_orphan(files):
+                continue  # being written, or complete data whose index row was never written: kept
             else:
                 targets += list(files.values())
-        if kept:
-            more = f" and {len(kept) - 1} more" if len(kept) > 1 else ""
-            raise ArchiveError(f"gc removed nothing: {kept[0].relative_to(self.root)}{more} is a complete run without an index row, "
-                               f"not a leftover; {_VERIFY_HINT}")
         removed = []
         for p in targets:
             removed.append(str(p.relative_to(self.root)))
