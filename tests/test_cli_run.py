@@ -134,3 +134,19 @@ def test_campaign_then_again_repeats_nothing(cli, small, tmp_path):
     assert all(r.get("skipped") for r in again["runs"])
     assert {r["run_id"] for r in again["runs"]} == {r["run_id"] for r in doc["runs"]}
     assert len(open_archive(tmp_path / "a").runs()) == 12
+
+
+def test_report_and_campaign_refuse_to_write_into_the_archive(cli, small, tmp_path):
+    # `report --out A/index` wrote report files among the index tables (exit 0)
+    a = tmp_path / "a"
+    code, _, err = cli("--config", small, "run", "tracking", "--controller", "fo", "--delay", "1", "--reps", "1", "--archive", a)
+    assert code == 0, err
+    before = {p: p.read_bytes() for p in a.rglob("*") if p.is_file() and p.name != ".lock"}
+    for args in (["report", "--out", a / "index"], ["campaign", "--out", a / "runs" / "report"], ["report", "--out", a / "samples"]):
+        code, out, err = cli("--config", small, *args, "--archive", a)
+        assert code == 2, err
+        assert_one_line_error(err)
+        assert "inside the archive" in err
+    assert {p: p.read_bytes() for p in a.rglob("*") if p.is_file() and p.name != ".lock"} == before
+    code, out, err = cli("archive", "verify", "--archive", a)
+    assert code == 0, err

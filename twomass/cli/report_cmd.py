@@ -75,6 +75,7 @@ def register(app: typer.Typer) -> None:
         cfg = config()
         arch = open_archive(archive, create=run_missing)
         if out is not None:
+            arch.check_output_path(out)  # never into runs/, samples/ or index/
             ensure_out_dir(out, "--out")
         if run_missing:
             fill_missing(cfg, arch, driver="sim")

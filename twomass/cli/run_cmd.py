@@ -114,12 +114,13 @@ def register(app: typer.Typer) -> None:
         if workers < 1:
             raise InputError("--workers must be >= 1")
         check_driver(driver, target)
+        arch = _archive(archive)
         if out is not None:
             from ..outputs import ensure_out_dir
 
+            arch.check_output_path(out)  # never into runs/, samples/ or index/
             ensure_out_dir(out, "--out")
         plans, docs = prepare_campaign(cfg)
-        arch = _archive(archive)
         results = _execute(cfg, plans, docs, arch, driver, target, workers, True, as_json, "campaign runs")
         report = _report_after_campaign(cfg, arch, out, as_json)
         if as_json:
