@@ -239,12 +239,23 @@ class ProtocolParams:
                               f"got {self.seed}")
 
 
+TWIN_FROM_MODEL = {"u_ss_coeffs": "actuator", "k_m": "actuator"}
+"""Keys of ``[sim]`` that default to the model: not given, the twin's actuator is ``[actuator]``'s."""
+
+
 @dataclass(frozen=True)
 class SimParams:
-    """The twin's truth: what the simulated rig really is."""
+    """The twin's truth: what the simulated rig really is.
 
-    u_ss_coeffs: tuple[float, ...] = _f(_length(3), doc="true u_ss polynomial [V, V/m, V/m^2]")
-    k_m: float = _f(_positive, doc="incremental/secant actuator gain ratio [-]")
+    Given nothing but the defaults, the twin *is* the model: ``[sim.plant]``
+    is empty (the twin's mechanics are ``[plant]``) and ``u_ss_coeffs``,
+    ``k_m`` default to ``[actuator]``'s (:data:`TWIN_FROM_MODEL`).  So a
+    calibrated ``--config`` (``[plant]``, ``[actuator]``) makes the twin the
+    calibrated prediction of the rig.
+    """
+
+    u_ss_coeffs: tuple[float, ...] = _f(_length(3), doc="true u_ss polynomial [V, V/m, V/m^2] (default: [actuator])")
+    k_m: float = _f(_positive, doc="incremental/secant actuator gain ratio [-] (default: [actuator])")
     sensor_noise_std_m: float = _f(_nonneg, doc="white noise on y [m]")
     static_friction_N: float = _f(_nonneg, doc="stiction on the active mass [N]")
     coulomb_friction_N: float = _f(_nonneg, doc="sliding friction on the active mass [N]")
@@ -268,6 +279,14 @@ class IdentifyParams:
     gain_transition_s: float = _f(_positive, doc="duration of the k_m step (transition polynomial) [s]")
     gain_hold_s: float = _f(_nonneg, doc="hold before the k_m step [s]")
     gain_record_s: float = _f(_positive, doc="response recorded after the k_m step [s]")
+    fit_max_rel_std: float = _f(_in_range(1e-6, 1.0), doc="refuse a fitted k, eta or k_m less certain than this (relative std) [-]")
+    fit_max_nrmse_pct: float = _f(_in_range(1e-6, 100.0), doc="refuse a calibration whose model misses the record by more (NRMSE) [%]")
+    loop_delay_factor: float = _f(_in_range(0.0, 2.0), doc="added delay tau / tau_n of the closed-loop identification runs [-]")
+    ku_span_fraction: float = _f(_in_range(0.0, 0.5), doc="settled points must reach this fraction of the stroke from each end [-]")
+    validate_from_m: float = _f(doc="start of the validation move [m]")
+    validate_to_m: float = _f(doc="end of the validation move [m]")
+    validate_transition_s: float = _f(_positive, doc="duration of the validation move [s]")
+    validate_record_s: float = _f(_positive, doc="recorded after the validation move [s]")
 
 
 @dataclass(frozen=True)
@@ -409,9 +428,9 @@ def _merge(base: dict[str, Any], over: Mapping[str, Any], path: str = "") -> dic
     out = dict(base)
     for key, value in over.items():
         where = f"{path}{key}"
-        if key not in base:
+        if key not in base and not (path == "sim." and key in TWIN_FROM_MODEL):
             raise ConfigError(f"config: unknown key '{where}'")
-        if isinstance(base[key], dict):
+        if isinstance(base.get(key), dict):
             if not isinstance(value, dict):
                 raise ConfigError(f"config: '{where}' must be a table")
             if where == "sim.plant":  # partial table: keys are checked against [plant]
@@ -518,6 +537,8 @@ def load_config(paths: Iterable[str | Path] = (), overrides: Mapping[str, Any] |
         sources.append(str(p))
     if overrides:
         data = _merge(data, overrides)
+    for key, table in TWIN_FROM_MODEL.items():  # the twin is the model unless [sim] says otherwise
+        data["sim"].setdefault(key, data[table][key])
     cfg = _build(Config, data, "")
     return dataclasses.replace(cfg, sources=tuple(sources))
 

@@ -104,15 +104,18 @@ def eigen(
     driver: str = DRIVER_OPT,
     target: Optional[str] = TARGET_OPT,
     archive: Optional[Path] = ARCHIVE_OPT,
+    out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML to write ([plant] k, eta; other keys kept)."),
     plots: Optional[Path] = PLOTS_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
-    """Open-loop symmetric doublet at mid-stroke; fit omega0 (imaginary part of the pole) and the damping."""
+    """Open-loop symmetric doublet at mid-stroke; fit omega0 and the damping, and calibrate k and eta (m, M held).
+
+    Identify k_u first and pass it with --config: the doublet holds the load with the identified u_ss."""
     from ..identify.eigen import identify_eigen
 
     cfg = config()
     _check_driver(driver, target)
-    d = identify_eigen(cfg, driver, target, archive, plots).to_dict()
+    d = identify_eigen(cfg, driver, target, archive, plots, out=out).to_dict()
     if as_json:
         emit_json(d)
         return
@@ -125,7 +128,19 @@ def eigen(
     if "twin_omega0_rad_s" in d:
         _out(con, f"twin's truth: ω0 = {d['twin_omega0_rad_s']:.4f} rad/s, ζ = {d['twin_zeta']:.5f}")
     _out(con, f"fit: NRMSE {d['nrmse_pct']:.3f} % (fit {d['fit_pct']:.2f} %), residual RMS {d['residual_rms_m'] * 1e6:.2f} µm")
+    if d.get("plant"):
+        _print_plant(con, d["plant"], d.get("twin_plant"))
     _files(con, d)
+
+
+def _print_plant(con, p: dict, twin: dict | None) -> None:
+    _out(con, f"calibrated plant (output error over the record, NRMSE {p['nrmse_pct']:.3f} %): "
+              f"k = {p['k_N_m']:.4f} ± {p['k_std_N_m']:.2g} N/m, η = {p['eta_kg_s']:.4f} ± {p['eta_std_kg_s']:.2g} kg/s "
+              f"-> ω0 = {p['omega0_rad_s']:.4f} rad/s, ζ = {p['zeta']:.5f}")
+    _out(con, "  held: " + ", ".join(f"{k} = {v:g}" for k, v in p["held"].items())
+         + f"; open-loop k_m = {p['k_m_open_loop']:.4f} (cross-check; identify gain fits k_m)")
+    if twin:
+        _out(con, f"  twin's truth: k = {twin['k']:g} N/m, η = {twin['eta']:g} kg/s")
 
 
 @app.command("gain")
@@ -154,6 +169,52 @@ def gain(
     _out(con, f"k_m = {d['k_m']:.5f} ± {d['k_m_std']:.2g}   (model {d['model_k_m']:g})   NRMSE(y) {d['nrmse_y_pct']:.3f} %")
     if "twin_k_m" in d:
         _out(con, f"twin's truth: k_m = {d['twin_k_m']:g} (low-frequency equivalent on the model: {d['twin_k_m_equivalent']:.5f})")
+    _files(con, d)
+
+
+@app.command("all")
+def all_(
+    grid: Optional[str] = typer.Option(None, "--grid", help="ku grid START:STOP:STEP in mm (default [identify] ku_grid_mm)."),
+    driver: str = DRIVER_OPT,
+    target: Optional[str] = TARGET_OPT,
+    archive: Optional[Path] = ARCHIVE_OPT,
+    out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML: [actuator] u_ss_coeffs, k_m and [plant] k, eta."),
+    plots: Optional[Path] = PLOTS_OPT,
+    controller: str = CONTROLLER_OPT,
+    workers: int = typer.Option(1, "--workers", help="Parallel processes for the ku runs (driver sim)."),
+    as_json: bool = JSON_OPT,
+) -> None:
+    """Calibrate the model: ku -> eigen -> gain -> validate, each stage on the model the previous ones calibrated.
+
+    Writes one identified-parameters file (only if every stage can be trusted); then
+    `twomass --config FILE design|campaign` designs for, and predicts, the calibrated rig."""
+    from ..identify.calibrate import identify_all
+    from ..identify.ku import grid_points, parse_grid
+
+    cfg = config()
+    grid_mm = parse_grid(grid) if grid is not None else None
+    n_ku = 2 * len(grid_points(cfg, grid_mm))
+    _check_driver(driver, target)
+    with _progress(not as_json) as bar:
+        task = bar.add_task("identify all: ku", total=n_ku + 3)
+        res = identify_all(cfg, driver, target, archive, out, plots, controller, grid_mm, workers,
+                           on_run=lambda rec: bar.advance(task),
+                           on_stage=lambda name: bar.update(task, description=f"identify all: {name}"))
+    d = res.to_dict()
+    if as_json:
+        emit_json(d)
+        return
+    con = console()
+    p = d["plant"]
+    c = d["u_ss_coeffs"]
+    _out(con, f"identified on driver {d['driver']} ({len(d['runs'])} archived runs):")
+    _out(con, f"  u_ss(x1) = {c[0]:.6g} + {c[1]:.6g} x1 + {c[2]:.6g} x1²  V   ({len(d['stages']['ku']['points'])} steady states)")
+    _out(con, f"  k   = {p['k']:.5g} ± {d['std']['k']:.2g} N/m     η = {p['eta']:.5g} ± {d['std']['eta']:.2g} kg/s   (fitted)")
+    _out(con, f"  k_m = {d['k_m']:.5g} ± {d['std']['k_m']:.2g}   (closed-loop step; open-loop cross-check {d['k_m_open_loop']:.5g})")
+    _out(con, "  held: " + ", ".join(f"{k} = {v:g}" for k, v in d["held"].items()))
+    _out(con, f"  -> ω0 = {d['omega0_rad_s']:.5g} rad/s, ζ = {d['zeta']:.4g}, τn = {d['tau_n_s']:.5g} s")
+    v = d["validate"]
+    _out(con, f"validation run {v['run_id']}: NRMSE y {v['nrmse_y_pct']:.3f} %, u {v['nrmse_u_pct']:.3f} %")
     _files(con, d)
 
 

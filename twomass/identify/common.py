@@ -19,6 +19,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from .. import model
 from ..archive import Archive, resolve_path
 from ..archive import open as open_archive
 from ..design import build_controller
@@ -28,6 +29,9 @@ from ..drivers import check_driver, make_driver, preflight
 from ..drivers.sim import SimSession, Twin
 from ..engine import execute, run_plans
 from ..errors import ConfigError, DriverError, InputError, RunAborted, TwomassError
+from ..design.controller import DiscreteController
+from ..design.feedforward import flatness_feedforward
+from ..experiments import setpoint_plan, transition
 from ..experiments.plan import ExperimentPlan
 from ..params import Config, dumps_toml, load_config
 
@@ -42,6 +46,8 @@ __all__ = [
     "check_driver",
     "run_and_fetch",
     "controller_for",
+    "with_model",
+    "identification_loop_plan",
     "write_identified",
     "utc_stamp",
 ]
@@ -161,6 +167,21 @@ def nrmse_pct(measured: np.ndarray, simulated: np.ndarray) -> float:
     return float(100.0 * np.linalg.norm(m[ok] - s[ok]) / den) if den > 0 else float("nan")
 
 
+def with_model(cfg: Config, plant: Mapping[str, float] | None = None, u_ss_coeffs: Sequence[float] | None = None,
+               k_m: float | None = None) -> Config:
+    """``cfg`` with the model's ``[plant]`` keys and ``[actuator]`` replaced, the twin's truth kept as it was.
+
+    ``[sim.plant]`` overrides ``[plant]``, so a calibrated ``[plant]`` would
+    move the ``sim`` driver's truth too; the truth is frozen (every key written
+    into ``[sim.plant]``) before the model changes.
+    """
+    sim = dataclasses.replace(cfg.sim, plant=dict(vars(cfg.sim_plant)))
+    act = cfg.actuator
+    act = dataclasses.replace(act, u_ss_coeffs=act.u_ss_coeffs if u_ss_coeffs is None else tuple(float(c) for c in u_ss_coeffs),
+                              k_m=act.k_m if k_m is None else float(k_m))
+    return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, **dict(plant or {})), actuator=act, sim=sim)
+
+
 # --------------------------------------------------------------------------- drivers and runs
 
 
@@ -178,6 +199,29 @@ def open_driver(cfg: Config, name: str, target: str | None = None):
 def controller_for(cfg: Config, name: str) -> Controller:
     """Design the controller ``name`` (``fo`` or ``hinf``) the experiment runs with."""
     return build_controller(cfg, name)
+
+
+def identification_loop_plan(cfg: Config, ctrl: Controller, target_m: float, x0: Sequence[float], duration_s: float,
+                             protocol: str, repetition: int, seed: int, transition_s: float, start_s: float,
+                             disc: DiscreteController | None = None, info: dict[str, Any] | None = None) -> ExperimentPlan:
+    """A closed-loop identification run: move ``x0[2] -> target_m`` and hold, feedback only.
+
+    The added delay is ``[identify] loop_delay_factor * tau_n`` (default 0: the
+    holding loop runs without the protocol's communication delay, so it does not
+    depend on the rig being nominal; see :mod:`twomass.identify.ku`).
+    """
+    f = float(cfg.identify.loop_delay_factor)
+    tau_s = f * model.nominal_delay(cfg.plant)
+    lead_s = tau_s if ctrl.flatness_feedforward else 0.0
+    plan = setpoint_plan(cfg, ctrl, target_m, x0, duration_s, protocol, repetition=repetition, seed=seed,
+                         transition_s=transition_s, start_s=start_s + lead_s, disc=disc,
+                         info={**(info or {}), "feedforward_lead_s": lead_s})
+    plan = dataclasses.replace(plan, delay_factor=f, tau_s=tau_s)
+    if ctrl.flatness_feedforward:  # the model's u*, issued tau ahead (C_FO's 2nd degree of freedom)
+        t = plan.t_s
+        ahead = transition(t + lead_s, float(x0[2]), float(target_m), lead_s + start_s, transition_s, n_derivs=3)
+        plan = dataclasses.replace(plan, u_ff_V=flatness_feedforward(cfg.plant, t + lead_s, ahead))
+    return plan
 
 
 def open_or_create(archive: Archive | str | Path | None) -> Archive:
@@ -298,7 +342,8 @@ def write_identified(path: str | Path, updates: Mapping[str, Mapping[str, Any]],
             if not line.startswith("#"):
                 break
             body = line[1:].strip()
-            if body and body != HEADER and not body.startswith(tag):
+            stale = body.startswith("identify ") if stage == "all" else body.startswith(tag)  # all: every stage anew
+            if body and body != HEADER and not stale:
                 kept_comments.append(body)
     for table, values in updates.items():
         data.setdefault(table, {})

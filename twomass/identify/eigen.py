@@ -30,6 +30,14 @@ What is reported, like with like: the model's ``omega0 = 16.346 rad/s`` is the
 sigma^2)`` is given beside it, and ``zeta = sigma / |p|`` is the damping ratio
 (the model's ``zeta0 = 0.514 / 16.354``).  Fit quality: NRMSE of the window
 (``100 ||y - y_fit|| / ||y - mean y||``).
+
+Calibration
+-----------
+The pole is only the start: :func:`twomass.identify.greybox.fit_plant` fits
+``k`` and ``eta`` (``m, M, zeta, Psi, R, g`` held) so that the model's response
+to the plan reproduces the whole record (output error), and ``--out`` writes
+them to ``[plant]`` of the identified-parameters file.  ``omega0`` and
+``zeta`` of the calibrated model are reported beside the oscillation fit's.
 """
 
 from __future__ import annotations
@@ -43,12 +51,13 @@ from numpy.polynomial import polynomial as P
 from scipy.optimize import least_squares
 
 from .. import model
-from ..outputs import ensure_out_dir
+from ..outputs import ensure_out_dir, ensure_out_file
 from ..archive import Archive
 from ..experiments import open_loop_plan
 from ..experiments.plan import ExperimentPlan
 from ..params import Config
-from .common import IdentificationError, Record, jitter_mean, run_and_fetch
+from .common import IdentificationError, Record, jitter_mean, run_and_fetch, utc_stamp, write_identified
+from .greybox import FITTED, HELD, PlantFit, fit_plant, plant_from_pole
 
 __all__ = ["eigen_plan", "OscillationFit", "fit_free_oscillation", "EigenResult", "identify_eigen"]
 
@@ -219,6 +228,9 @@ class EigenResult:
     driver: str
     window_s: tuple[float, float]
     figures: list[Path]
+    plant_fit: PlantFit | None = None
+    twin_plant: dict[str, float] | None = None
+    out: Path | None = None
 
     def to_dict(self) -> dict[str, Any]:
         f = self.fit
@@ -250,6 +262,11 @@ class EigenResult:
         if self.twin_pole is not None:
             tp = self.twin_pole
             d.update({"twin_omega0_rad_s": tp.imag, "twin_zeta": -tp.real / abs(tp)})
+        if self.plant_fit is not None:
+            d["plant"] = self.plant_fit.to_dict()
+        if self.twin_plant is not None:
+            d["twin_plant"] = self.twin_plant
+        d["out"] = None if self.out is None else str(self.out)
         return d
 
 
@@ -266,8 +283,9 @@ def _check_inside(cfg: Config, rec: Record, k0: int) -> None:
 
 def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
                    archive: Archive | str | Path | None = None, plots: str | Path | None = None,
-                   on_run: Callable[[Record], None] | None = None) -> EigenResult:
-    """Run the open-loop doublet and fit the low-damped mode.
+                   on_run: Callable[[Record], None] | None = None, out: str | Path | None = None,
+                   calibrate: bool = True) -> EigenResult:
+    """Run the open-loop doublet, fit the low-damped mode and calibrate ``k``, ``eta``.
 
     Parameters
     ----------
@@ -276,14 +294,21 @@ def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
     driver, target, archive : see :func:`twomass.identify.common.run_and_fetch`.
     plots : path, optional
         Directory for the measured-vs-fitted figure.
+    out : path, optional
+        Identified-parameters TOML: ``[plant] k, eta`` are written (other keys kept).
+    calibrate : bool
+        Run the grey-box fit of ``k`` and ``eta`` (:mod:`twomass.identify.greybox`).
 
     Raises
     ------
     IdentificationError
-        If the load reaches an end stop or no decaying oscillation is found.
+        If the load reaches an end stop, no decaying oscillation is found or the
+        plant fit cannot be trusted (then nothing is written).
     """
     if plots is not None:
         ensure_out_dir(plots, "--plots")
+    if out is not None:
+        ensure_out_file(out, "--out")
     plan = eigen_plan(cfg)
     (rec,) = run_and_fetch(cfg, [plan], None, archive, driver, target, 1, on_run)
     t0 = float(plan.info["fit_start_s"])
@@ -291,6 +316,18 @@ def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
     _check_inside(cfg, rec, k0)
     t, y = rec.t_s[k0:], rec.y_m[k0:]
     fit = fit_free_oscillation(t, y, omega_guess_rad_s=model.omega0(cfg.plant))
+    pf = None
+    if calibrate or out is not None:
+        start = plant_from_pole(cfg.plant, complex(-fit.sigma_1_s, fit.omega_d_rad_s))
+        pf = fit_plant(cfg, plan, rec.y_m, start=start)
+    written = None
+    if out is not None and pf is not None:
+        p = pf.plant
+        notes = [f"{utc_stamp()} driver {driver}{'' if target is None else ' ' + target}, open-loop doublet, run {rec.run_id}: "
+                 f"fitted [plant] k = {p.k:.6g} +- {pf.k_std_N_m:.2g} N/m, eta = {p.eta:.6g} +- {pf.eta_std_kg_s:.2g} kg/s "
+                 f"(output error, NRMSE {pf.nrmse_pct:.3g} %)",
+                 "held (weighed / data sheet / barely visible): " + ", ".join(f"{key} = {getattr(p, key):g}" for key in HELD)]
+        written = write_identified(out, {"plant": {key: getattr(p, key) for key in FITTED}}, "eigen", notes)
     figs: list[Path] = []
     if plots is not None:
         from ..report.figures import overlay
@@ -298,10 +335,15 @@ def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
         yfit = np.full(rec.y_m.size, np.nan)
         yfit[k0:] = _model(fit.params, t - t[0])
         u = jitter_mean(rec.u_V, plan)
-        figs = overlay(rec.t_s, {"y_m": rec.y_m, "u_V": u}, {"y_m": yfit, "u_V": u}, Path(plots), "eigen_fit",
-                       f"Free oscillation: w_d = {fit.omega_d_rad_s:.4f} rad/s, zeta = {fit.zeta:.4f} "
-                       f"(model {model.omega0(cfg.plant):.4f}, {model.zeta0(cfg.plant):.4f})\n"
-                       "S. = fitted oscillation; u = command averaged over one jitter period")
-    twin = model.low_damped_pole(cfg.sim_plant) if driver == "sim" else None
+        sim = pf.y_sim_m if pf is not None else yfit
+        title = (f"Free oscillation: w_d = {fit.omega_d_rad_s:.4f} rad/s, zeta = {fit.zeta:.4f} "
+                 f"(model {model.omega0(cfg.plant):.4f}, {model.zeta0(cfg.plant):.4f})\n")
+        title += (f"S. = calibrated model, k = {pf.plant.k:.2f} N/m, eta = {pf.plant.eta:.2f} kg/s; " if pf is not None
+                  else "S. = fitted oscillation; ") + "u = command averaged over one jitter period"
+        figs = overlay(rec.t_s, {"y_m": rec.y_m, "u_V": u}, {"y_m": sim, "u_V": u}, Path(plots), "eigen_fit", title)
+    on_sim = driver == "sim"
+    twin = model.low_damped_pole(cfg.sim_plant) if on_sim else None
+    twin_plant = {key: getattr(cfg.sim_plant, key) for key in FITTED} if on_sim else None
     return EigenResult(fit=fit, model_pole=model.low_damped_pole(cfg.plant), twin_pole=twin, run_id=rec.run_id,
-                       driver=driver, window_s=(float(t[0]), float(t[-1])), figures=figs)
+                       driver=driver, window_s=(float(t[0]), float(t[-1])), figures=figs, plant_fit=pf,
+                       twin_plant=twin_plant, out=written)

@@ -2,8 +2,11 @@
 
 Experiment (closed loop, protocol ``identify-gain``)
 ----------------------------------------------------
-With the controller (``C_FO`` by default, feedback only: ``u_ff = 0``), hold
-``r = x1_mid - step/2`` for ``[identify] gain_hold_s``, then move by
+With the controller designed for the current model (``C_FO`` by default, with
+its flatness feedforward; on the identification loop of
+:func:`twomass.identify.common.identification_loop_plan`, i.e. without the
+protocol's added delay unless ``[identify] loop_delay_factor`` says otherwise),
+hold ``r = x1_mid - step/2`` for ``[identify] gain_hold_s``, then move by
 ``gain_step_m`` along the transition polynomial of ``gain_transition_s`` and
 record ``gain_record_s``.  Pre-compensation and jitter are part of the command
 as in every run.
@@ -27,6 +30,11 @@ dominated by its damper), so the closed-loop data identify ``k_m / eta``: a
 twin whose ``eta`` differs from the model's yields ``k_m eta_model / eta_twin``,
 which is exactly the adjustment the model needs.  A wrong ``u_ss`` (``k_u``)
 would be absorbed too, so identify ``k_u`` first and pass it with ``--config``.
+With the plant calibrated by ``identify eigen`` (``[plant] k, eta``), the
+data identify ``k_m`` itself (SPEC §6); ``identify all`` runs them in that order.
+
+Refused rather than written: a fit at its bounds, a relative standard deviation
+above ``[identify] fit_max_rel_std`` or an NRMSE above ``fit_max_nrmse_pct``.
 """
 
 from __future__ import annotations
@@ -43,11 +51,10 @@ from ..outputs import ensure_out_dir, ensure_out_file
 from ..archive import Archive
 from ..design.controller import Controller
 from ..errors import InputError
-from ..experiments import setpoint_plan
 from ..experiments.plan import ExperimentPlan
 from ..params import Config, PlantParams
-from .common import (IdentificationError, Record, controller_for, jitter_mean, model_twin, nrmse_pct, run_and_fetch,
-                     simulate, utc_stamp, write_identified)
+from .common import (IdentificationError, Record, controller_for, identification_loop_plan, jitter_mean, model_twin,
+                     nrmse_pct, run_and_fetch, simulate, utc_stamp, write_identified)
 
 __all__ = ["K_M_BOUNDS", "gain_plan", "GainFit", "fit_km", "GainResult", "identify_gain", "low_frequency_gain",
            "equivalent_k_m"]
@@ -82,9 +89,9 @@ def gain_plan(cfg: Config, ctrl: Controller, repetition: int = 1) -> ExperimentP
         raise InputError(f"identify.gain_step_m = {idp.gain_step_m:g} m does not fit inside the stroke")
     duration = idp.gain_hold_s + idp.gain_transition_s + idp.gain_record_s
     info = {"step_m": idp.gain_step_m, "fit_start_s": idp.gain_hold_s}
-    return setpoint_plan(cfg, ctrl, hi, (lo, 0.0, lo, 0.0), duration, "identify-gain", repetition=repetition,
-                         seed=cfg.protocol.seed + repetition, transition_s=idp.gain_transition_s,
-                         start_s=idp.gain_hold_s, info=info)
+    return identification_loop_plan(cfg, ctrl, hi, (lo, 0.0, lo, 0.0), duration, "identify-gain", repetition=repetition,
+                                    seed=cfg.protocol.seed + repetition, transition_s=idp.gain_transition_s,
+                                    start_s=idp.gain_hold_s, info=info)
 
 
 @dataclass(frozen=True)
@@ -155,7 +162,15 @@ def fit_km(cfg: Config, plan: ExperimentPlan, y_meas_m: np.ndarray, fit_start_s:
     r = y[sl] - ys[sl]
     s2 = float(r @ r) / max(1, r.size - 1)
     std = float(np.sqrt(s2 / float(dy @ dy))) if float(dy @ dy) > 0 else float("nan")
-    return GainFit(k_m=km, k_m_std=std, nrmse_y_pct=nrmse_pct(y[sl], ys[sl]), residual_rms_m=float(np.sqrt(np.mean(r**2))),
+    nrmse = nrmse_pct(y[sl], ys[sl])
+    idp = cfg.identify
+    if not (np.isfinite(std) and std <= idp.fit_max_rel_std * km):
+        raise IdentificationError(f"k_m = {km:.4g} is too uncertain (standard deviation {std:.3g} > "
+                                  f"identify.fit_max_rel_std = {idp.fit_max_rel_std:.2%} of it)")
+    if not nrmse <= idp.fit_max_nrmse_pct:
+        raise IdentificationError(f"the model with k_m = {km:.4g} does not reproduce the step (NRMSE {nrmse:.3g} % > "
+                                  f"identify.fit_max_nrmse_pct = {idp.fit_max_nrmse_pct:g} %)")
+    return GainFit(k_m=km, k_m_std=std, nrmse_y_pct=nrmse, residual_rms_m=float(np.sqrt(np.mean(r**2))),
                    y_sim_m=ys, scan=[(float(k), float(j)) for k, j in zip(grid, J)])
 
 

@@ -7,14 +7,18 @@ from ``x0 = [x1_min, 0, x1_min, 0]`` (``"low"``, the paper's ``x_{0,1} = 0``)
 and once from ``x0 = [x1_max, 0, x1_max, 0]`` (``"high"``, the paper's
 ``x_{0,2} = [0.02, 0, 0.02, 0]``), by a controller with integral action
 (``C_FO`` by default: its ``K_PIL`` has the integrator; ``C_inf`` has one as
-well).  The move is the 7th-order transition polynomial of duration
-``[identify] ku_transition_s``, started ``tau_n`` after the record starts so
-that C_FO's flatness feedforward can be issued ``tau_n`` ahead, as in the
-tracking protocol (it vanishes in steady state and only shortens the
-transient).  The pre-compensation and the jitter of Sec. 4 are part of the
-command as in every run.  **One archived run per grid point and side**
-(protocol ``identify-ku``; ``repetition`` numbers the runs, ``info`` holds
-``target_m`` and ``side``), each ``tau_n + ku_transition_s + settle_max_s`` long.
+well), feedback only.  The **holding loop** runs without the protocol's added
+communication delay (``[identify] loop_delay_factor``, default 0: the paper
+adds the delay to the plant model to emulate one): the rig is not yet known,
+and without the delay C_FO keeps PM >= 63 deg and GM >= 5 on rigs with ``k``
+in 170..260 N/m, ``eta`` in 110..280 kg/s and ``k_m`` 12 % off, where with
+``tau_n`` it is down to PM 0.7 deg at ``eta = 110`` (docs/design.md).  The move
+is the 7th-order transition polynomial of duration ``[identify]
+ku_transition_s`` from the start of the record.  The pre-compensation and the
+jitter of Sec. 4 are part of the command as in every run.  **One archived run
+per grid point and side** (protocol ``identify-ku``; ``repetition`` numbers the
+runs, ``info`` holds ``target_m`` and ``side``), each ``ku_transition_s +
+settle_max_s`` long.
 
 Steady state
 ------------
@@ -33,6 +37,11 @@ hysteresis, as in the paper), with the parameter covariance
 from Student's t with ``n - 3`` degrees of freedom.  Then
 ``k_u(x1) = (m + M) g R / (Psi u_ss(x1))`` and the mean of ``k_u^-1`` over the
 stroke, the static pre-compensation of the controllers.
+
+Honest fits only (:func:`check_fit_support`): the fit is refused, and nothing
+is written, when fewer settled points than twice the number of coefficients
+remain, when a confidence interval is not finite, or when the settled points
+do not reach into the lowest and the highest ``ku_span_fraction`` of the stroke.
 """
 
 from __future__ import annotations
@@ -48,19 +57,19 @@ from scipy import stats
 from .. import model
 from ..outputs import ensure_out_dir, ensure_out_file
 from ..archive import Archive
-from ..design import flatness_feedforward
 from ..design.controller import Controller
 from ..errors import InputError
-from ..experiments import setpoint_plan, transition
 from ..experiments.plan import ExperimentPlan
 from ..params import Config
-from .common import IdentificationError, Record, controller_for, open_or_create, run_and_fetch, utc_stamp, write_identified
+from .common import (IdentificationError, Record, controller_for, identification_loop_plan, open_or_create, run_and_fetch,
+                     utc_stamp, write_identified)
 from .steady import SettleCriterion, SteadyState, find_steady_state
 
 __all__ = ["SIDES", "parse_grid", "grid_points", "settle_criterion", "ku_plans", "steady_point", "UssFit", "fit_uss",
-           "KuResult", "identify_ku"]
+           "KuResult", "identify_ku", "check_fit_support", "N_USS_COEFFS"]
 
 SIDES = ("low", "high")
+N_USS_COEFFS = 3  # u_ss(x1) = c0 + c1 x1 + c2 x1^2
 
 
 def parse_grid(text: str) -> tuple[float, float, float]:
@@ -104,8 +113,9 @@ def grid_points(cfg: Config, grid_mm: Sequence[float] | None = None) -> np.ndarr
     if bad.size:
         raise InputError(f"ku grid point {bad[0]:g} mm is outside the stroke: points must lie strictly inside "
                          f"({lo:g}, {hi:g}) mm")
-    if n < 3:
-        raise InputError(f"ku grid {start:g}:{stop:g}:{step:g} mm has {n} point(s); the 2nd-order fit needs at least 3")
+    if 2 * n < 2 * N_USS_COEFFS:  # each point is run from both sides
+        raise InputError(f"ku grid {start:g}:{stop:g}:{step:g} mm has {n} point(s); the 2nd-order fit needs at least "
+                         f"{N_USS_COEFFS} (each run from both ends: {2 * N_USS_COEFFS} steady states)")
     return pts_mm * 1e-3
 
 
@@ -125,25 +135,19 @@ def _side_x0(cfg: Config, side: str) -> tuple[float, float, float, float]:
 def ku_plans(cfg: Config, ctrl: Controller, points_m: Sequence[float]) -> list[ExperimentPlan]:
     """One closed-loop plan per grid point and side (low side first), see the module docstring."""
     idp = cfg.identify
-    tau_n = model.nominal_delay(cfg.plant)
     T = idp.ku_transition_s
     disc = ctrl.discretize(cfg.rig.Ts_s)
-    duration = tau_n + T + idp.settle_max_s
+    duration = T + idp.settle_max_s
     plans = []
     rep = 0
     for side in SIDES:
         x0 = _side_x0(cfg, side)
         for i, target in enumerate(points_m):
             rep += 1
-            info = {"side": side, "grid_index": i, "arrival_s": tau_n + T,
-                    "feedforward_lead_s": tau_n if ctrl.flatness_feedforward else 0.0}
-            plan = setpoint_plan(cfg, ctrl, float(target), x0, duration, "identify-ku", repetition=rep,
-                                 seed=cfg.protocol.seed + rep, transition_s=T, start_s=tau_n, disc=disc, info=info)
-            if ctrl.flatness_feedforward:
-                t = plan.t_s
-                ahead = transition(t + tau_n, x0[2], float(target), tau_n, T, n_derivs=3)
-                plan = dataclasses.replace(plan, u_ff_V=flatness_feedforward(cfg.plant, t + tau_n, ahead))
-            plans.append(plan)
+            info = {"side": side, "grid_index": i, "arrival_s": T}
+            plans.append(identification_loop_plan(cfg, ctrl, float(target), x0, duration, "identify-ku", repetition=rep,
+                                                  seed=cfg.protocol.seed + rep, transition_s=T, start_s=0.0, disc=disc,
+                                                  info=info))
     return plans
 
 
@@ -213,6 +217,31 @@ def fit_uss(x1_m: Sequence[float], u_V: Sequence[float], scale_m: float = 0.02) 
     ci = tuple((float(c - tq * s), float(c + tq * s)) for c, s in zip(coeffs, std))
     return UssFit(coeffs=tuple(float(c) for c in coeffs), std=tuple(float(s) for s in std), ci95=ci,
                   residuals_V=res, residual_rms_V=float(np.sqrt(np.mean(res**2))), dof=dof)
+
+
+def check_fit_support(cfg: Config, x1_m: Sequence[float], fit: UssFit | None = None) -> None:
+    """Refuse a ``u_ss`` fit that the settled points cannot carry (see the module docstring).
+
+    Raises
+    ------
+    IdentificationError
+        Fewer than ``2 * 3`` settled points, settled points that do not reach into
+        the lowest and the highest ``[identify] ku_span_fraction`` of the stroke,
+        or (given ``fit``) a non-finite confidence interval.
+    """
+    x = np.asarray(x1_m, dtype=float)
+    need = 2 * N_USS_COEFFS
+    if x.size < need:
+        raise IdentificationError(f"only {x.size} grid run(s) settled; the {N_USS_COEFFS}-coefficient u_ss fit needs at "
+                                  f"least {need} (raise identify.settle_max_s or widen identify.ku_grid_mm)")
+    lo, hi = cfg.rig.x1_min_m, cfg.rig.x1_max_m
+    reach = cfg.identify.ku_span_fraction * (hi - lo)
+    if not (x.min() <= lo + reach and x.max() >= hi - reach):
+        raise IdentificationError(
+            f"the settled points span {x.min() * 1e3:.2f}..{x.max() * 1e3:.2f} mm; the u_ss fit needs points at or below "
+            f"{(lo + reach) * 1e3:.2f} mm and at or above {(hi - reach) * 1e3:.2f} mm (identify.ku_span_fraction)")
+    if fit is not None and not all(np.isfinite(v) for ci in fit.ci95 for v in ci):
+        raise IdentificationError("the u_ss fit has a non-finite confidence interval (collinear or too few distinct points)")
 
 
 @dataclass(frozen=True)
@@ -353,7 +382,9 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
             f"no grid point settled within identify.settle_max_s = {idp.settle_max_s:g} s (criterion: "
             f"{crit.window_samples * crit.Ts_s:.3f} s window, {idp.settle_tolerance_m:g} m, {idp.settle_tolerance_V:g} V)")
     x1 = np.array([p["x1_m"] for p in points])
+    check_fit_support(cfg, x1)
     fit = fit_uss(x1, [p["u_ss_V"] for p in points], scale_m=cfg.rig.x1_max_m - cfg.rig.x1_min_m)
+    check_fit_support(cfg, x1, fit)
     for p, r in zip(points, fit.residuals_V):
         p["residual_V"] = float(r)
     lo, hi = cfg.rig.x1_min_m, cfg.rig.x1_max_m

@@ -28,13 +28,35 @@ import numpy as np
 from ..outputs import ensure_out_dir
 from ..archive import Archive, resolve_path
 from ..archive import open as open_archive
-from ..design.controller import DiscreteController
-from ..errors import ArchiveError
+from ..design.controller import Controller, DiscreteController
+from ..errors import ArchiveError, InputError
 from ..experiments.plan import ExperimentPlan
 from ..params import Config
-from .common import jitter_mean, model_twin, nrmse_pct, simulate
+from .common import identification_loop_plan, jitter_mean, model_twin, nrmse_pct, simulate
 
-__all__ = ["plan_from_run", "ValidationResult", "validate_run"]
+__all__ = ["plan_from_run", "ValidationResult", "validate_run", "validation_plan", "VALIDATION_PROTOCOL"]
+
+VALIDATION_PROTOCOL = "identify-validate"
+
+
+def validation_plan(cfg: Config, ctrl: Controller, repetition: int = 1) -> ExperimentPlan:
+    """A fresh closed-loop move that no fit has seen: ``[identify] validate_from_m -> validate_to_m``.
+
+    It runs on the identification loop (:func:`~twomass.identify.common.identification_loop_plan`)
+    with the controller designed for the calibrated model, crosses most of the
+    stroke (so ``k_u(x1)`` varies along it) and holds for ``validate_record_s``.
+    """
+    idp = cfg.identify
+    lo, hi = cfg.rig.x1_min_m, cfg.rig.x1_max_m
+    for key, v in (("validate_from_m", idp.validate_from_m), ("validate_to_m", idp.validate_to_m)):
+        if not lo < v < hi:
+            raise InputError(f"identify.{key} = {v:g} m must lie strictly inside the stroke ({lo:g}, {hi:g}) m")
+    a = idp.validate_from_m
+    duration = idp.validate_transition_s + idp.validate_record_s
+    return identification_loop_plan(cfg, ctrl, idp.validate_to_m, (a, 0.0, a, 0.0), duration, VALIDATION_PROTOCOL,
+                                    repetition=repetition, seed=cfg.protocol.seed + repetition,
+                                    transition_s=idp.validate_transition_s, start_s=0.0,
+                                    info={"from_m": a, "to_m": idp.validate_to_m})
 
 
 def _controller(att: dict[str, bytes], run_id: str) -> DiscreteController | None:
