@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
+from typing import Annotated
 
 import typer
 
@@ -14,9 +14,13 @@ def print_report(rep) -> None:
     from ..report.render import to_rich
 
     con = console()
-    con.print(to_rich(rep.cells, compare_paper=getattr(rep, "_compare_paper", False)))
+    compare = None if rep.compare_archive is None else str(rep.compare_archive)
+    con.print(to_rich(rep.cells, compare_paper=rep.compare_paper, compare=compare))
     con.print(f"runs from driver source '{rep.source}', configuration {rep.config_digest}; "
               f"{len(rep.evaluation.evaluated)} run(s) evaluated now")
+    if compare is not None:
+        n = len(rep.compare_evaluation.evaluated) if rep.compare_evaluation is not None else 0
+        con.print(f"compared with {compare}: runs from driver source '{rep.compare_source}', {n} run(s) evaluated there now")
     if rep.missing:
         con.print(f"{len(rep.missing)} cell group(s) missing; these commands would fill them:")
         for c in rep.commands:
@@ -25,17 +29,19 @@ def print_report(rep) -> None:
         con.print(f"note: {n}")
     for p in rep.problems:
         con.print(f"skipped damaged run {p['run_id']}: {p['problem']}")
+    for p in rep.compare_problems:
+        con.print(f"skipped damaged run {p['run_id']} of the compare archive: {p['problem']}")
     con.print(f"report written to {rep.out_dir} ({len(rep.files)} files; open {Path(rep.out_dir) / 'index.html'})")
 
 
 def register(app: typer.Typer) -> None:
     @app.command("evaluate")
     def evaluate(
-        run_ids: Optional[List[str]] = typer.Argument(None, help="Runs to evaluate (default with --all: every complete run)."),
-        all_: bool = typer.Option(False, "--all", help="Evaluate every complete run that is missing or stale."),
-        force: bool = typer.Option(False, "--force", help="Recompute even up-to-date metrics."),
-        archive: Optional[Path] = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive)."),
-        as_json: bool = typer.Option(False, "--json"),
+        run_ids: Annotated[list[str] | None, typer.Argument(help="Runs to evaluate (default with --all: every complete run).")] = None,
+        all_: Annotated[bool, typer.Option("--all", help="Evaluate every complete run that is missing or stale.")] = False,
+        force: Annotated[bool, typer.Option("--force", help="Recompute even up-to-date metrics.")] = False,
+        archive: Annotated[Path | None, typer.Option("--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")] = None,
+        as_json: Annotated[bool, typer.Option("--json")] = False,
     ) -> None:
         """Compute e_RMS, |e_max| and |u_max| of archived runs into the archive's metrics table (idempotent)."""
         from ..archive import open as open_archive
@@ -57,30 +63,38 @@ def register(app: typer.Typer) -> None:
 
     @app.command("report")
     def report(
-        archive: Optional[Path] = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive)."),
-        out: Optional[Path] = typer.Option(None, "--out", help="Report directory (default <archive>/report)."),
-        compare_paper: bool = typer.Option(False, "--compare-paper", help="Put the paper's measured values beside each cell."),
-        driver: str = typer.Option("auto", "--driver", help="Runs of: auto (measured if any, else sim), sim, rig, import, measured, any."),
-        any_config: bool = typer.Option(False, "--any-config", help="Include runs made with other configurations."),
-        run_missing: bool = typer.Option(False, "--run-missing", help="Run the experiments of missing cells first (driver sim)."),
-        as_json: bool = typer.Option(False, "--json"),
+        archive: Annotated[Path | None, typer.Option("--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")] = None,
+        out: Annotated[Path | None, typer.Option("--out", help="Report directory (default <archive>/report).")] = None,
+        compare_paper: Annotated[bool, typer.Option("--compare-paper", help="Put the paper's measured values beside each cell.")] = False,
+        compare_archive: Annotated[Path | None, typer.Option(
+            "--compare-archive", metavar="DIR",
+            help="Put another archive's value of each cell beside it, with rel_diff = (this - other) / other, "
+                 "and overlay its runs ('P.') in the time responses (its driver: auto; nothing is written into it).")] = None,
+        driver: Annotated[str, typer.Option("--driver", help="Runs of: auto (measured if any, else sim), sim, rig, import, measured, any.")] = "auto",
+        any_config: Annotated[bool, typer.Option("--any-config", help="Include runs made with other configurations.")] = False,
+        run_missing: Annotated[bool, typer.Option("--run-missing", help="Run the experiments of missing cells first (driver sim).")] = False,
+        as_json: Annotated[bool, typer.Option("--json")] = False,
     ) -> None:
-        """Evaluate what is missing; write the comparison table (terminal, Markdown, LaTeX, CSV, JSON), the figures and index pages."""
+        """Evaluate what is missing; write the comparison table (terminal, Markdown, LaTeX, CSV, JSON), the figures and index pages.
+
+        --compare-archive DIR puts a second archive's cells beside these (same --config and --any-config, its driver
+        chosen by auto) with rel_diff = (this - other) / other, in every format, and overlays its runs in the figures.
+        """
         from ..archive import open as open_archive
         from ..campaign import fill_missing
-        from ..report.build import build_report
-
         from ..outputs import ensure_out_dir
+        from ..report.build import build_report, open_compare_archive
 
         cfg = config()
         arch = open_archive(archive, create=run_missing)
+        other = open_compare_archive(arch, compare_archive, out) if compare_archive is not None else None  # checked before any work
         if out is not None:
             arch.check_output_path(out)  # never into runs/, samples/ or index/
             ensure_out_dir(out, "--out")
         if run_missing:
             fill_missing(cfg, arch, driver="sim")
-        rep = build_report(cfg, arch, out, compare_paper=compare_paper, driver=driver, any_config=any_config)
-        rep._compare_paper = compare_paper
+        rep = build_report(cfg, arch, out, compare_paper=compare_paper, driver=driver, any_config=any_config,
+                           compare_archive=other)
         if as_json:
             emit_json(rep.to_dict())
         else:

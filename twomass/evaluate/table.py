@@ -5,12 +5,18 @@ is the mean over the repetitions (with n, the spread and the run ids behind
 it).  For each experiment and metric the best of its cells (both controllers,
 all delays; smaller is better for every metric) is marked ``best`` and the
 worst ``worst``, as the paper colours them green and orange.
+
+A second archive's table can be put beside this one (``twomass report
+--compare-archive DIR``): :func:`attach_compare` gives every cell a
+:class:`CompareValue` with that archive's mean and n for the same cell and the
+relative difference ``rel_diff = (mean - compare_mean) / compare_mean`` (None
+when either mean is missing or the compare mean is 0).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Iterable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -18,12 +24,40 @@ import pandas as pd
 from ..paper import PAPER_TABLE2, PAPER_TABLE2_DELAY_FACTORS
 from .metrics import METRICS
 
-__all__ = ["Cell", "comparison_table", "missing_cells", "fill_commands", "EXPERIMENTS", "CONTROLLER_ORDER", "METRIC_LABELS",
-           "paper_value"]
+__all__ = [
+    "CONTROLLER_ORDER",
+    "EXPERIMENTS",
+    "METRIC_LABELS",
+    "Cell",
+    "CompareValue",
+    "attach_compare",
+    "comparison_table",
+    "fill_commands",
+    "missing_cells",
+    "paper_value",
+    "relative_difference",
+]
 
 EXPERIMENTS = ("disturbance", "tracking")
 CONTROLLER_ORDER = ("hinf", "fo")  # the paper lists C_inf first
 METRIC_LABELS = {"e_rms_mm": ("e_RMS", "mm"), "e_max_mm": ("|e_max|", "mm"), "u_max_V": ("|u_max|", "V")}
+
+
+@dataclass
+class CompareValue:
+    """The compare archive's value of a cell.
+
+    ``mean`` and ``n``: that archive's mean over its runs of the cell and how
+    many there are (``None`` and 0 if it has none); ``std`` and ``run_ids`` as in
+    :class:`Cell`; ``rel_diff = (cell mean - compare mean) / compare mean``
+    (None when either mean is missing or the compare mean is 0).
+    """
+
+    mean: float | None
+    n: int
+    rel_diff: float | None
+    std: float | None = None
+    run_ids: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -40,9 +74,14 @@ class Cell:
     run_ids: list[str] = field(default_factory=list)
     mark: str | None = None
     paper: float | None = None
+    compare: CompareValue | None = None
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The cell as plain data; ``compare`` only when a compare archive was attached."""
+        d = asdict(self)
+        if self.compare is None:
+            del d["compare"]
+        return d
 
 
 def paper_value(experiment: str, controller: str, metric: str, delay_factor: float) -> float | None:
@@ -94,6 +133,28 @@ def _mark(cells: list[Cell]) -> None:
         if best is not worst:
             best.mark = "best"
             worst.mark = "worst"
+
+
+def relative_difference(value: float | None, reference: float | None) -> float | None:
+    """``(value - reference) / reference``; None if either is missing or not finite, or ``reference`` is 0."""
+    if value is None or reference is None or not (np.isfinite(value) and np.isfinite(reference)) or reference == 0:
+        return None
+    return float((value - reference) / reference)
+
+
+def attach_compare(cells: Iterable[Cell], compare_cells: Iterable[Cell]) -> None:
+    """Give every cell the same cell of another table (experiment, controller, metric, delay factor) as ``compare``.
+
+    A cell the other table lacks, or has no runs for, gets ``CompareValue(None, 0, None)``.
+    """
+    by = {(c.experiment, c.controller, c.metric, round(c.delay_factor, 9)): c for c in compare_cells}
+    for c in cells:
+        o = by.get((c.experiment, c.controller, c.metric, round(c.delay_factor, 9)))
+        if o is None or o.mean is None:
+            c.compare = CompareValue(mean=None, n=0, rel_diff=None)
+        else:
+            c.compare = CompareValue(mean=o.mean, n=o.n, rel_diff=relative_difference(c.mean, o.mean), std=o.std,
+                                     run_ids=list(o.run_ids))
 
 
 def missing_cells(cells: Iterable[Cell]) -> list[tuple[str, str, float]]:

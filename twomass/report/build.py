@@ -5,6 +5,17 @@ protocols made with the current configuration (its digest), from the measured
 drivers (``rig``, ``import``) if the archive holds any, else from ``sim``;
 ``--driver`` chooses explicitly.  Figures overlay measured ('M.') and
 simulated ('S.') runs of the same experiment where both exist.
+
+``--compare-archive DIR`` (``build_report(..., compare_archive=DIR)``) puts a
+second archive's table beside this one: its runs are chosen by the same rules
+(the current configuration's digest, the same ``--any-config``) with the driver
+source chosen by "auto" (measured drivers if it holds any, else sim) whatever
+``--driver`` says; what is missing in its metrics is evaluated, but no report
+file is written into it.  Every cell then carries ``compare`` (the other
+archive's mean, n, spread and run ids) and
+``rel_diff = (mean - compare_mean) / compare_mean`` (None where either cell has
+no runs or the compare mean is 0), in every output format; the time-response
+figures draw its runs as a third series, 'P.' (dash-dotted).
 """
 
 from __future__ import annotations
@@ -12,27 +23,45 @@ from __future__ import annotations
 import base64
 import html
 import json
+import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
 
 from .. import __version__
-from ..archive import Archive
+from ..archive import Archive, open_archive
 from ..design import CONTROLLERS, build_controller
 from ..errors import ArchiveError, InputError
 from ..evaluate.evaluation import Evaluation, evaluate_archive
-from ..evaluate.table import EXPERIMENTS, Cell, comparison_table, fill_commands, missing_cells
+from ..evaluate.table import (
+    EXPERIMENTS,
+    Cell,
+    attach_compare,
+    comparison_table,
+    fill_commands,
+    missing_cells,
+)
 from ..params import Config
 from . import render
 
-__all__ = ["Report", "build_report", "select_runs", "MEASURED_DRIVERS", "DRIVER_CHOICES"]
+__all__ = [
+    "COMPARE_PREFIX",
+    "DRIVER_CHOICES",
+    "MEASURED_DRIVERS",
+    "Report",
+    "build_report",
+    "open_compare_archive",
+    "select_runs",
+]
 
 MEASURED_DRIVERS = ("rig", "import")
 DRIVER_CHOICES = ("auto", "sim", "rig", "import", "measured", "any")
+COMPARE_PREFIX = "P. "  # legend prefix of the compare archive's runs in the time-response figures
+COMPARE_STYLE = "-."
 
 
 @dataclass
@@ -50,8 +79,27 @@ class Report:
     archive: Path
     config_digest: str
     notes: list[str] = field(default_factory=list)
+    compare_paper: bool = False
+    compare_archive: Path | None = None
+    compare_source: str | None = None
+    compare_missing: list[tuple[str, str, float]] = field(default_factory=list)
+    compare_problems: list[dict[str, str]] = field(default_factory=list)
+    compare_evaluation: Evaluation | None = None
 
     def to_dict(self) -> dict:
+        """The report as plain data.  ``compare_archive`` is the compare archive's path or None; with one,
+        every cell has ``compare`` (see :class:`twomass.evaluate.table.CompareValue`) and ``comparison``
+        describes the other archive (its driver source, what was evaluated, missing or skipped there)."""
+        comparison = None
+        if self.compare_archive is not None:
+            comparison = {
+                "archive": str(self.compare_archive),
+                "source": self.compare_source,
+                "rel_diff": render.REL_DIFF_DEFINITION,
+                "missing": [{"experiment": e, "controller": c, "delay_factor": f} for e, c, f in self.compare_missing],
+                "problems": self.compare_problems,
+                "evaluated": self.compare_evaluation.evaluated if self.compare_evaluation is not None else [],
+            }
         return {
             "cells": [c.to_dict() for c in self.cells],
             "files": self.files,
@@ -64,6 +112,8 @@ class Report:
             "out_dir": str(self.out_dir),
             "config_digest": self.config_digest,
             "notes": self.notes,
+            "compare_archive": None if self.compare_archive is None else str(self.compare_archive),
+            "comparison": comparison,
         }
 
 
@@ -92,6 +142,55 @@ def select_runs(metrics: pd.DataFrame, cfg: Config, drivers: tuple[str, ...] | N
     return m.reset_index(drop=True)
 
 
+def open_compare_archive(archive: Archive, compare: Archive | str | Path, out_dir: str | Path | None = None) -> Archive:
+    """Open the archive given with ``--compare-archive`` and check it before any work is done.
+
+    Raises
+    ------
+    ArchiveError
+        If ``compare`` does not exist or is not a twomass archive.
+    InputError
+        If it is the same directory as ``archive``, or the report directory (``out_dir``, default
+        ``<archive>/report``) lies inside it: no report file is ever written into the compare archive.
+    """
+    if isinstance(compare, Archive):
+        other = compare
+    else:
+        if str(compare).strip() == "":
+            raise InputError("--compare-archive must name an archive directory, got an empty path")
+        try:
+            other = open_archive(Path(compare))
+        except ArchiveError as exc:
+            raise ArchiveError(f"compare archive: {exc}") from None
+    a, b = archive.root.resolve(strict=False), other.root.resolve(strict=False)
+    same = a == b
+    if not same:
+        try:
+            same = os.path.samefile(archive.root, other.root)
+        except OSError:
+            same = False
+    if same:
+        raise InputError(f"--compare-archive {other.root} is the same archive as --archive {archive.root}; "
+                         "compare two different archives (e.g. a copy)")
+    out = Path(out_dir) if out_dir is not None else archive.root / "report"
+    target = out.expanduser().resolve(strict=False)
+    if target == b or b in target.parents:
+        raise InputError(f"refusing to write the report to {out}: it is inside the compare archive {other.root}")
+    return other
+
+
+def _evaluated_metrics(archive: Archive) -> tuple[Evaluation, pd.DataFrame]:
+    """Evaluate what is missing or stale; the metrics of complete runs that were not skipped as damaged."""
+    from ..evaluate.evaluation import metrics_table
+
+    ev = evaluate_archive(archive)
+    all_metrics = metrics_table(archive)
+    if not all_metrics.empty:
+        ok = set(archive.runs(status="complete")["run_id"]) - {p["run_id"] for p in ev.skipped}
+        all_metrics = all_metrics[all_metrics["run_id"].isin(ok)]
+    return ev, all_metrics
+
+
 def _png_data_uri(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
 
@@ -111,22 +210,43 @@ def _series(archive: Archive, rows: pd.DataFrame, label: str, style: str, color:
     return d
 
 
-def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drivers: tuple[str, ...] | None, out: Path) -> tuple[list[Path], list[str]]:
-    """Time-response figures from archived runs; returns files and the run ids they show."""
+def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drivers: tuple[str, ...] | None, out: Path,
+                 compare: tuple[Archive, pd.DataFrame, tuple[str, ...] | None] | None = None) -> tuple[list[Path], list[str]]:
+    """Time-response figures from archived runs; returns files and the run ids they show.
+
+    ``compare``: (archive, its metrics, its drivers) of a compare archive, whose runs are drawn
+    dash-dotted with the prefix 'P.' beside this archive's ('M.'/'S.').
+    """
     from .figures import COLORS, time_responses
 
     files: list[Path] = []
     shown: list[str] = []
-    if all_metrics.empty:
+
+    def current(df: pd.DataFrame) -> pd.DataFrame:
+        return df[(df["config_digest"] == cfg.digest()) | (df["driver"] == "import")]
+
+    sources: list[tuple[Archive, str, str, pd.DataFrame]] = []
+    if not all_metrics.empty:
+        m = current(all_metrics)
+        measured = m[m["driver"].isin(MEASURED_DRIVERS)]
+        simulated = m[m["driver"] == "sim"]
+        pool = m if drivers is None else m[m["driver"].isin(drivers)]
+        if not measured.empty and not simulated.empty:
+            sources = [(archive, "M. ", "-", measured), (archive, "S. ", "--", simulated)]  # as in the paper's figures
+        else:
+            prefix = ""
+            if compare is not None and not pool.empty:  # beside 'P.' this archive's series need a name too
+                prefix = "M. " if pool["driver"].isin(MEASURED_DRIVERS).all() else "S. " if (pool["driver"] == "sim").all() else "A. "
+            sources = [(archive, prefix, "-", pool)]
+    if compare is not None and not compare[1].empty:
+        c_arch, c_metrics, c_drivers = compare
+        cm = current(c_metrics)
+        if c_drivers is not None:
+            cm = cm[cm["driver"].isin(c_drivers)]
+        sources.append((c_arch, COMPARE_PREFIX, COMPARE_STYLE, cm))
+    if not sources:
         return files, shown
-    m = all_metrics[(all_metrics["config_digest"] == cfg.digest()) | (all_metrics["driver"] == "import")]
-    measured = m[m["driver"].isin(MEASURED_DRIVERS)]
-    simulated = m[m["driver"] == "sim"]
-    pool = m if drivers is None else m[m["driver"].isin(drivers)]
-    if not measured.empty and not simulated.empty:
-        sources = [("M. ", "-", measured), ("S. ", "--", simulated)]  # as in the paper's figures
-    else:
-        sources = [("", "-", pool)]
+    note = f"\n({COMPARE_PREFIX.strip()}: compare archive {compare[0].root.name})" if compare is not None else ""
     names = {"fo": "C_FO", "hinf": "C∞"}
 
     def pick(df, proto, ctrl, f):
@@ -134,51 +254,57 @@ def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drive
 
     # disturbance responses at tau_n, both controllers
     series = []
-    for prefix, style, df in sources:
+    for src, prefix, style, df in sources:
         for ctrl in CONTROLLERS:
-            s = _series(archive, pick(df, "disturbance", ctrl, 1.0), f"{prefix}{names[ctrl]}", style, COLORS[ctrl], 0)
+            s = _series(src, pick(df, "disturbance", ctrl, 1.0), f"{prefix}{names[ctrl]}", style, COLORS[ctrl], 0)
             if s:
                 series.append(s)
     if series:
         dp = cfg.protocol.disturbance
-        files += time_responses(series, out, "disturbance_response", "Input disturbance responses at τ = τn", "y",
+        files += time_responses(series, out, "disturbance_response", "Input disturbance responses at τ = τn" + note, "y",
                                 (max(0.0, dp.start_s - 1.0), min(dp.start_s + 10.0, dp.start_s + dp.horizon_s)))
         shown += [s["run_id"] for s in series]
     # set-point responses and control signals: top C_inf, bottom C_FO; one line per delay
     series = []
     palette = ["tab:green", "tab:blue", "tab:purple", "tab:brown", "tab:olive"]
-    for prefix, style, df in sources:
+    for src, prefix, style, df in sources:
         for panel, ctrl in enumerate(("hinf", "fo")):
             for i, f in enumerate(cfg.protocol.delay_factors):
-                s = _series(archive, pick(df, "tracking", ctrl, f), f"{prefix}τ = {f:g}τn", style, palette[i % len(palette)],
+                s = _series(src, pick(df, "tracking", ctrl, f), f"{prefix}τ = {f:g}τn", style, palette[i % len(palette)],
                             panel, f"set-point change with {names[ctrl]}")
                 if s:
                     series.append(s)
     if series:
         tp = cfg.protocol.tracking
         window = (max(0.0, tp.start_s - 0.5), tp.start_s + tp.transition_s + 4.0)
-        files += time_responses(series, out, "setpoint_response", "Set-point responses (top: C∞, bottom: C_FO)", "y", window)
-        files += time_responses(series, out, "setpoint_control", "Control signals of the set-point responses", "u", window)
+        files += time_responses(series, out, "setpoint_response", "Set-point responses (top: C∞, bottom: C_FO)" + note, "y", window)
+        files += time_responses(series, out, "setpoint_control", "Control signals of the set-point responses" + note, "u", window)
         shown += [s["run_id"] for s in series]
     return files, sorted(set(shown))
 
 
 def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, compare_paper: bool = False,
-                 driver: str = "auto", any_config: bool = False, figures: bool = True) -> Report:
+                 driver: str = "auto", any_config: bool = False, figures: bool = True,
+                 compare_archive: Archive | str | Path | None = None) -> Report:
     """Evaluate missing/stale runs, then write the table (terminal-ready cells, Markdown, LaTeX, CSV, JSON),
-    the figures and ``index.md`` / ``index.html`` into ``out_dir`` (default ``<archive>/report``)."""
+    the figures and ``index.md`` / ``index.html`` into ``out_dir`` (default ``<archive>/report``).
+
+    ``compare_archive``: a second archive (path or :class:`Archive`) whose table is put beside this one.
+    Its runs follow the same rules (``cfg``'s digest, ``any_config``) with the driver source "auto"
+    (measured if it has any, else sim), independent of ``driver``; its missing metrics are evaluated, but
+    nothing else is written into it.  Each cell gets ``compare = CompareValue(mean, n, rel_diff, std,
+    run_ids)`` with ``rel_diff = (mean - compare.mean) / compare.mean`` (None if either has no runs or
+    the compare mean is 0), shown in every format, and the figures overlay its runs as 'P.'.  A missing
+    compare archive, a directory that is not an archive, the same directory as ``archive`` or a report
+    directory inside it raise :class:`ArchiveError` / :class:`InputError` before anything is done.
+    """
+    cmp_arch = open_compare_archive(archive, compare_archive, out_dir) if compare_archive is not None else None
     out = Path(out_dir) if out_dir is not None else archive.root / "report"
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"cannot create the report directory {out}: {exc.strerror}") from None
-    ev = evaluate_archive(archive)
-    from ..evaluate.evaluation import metrics_table
-
-    all_metrics = metrics_table(archive)
-    if not all_metrics.empty:
-        ok = set(archive.runs(status="complete")["run_id"]) - {p["run_id"] for p in ev.skipped}
-        all_metrics = all_metrics[all_metrics["run_id"].isin(ok)]
+    ev, all_metrics = _evaluated_metrics(archive)
     source, drivers = _drivers_for(driver, all_metrics)
     sel = select_runs(all_metrics, cfg, drivers, any_config)
     cells = comparison_table(sel, cfg.protocol.delay_factors)
@@ -193,12 +319,35 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
             notes.append(f"{len(other)} evaluated runs exist but none with this configuration ({cfg.digest()}) and "
                          f"driver source '{source}'; use --any-config or the --config they were made with")
     problems = [p for p in ev.skipped if not p["problem"].startswith("status ")]
+    label = None
+    cmp_ev = None
+    cmp_source = None
+    cmp_missing: list[tuple[str, str, float]] = []
+    cmp_problems: list[dict[str, str]] = []
+    cmp_sel = pd.DataFrame()
+    cmp_fig = None
+    if cmp_arch is not None:
+        label = str(cmp_arch.root)
+        cmp_ev, cmp_metrics = _evaluated_metrics(cmp_arch)
+        cmp_source, cmp_drivers = _drivers_for("auto", cmp_metrics)
+        cmp_sel = select_runs(cmp_metrics, cfg, cmp_drivers, any_config)
+        cmp_cells = comparison_table(cmp_sel, cfg.protocol.delay_factors)
+        attach_compare(cells, cmp_cells)
+        cmp_missing = missing_cells(cmp_cells)
+        cmp_problems = [p for p in cmp_ev.skipped if not p["problem"].startswith("status ")]
+        cmp_fig = (cmp_arch, cmp_metrics, cmp_drivers)
+        if cmp_missing:
+            notes.append(f"the compare archive {cmp_arch.root} (driver source '{cmp_source}', configuration {cfg.digest()}) has no runs for "
+                         + ", ".join(f"{e} {c} {f:g}τn" for e, c, f in cmp_missing))
+        if not cmp_metrics.empty and cmp_sel.empty and not cmp_metrics[cmp_metrics["protocol"].isin(EXPERIMENTS)].empty:
+            notes.append(f"the compare archive has evaluated runs but none with this configuration ({cfg.digest()}); "
+                         "use --any-config or the --config they were made with")
     files: list[Path] = []
     tables = {
-        "table.md": render.to_markdown(cells, compare_paper),
-        "table.tex": render.to_latex(cells, compare_paper),
-        "table_standalone.tex": render.to_latex_document(cells, compare_paper),
-        "table.csv": render.to_csv(cells),
+        "table.md": render.to_markdown(cells, compare_paper, label),
+        "table.tex": render.to_latex(cells, compare_paper, label),
+        "table_standalone.tex": render.to_latex_document(cells, compare_paper, label),
+        "table.csv": render.to_csv(cells, label),
         "table.json": render.to_json(cells),
     }
     for name, text in tables.items():
@@ -213,16 +362,23 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
 
         ctrls = {n: build_controller(cfg, n) for n in CONTROLLERS}
         figs += design_figures(cfg, ctrls, out, {"fo": printed_c_fo(), "hinf": -printed_c_inf()[1]})
-        rf, shown = _run_figures(cfg, archive, all_metrics, drivers, out)
+        rf, shown = _run_figures(cfg, archive, all_metrics, drivers, out, cmp_fig)
         figs += rf
         figs += _identification_figure(cfg, archive, out)
     files += figs
     rep = Report(cells=cells, files=[], source=source, missing=missing, commands=commands, problems=problems,
-                 evaluation=ev, out_dir=out, archive=archive.root, config_digest=cfg.digest(), notes=notes)
+                 evaluation=ev, out_dir=out, archive=archive.root, config_digest=cfg.digest(), notes=notes,
+                 compare_paper=compare_paper, compare_archive=None if cmp_arch is None else cmp_arch.root, compare_source=cmp_source,
+                 compare_missing=cmp_missing, compare_problems=cmp_problems, compare_evaluation=cmp_ev)
+    cmp_ids = set(cmp_sel["run_id"]) if not cmp_sel.empty else set()
+    if cmp_fig is not None and not cmp_fig[1].empty:
+        cmp_ids |= set(cmp_fig[1]["run_id"])
+    shown_cmp = [r for r in shown if r in cmp_ids]
+    shown = [r for r in shown if r not in cmp_ids]
     md = out / "index.md"
-    md.write_text(_index_markdown(rep, cfg, tables["table.md"], figs, shown), encoding="utf-8")
+    md.write_text(_index_markdown(rep, cfg, tables["table.md"], figs, shown, shown_cmp), encoding="utf-8")
     page = out / "index.html"
-    page.write_text(_index_html(rep, cfg, cells, compare_paper, figs, shown, sel), encoding="utf-8")
+    page.write_text(_index_html(rep, cfg, cells, compare_paper, figs, shown, sel, shown_cmp, cmp_sel), encoding="utf-8")
     files += [md, page]
     rep.files = [str(p) for p in files]
     return rep
@@ -258,18 +414,26 @@ def _figure_captions() -> dict[str, str]:
     }
 
 
-def _index_markdown(rep: Report, cfg: Config, table_md: str, figs: Sequence[Path], shown: Sequence[str]) -> str:
+def _index_markdown(rep: Report, cfg: Config, table_md: str, figs: Sequence[Path], shown: Sequence[str],
+                    shown_cmp: Sequence[str] = ()) -> str:
     cap = _figure_captions()
     lines = [
         "# twomass report",
         "",
-        f"Generated {datetime.now(timezone.utc).isoformat(timespec='seconds')} by twomass {__version__} from the archive "
-        f"`{rep.archive}`; configuration digest `{rep.config_digest}`; runs from driver source **{rep.source}**.",
+        (f"Generated {datetime.now(UTC).isoformat(timespec='seconds')} by twomass {__version__} from the archive "
+        f"`{rep.archive}`; configuration digest `{rep.config_digest}`; runs from driver source **{rep.source}**."),
         "",
         "## Quantitative evaluation",
         "",
+    ]
+    if rep.compare_archive is not None:
+        lines += [(f"Compared with the archive `{rep.compare_archive}` (runs from driver source **{rep.compare_source}**, "
+                  f"selected by the same rules): after *vs* its mean, in parentheses the relative difference "
+                  f"`{render.REL_DIFF_DEFINITION}`."), ""]
+    lines += [
         table_md,
-        "Each cell is the mean over the repetitions; `table.json` and `table.csv` list the run ids behind every cell.",
+        "Each cell is the mean over the repetitions; `table.json` and `table.csv` list the run ids behind every cell"
+        + (" (and behind its compare value)." if rep.compare_archive is not None else "."),
         "",
     ]
     if rep.missing:
@@ -278,17 +442,23 @@ def _index_markdown(rep: Report, cfg: Config, table_md: str, figs: Sequence[Path
         lines += [f"*Note:* {n}", ""]
     if rep.problems:
         lines += ["**Runs skipped as damaged:**", ""] + [f"- `{p['run_id']}`: {p['problem']}" for p in rep.problems] + [""]
+    if rep.compare_problems:
+        lines += ["**Runs of the compare archive skipped as damaged:**", ""] + [f"- `{p['run_id']}`: {p['problem']}" for p in rep.compare_problems] + [""]
     lines += ["## Figures", ""]
+    if rep.compare_archive is not None and shown_cmp:
+        lines += [f"Time responses: `{COMPARE_PREFIX.strip()}` (dash-dotted) are the runs of the compare archive `{rep.compare_archive}`.", ""]
     for p in figs:
         if p.suffix == ".png":
             lines += [f"![{cap.get(p.stem, p.stem)}]({p.name})", "", f"*{cap.get(p.stem, p.stem)}* ([PDF]({p.with_suffix('.pdf').name}))", ""]
     if shown:
         lines += ["Runs shown in the time-response figures: " + ", ".join(f"`{r}`" for r in shown), ""]
+    if shown_cmp:
+        lines += ["Runs of the compare archive shown: " + ", ".join(f"`{r}`" for r in shown_cmp), ""]
     return "\n".join(lines)
 
 
 def _index_html(rep: Report, cfg: Config, cells: Sequence[Cell], compare_paper: bool, figs: Sequence[Path],
-                shown: Sequence[str], sel: pd.DataFrame) -> str:
+                shown: Sequence[str], sel: pd.DataFrame, shown_cmp: Sequence[str] = (), cmp_sel: pd.DataFrame | None = None) -> str:
     cap = _figure_captions()
     esc = html.escape
     parts = [
@@ -296,38 +466,59 @@ def _index_html(rep: Report, cfg: Config, cells: Sequence[Cell], compare_paper: 
         "body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}",
         "table.cmp{border-collapse:collapse}table.cmp td,table.cmp th{border:1px solid #bbb;padding:3px 8px;text-align:right}",
         "table.cmp td:nth-child(-n+4),table.cmp th:nth-child(-n+4){text-align:left}.missing{color:#999}.paper{color:#666;font-size:85%}",
+        ".cmpv{color:#246;font-size:85%}",
         "figure{margin:1.5em 0}img{max-width:100%}code{font-size:90%}table.runs{font-size:80%;border-collapse:collapse}",
         "table.runs td{border-bottom:1px solid #ddd;padding:1px 6px}",
         "</style></head><body>",
         "<h1>twomass report</h1>",
-        f"<p>Generated {esc(datetime.now(timezone.utc).isoformat(timespec='seconds'))} by twomass {esc(__version__)} from the archive "
+        (f"<p>Generated {esc(datetime.now(UTC).isoformat(timespec='seconds'))} by twomass {esc(__version__)} from the archive "
         f"<code>{esc(str(rep.archive))}</code>; configuration digest <code>{esc(rep.config_digest)}</code>; "
-        f"runs from driver source <b>{esc(rep.source)}</b>. Hover a cell for n, the spread and its run ids.</p>",
+        f"runs from driver source <b>{esc(rep.source)}</b>. Hover a cell for n, the spread and its run ids.</p>"),
         "<h2>Quantitative evaluation</h2>",
-        render.to_html_table(cells, compare_paper),
+        render.to_html_table(cells, compare_paper, None if rep.compare_archive is None else str(rep.compare_archive)),
         "<p>Green: best, orange: worst of the six cells of each experiment and metric (smaller is better)"
         + ("; in parentheses the paper's measured value." if compare_paper else ".") + "</p>",
     ]
+    if rep.compare_archive is not None:
+        parts.append(f"<p>Compared with the archive <code>{esc(str(rep.compare_archive))}</code> (runs from driver source "
+                     f"<b>{esc(str(rep.compare_source))}</b>, selected by the same rules): after <i>vs</i> its mean, in parentheses "
+                     f"the relative difference <code>{esc(render.REL_DIFF_DEFINITION)}</code>; the tooltip lists its runs too.</p>")
     if rep.missing:
         parts.append("<p><b>Missing cells.</b> These commands would fill them:</p><pre>" + esc("\n".join(rep.commands)) + "</pre>")
     for n in rep.notes:
         parts.append(f"<p><i>Note:</i> {esc(n)}</p>")
     if rep.problems:
         parts.append("<p><b>Runs skipped as damaged:</b></p><ul>" + "".join(f"<li><code>{esc(p['run_id'])}</code>: {esc(p['problem'])}</li>" for p in rep.problems) + "</ul>")
+    if rep.compare_problems:
+        parts.append("<p><b>Runs of the compare archive skipped as damaged:</b></p><ul>"
+                     + "".join(f"<li><code>{esc(p['run_id'])}</code>: {esc(p['problem'])}</li>" for p in rep.compare_problems) + "</ul>")
     parts.append("<h2>Figures</h2>")
+    if rep.compare_archive is not None and shown_cmp:
+        parts.append(f"<p>Time responses: <b>{esc(COMPARE_PREFIX.strip())}</b> (dash-dotted) are the runs of the compare archive "
+                     f"<code>{esc(str(rep.compare_archive))}</code>.</p>")
     for p in figs:
         if p.suffix == ".png":
             parts.append(f"<figure><img alt='{esc(p.stem)}' src='{_png_data_uri(p)}'><figcaption>{esc(cap.get(p.stem, p.stem))} "
                          f"(<a href='{esc(p.with_suffix('.pdf').name)}'>PDF</a>)</figcaption></figure>")
     if shown:
         parts.append("<p>Runs shown in the time-response figures: " + ", ".join(f"<code>{esc(r)}</code>" for r in shown) + "</p>")
+    if shown_cmp:
+        parts.append("<p>Runs of the compare archive shown: " + ", ".join(f"<code>{esc(r)}</code>" for r in shown_cmp) + "</p>")
     if not sel.empty:
-        parts.append("<h2>Provenance: the runs behind the table</h2><table class='runs'><tr><th>run id</th><th>experiment</th>"
-                     "<th>controller</th><th>delay</th><th>rep</th><th>driver</th><th>e_RMS [mm]</th><th>|e_max| [mm]</th><th>|u_max| [V]</th></tr>")
-        for r in sel.sort_values(["protocol", "controller", "delay_factor", "repetition"]).itertuples(index=False):
-            parts.append(f"<tr><td><code>{esc(r.run_id)}</code></td><td>{esc(r.protocol)}</td><td>{esc(r.controller)}</td>"
-                         f"<td>{r.delay_factor:g}</td><td>{r.repetition}</td><td>{esc(r.driver)}</td><td>{r.e_rms_mm:.4f}</td>"
-                         f"<td>{r.e_max_mm:.4f}</td><td>{r.u_max_V:.4f}</td></tr>")
-        parts.append("</table>")
+        parts.append(_provenance_html("Provenance: the runs behind the table", sel))
+    if cmp_sel is not None and not cmp_sel.empty:
+        parts.append(_provenance_html(f"Provenance: the runs of the compare archive {rep.compare_archive}", cmp_sel))
     parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def _provenance_html(title: str, sel: pd.DataFrame) -> str:
+    esc = html.escape
+    parts = [(f"<h2>{esc(title)}</h2><table class='runs'><tr><th>run id</th><th>experiment</th>"
+             "<th>controller</th><th>delay</th><th>rep</th><th>driver</th><th>e_RMS [mm]</th><th>|e_max| [mm]</th><th>|u_max| [V]</th></tr>")]
+    for r in sel.sort_values(["protocol", "controller", "delay_factor", "repetition"]).itertuples(index=False):
+        parts.append(f"<tr><td><code>{esc(r.run_id)}</code></td><td>{esc(r.protocol)}</td><td>{esc(r.controller)}</td>"
+                     f"<td>{r.delay_factor:g}</td><td>{r.repetition}</td><td>{esc(r.driver)}</td><td>{r.e_rms_mm:.4f}</td>"
+                     f"<td>{r.e_max_mm:.4f}</td><td>{r.u_max_V:.4f}</td></tr>")
+    parts.append("</table>")
     return "\n".join(parts)

@@ -6,31 +6,31 @@ from archived runs.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
 
 import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .. import model
+from ..design.controller import Controller
+from ..design.feedforward import inverse_plant_response
+from ..design.margins import frequency_response
+from ..design.sensitivity import syd_response
+from ..params import Config
 
-from .. import model  # noqa: E402
-from ..design.controller import Controller  # noqa: E402
-from ..design.feedforward import inverse_plant_response  # noqa: E402
-from ..design.margins import frequency_response  # noqa: E402
-from ..design.sensitivity import syd_response  # noqa: E402
-from ..params import Config  # noqa: E402
+matplotlib.use("Agg")  # files only; pyplot picks its backend at the first figure, so this may follow the import
 
 __all__ = [
-    "save",
     "bode_open_loops",
-    "feedforward_magnitudes",
-    "sensitivity_magnitudes",
     "design_figures",
+    "feedforward_magnitudes",
+    "overlay",
+    "save",
+    "sensitivity_magnitudes",
     "time_responses",
     "uss_fit",
-    "overlay",
 ]
 
 LABELS = {"fo": r"$C_\mathrm{FO}$", "hinf": r"$C_\infty$"}
