@@ -42,7 +42,7 @@ from .conftest import assert_one_line_error
 
 TRUE_USS = [4.6, -14.0, 180.0]
 TRUE_KM = 1.2
-TRUE_PLANT = {"k": 230.0, "zeta": 0.005}
+TRUE_PLANT = {"k": 230.0, "zeta": 0.005, "eta": 200.0}  # every key the calibration touches: the truth stays put
 GRID = "4:16:6"  # coarse: 3 points x 2 sides
 
 
@@ -184,9 +184,11 @@ def chain(request, tmp_path_factory):
     cfg = load_config(overrides=_truth(noise))
     ku = identify_ku(cfg, parse_grid(GRID), archive=root / "arch", out=root / "id.toml", plots=root / "figs", workers=2)
     cfg_id = load_config([root / "id.toml"], overrides=_truth(noise))
-    eig = identify_eigen(cfg_id, archive=root / "arch", plots=root / "figs")
-    gain = identify_gain(cfg_id, archive=root / "arch", out=root / "id.toml", plots=root / "figs")
-    return {"noise": noise, "root": root, "cfg": cfg, "cfg_id": cfg_id, "ku": ku, "eigen": eig, "gain": gain}
+    eig = identify_eigen(cfg_id, archive=root / "arch", plots=root / "figs", out=root / "id.toml")
+    cfg_cal = load_config([root / "id.toml"], overrides=_truth(noise))  # u_ss and the calibrated plant
+    gain = identify_gain(cfg_cal, archive=root / "arch", out=root / "id.toml", plots=root / "figs")
+    return {"noise": noise, "root": root, "cfg": cfg, "cfg_id": cfg_id, "cfg_cal": cfg_cal, "ku": ku, "eigen": eig,
+            "gain": gain}
 
 
 def test_uss_recovered_within_2_percent_over_the_stroke(chain):
@@ -232,11 +234,27 @@ def test_eigen_recovers_omega0_and_damping(chain):
     assert e["nrmse_pct"] < 3.0 and e["omega0_std_rad_s"] < 0.01
 
 
+def test_eigen_calibrates_k_and_eta_with_the_others_held(chain):
+    pf = chain["eigen"].plant_fit
+    assert pf.plant.k == pytest.approx(230.0, rel=0.02)  # the twin's spring, not Table 1's 200
+    assert pf.plant.eta == pytest.approx(200.0, rel=0.05)
+    # held: masses, Psi, R, g and the spring's own damping (the twin's is 0.005, barely visible)
+    for key in ("m", "M", "Psi", "R", "g", "zeta"):
+        assert getattr(pf.plant, key) == getattr(chain["cfg"].plant, key)
+    assert pf.nrmse_pct < 3.0
+    d = chain["eigen"].to_dict()
+    assert d["plant"]["fitted"] == ["k", "eta"] and d["twin_plant"] == {"k": 230.0, "eta": 200.0}
+    # the calibrated model's pole is the twin's (what the free-oscillation fit measured)
+    assert model.omega0(pf.plant) == pytest.approx(model.omega0(chain["cfg"].sim_plant), rel=1e-3)
+    # the open-loop amplitude sees the actuator's incremental gain: a cross-check of k_m
+    assert pf.k_m_open_loop == pytest.approx(TRUE_KM, rel=0.03)
+
+
 def test_gain_recovers_k_m(chain):
     g = chain["gain"]
     assert g.fit.k_m == pytest.approx(TRUE_KM, rel=0.03)
     assert g.fit.nrmse_y_pct < 3.0
-    assert g.twin_k_m_equivalent == pytest.approx(TRUE_KM)  # eta, m, M agree: k_m itself
+    assert g.twin_k_m_equivalent == pytest.approx(TRUE_KM, rel=0.02)  # with the plant calibrated: k_m itself
 
 
 def test_identified_toml_holds_both_results_and_loads(chain):
@@ -244,10 +262,11 @@ def test_identified_toml_holds_both_results_and_loads(chain):
     text = path.read_text()
     assert text.startswith("# twomass identified parameters")
     assert "# identify ku:" in text and "grid 4:16:6 mm" in text and "residual RMS" in text and "driver sim" in text
-    assert "# identify gain:" in text
+    assert "# identify gain:" in text and "# identify eigen:" in text and "held" in text
     cfg = load_config([path])
     assert cfg.actuator.u_ss_coeffs == pytest.approx(chain["ku"].fit.coeffs)
     assert cfg.actuator.k_m == pytest.approx(chain["gain"].fit.k_m)
+    assert (cfg.plant.k, cfg.plant.eta) == (chain["eigen"].plant_fit.plant.k, chain["eigen"].plant_fit.plant.eta)
 
 
 def test_figures_written(chain):
@@ -364,7 +383,7 @@ def test_identified_parameters_change_the_precompensation_of_run(ku_cli, cli, tm
 
 def test_cli_eigen_and_gain_json(ku_cli, cli, tmp_path):
     args = ("--config", ku_cli["truth"], "--config", ku_cli["root"] / "id.toml")
-    code, out, err = cli(*args, "identify", "eigen", "--archive", tmp_path, "--json")
+    code, out, err = cli(*args, "identify", "eigen", "--archive", tmp_path, "--out", tmp_path / "eig.toml", "--json")
     assert code == 0, err
     e = json.loads(out)
     assert set(e) >= {"omega0_rad_s", "zeta", "model_omega0_rad_s", "model_zeta", "nrmse_pct"}
@@ -377,7 +396,7 @@ def test_cli_eigen_and_gain_json(ku_cli, cli, tmp_path):
     assert g["k_m"] == pytest.approx(TRUE_KM, rel=0.03)
     assert load_config([out_toml]).actuator.k_m == pytest.approx(g["k_m"])
     # human-readable output works too
-    code, out, err = cli(*args, "identify", "eigen", "--archive", tmp_path)
+    code, out, err = cli(*args, "identify", "eigen", "--archive", tmp_path, "--out", tmp_path / "eig.toml")
     assert code == 0 and "ω0" in out and "model" in out
 
 

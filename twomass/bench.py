@@ -19,7 +19,7 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -275,4 +275,29 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
         say("rig realtime (20 s)")
         out.update(_rig_numbers(cfg, realtime=True))
     out["peak_rss_MB"] = _peak_rss_mb()
+    return out
+
+
+def calibration_bench(rigs: Sequence[str] | None = None, progress: Callable[[str], None] | None = None,
+                      grid_mm: Sequence[float] | None = None) -> dict:
+    """The calibration workflow (:func:`twomass.prediction.predict_rig`) on the emulated test rigs.
+
+    Returns ``{"rigs": {name: result}}``, each with the worst cell per metric.
+    """
+    from .errors import InputError, TwomassError
+    from .prediction import RIGS, predict_rig
+
+    names = list(RIGS) if not rigs else [str(r).upper() for r in rigs]
+    unknown = [n for n in names if n not in RIGS]
+    if unknown:
+        raise InputError(f"unknown rig '{unknown[0]}' (choose from {', '.join(RIGS)})")
+    say = progress or (lambda _m: None)
+    out: dict = {"rigs": {}}
+    with tempfile.TemporaryDirectory(prefix="twomass-calibration-") as td:
+        for name in names:
+            try:
+                res = predict_rig(RIGS[name], Path(td) / name, grid_mm=grid_mm, say=lambda m, n=name: say(f"rig {n}: {m}"))
+            except TwomassError as exc:  # a refused stage is a result of the benchmark, not its end
+                res = {"truth": RIGS[name], "error": str(exc), "ok": False}
+            out["rigs"][name] = res
     return out

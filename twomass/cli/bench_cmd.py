@@ -31,11 +31,18 @@ LABELS = [
 def register(app: typer.Typer) -> None:
     @app.command("bench")
     def bench(quick: bool = typer.Option(False, "--quick", help="Skip the campaign and the 1000-run archive."),
+              calibration: bool = typer.Option(False, "--calibration", help="Instead: the calibration workflow on the "
+                                               "emulated test rigs A-D; print the worst Table-2 cell per rig."),
+              rig: list[str] = typer.Option([], "--rig", help="With --calibration: only these rigs (A, B, C, D)."),
               as_json: bool = typer.Option(False, "--json")) -> None:
-        """Measure the kernel, one run, the campaign, the archive and peak memory."""
+        """Measure the kernel, one run, the campaign, the archive and peak memory (or, with --calibration,
+        how well the calibrated twin predicts each emulated rig)."""
         from ..bench import run_bench
 
         err = err_console()
+        if calibration:
+            _calibration(rig, as_json, err)
+            return
         res = run_bench(config(), quick=quick, progress=(None if as_json else lambda m: err.print(f"bench: {m} ...")))
         if as_json:
             emit_json(res)
@@ -45,3 +52,29 @@ def register(app: typer.Typer) -> None:
             if key in res and res[key] is not None:
                 v = res[key]
                 con.print(f"{label:<58} {v:>12.4g} {unit}")
+
+
+def _calibration(rigs: list[str], as_json: bool, err) -> None:
+    from ..bench import calibration_bench
+    from ..prediction import TOLERANCES
+
+    res = calibration_bench(rigs or None, progress=(None if as_json else lambda m: err.print(f"bench: {m} ...")))
+    if as_json:
+        emit_json(res)
+        return
+    con = console()
+    tol = ", ".join(f"{k} {v:.0%}" for k, v in TOLERANCES.items())
+    con.print(f"calibrated twin vs emulated rig, worst cell of Table 2 per metric (tolerances: {tol})", highlight=False)
+    for name, r in res["rigs"].items():
+        if "error" in r:
+            con.print(f"rig {name} {r['truth']}: refused: {r['error']}", highlight=False)
+            continue
+        e = r["truth_error"]
+        con.print(f"rig {name} {r['truth']}: k {e['k']:+.3%}, eta {e['eta']:+.3%}, k_m {e['k_m']:+.3%}, "
+                  f"u_ss max {e['u_ss_max']:.3%}; validation NRMSE y {r['validate']['nrmse_y_pct']:.3f} %", highlight=False)
+        for metric, c in r["worst"].items():
+            rel = "missing" if c["rel_diff"] is None else f"{c['rel_diff']:+.2%}"
+            con.print(f"   worst {metric:<9} {c['protocol']:<11} {c['controller']:<4} {c['delay_factor']:g} tau_n: "
+                      f"rig {c['measured']!s:.6} twin {c['predicted']!s:.6} ({rel}) {'ok' if c['ok'] else 'OUT'}",
+                      highlight=False)
+        con.print(f"   {'all cells within tolerance' if r['ok'] else 'NOT all cells within tolerance'}", highlight=False)

@@ -355,8 +355,10 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
     if out is not None:
         ensure_out_file(out, "--out")
     idp = cfg.identify
-    if idp.settle_max_s < idp.settle_window_s:
-        raise InputError("identify.settle_max_s must be at least identify.settle_window_s")
+    window_s = settle_criterion(cfg).window_samples * cfg.rig.Ts_s  # whole jitter periods
+    if idp.settle_max_s < window_s:
+        raise InputError(f"identify.settle_max_s = {idp.settle_max_s:g} s must be at least the settling window "
+                         f"({window_s:.4g} s: identify.settle_window_s rounded to whole jitter periods)")
     ctrl = controller_for(cfg, controller)
     plans = ku_plans(cfg, ctrl, pts)
     records = run_and_fetch(cfg, plans, {controller: ctrl}, archive, driver, target, workers, on_run)
