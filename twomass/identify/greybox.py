@@ -55,6 +55,7 @@ HELD = ("m", "M", "zeta", "Psi", "R", "g")
 """``[plant]`` keys held: weighed (m, M), data sheet (Psi, R), barely visible (zeta), g."""
 
 BOUND_FACTOR = 5.0  # each of k, eta, k_m may move by at most this factor from its start (the search box)
+MAX_NFEV = 80  # a good start converges in < 40 evaluations (each a simulation of the record plus its Jacobian)
 
 
 def plant_from_pole(p: PlantParams, pole: complex) -> PlantParams:
@@ -195,7 +196,7 @@ def fit_plant(cfg: Config, plan: ExperimentPlan, y_meas_m: np.ndarray, start: Pl
         return (r - np.mean(r)) / noise
 
     res = least_squares(residual, q0, bounds=(lo, hi), x_scale=np.array([0.05, 0.05, 0.05, 0.01]),
-                        diff_step=np.array([1e-5, 1e-5, 1e-5, 1e-4]), xtol=1e-10, ftol=1e-12, max_nfev=400)
+                        diff_step=np.array([1e-5, 1e-5, 1e-5, 1e-4]), xtol=1e-10, ftol=1e-12, max_nfev=MAX_NFEV)
     q = res.x
     if res.status <= 0:
         raise IdentificationError(f"the plant fit did not converge ({res.message})")
