@@ -26,7 +26,8 @@ from twomass.identify.eigen import eigen_plan
 from twomass.identify.greybox import fit_plant, plant_from_pole
 from twomass.identify.ku import check_fit_support, fit_uss
 from twomass.params import dumps_toml, load_config
-from twomass.prediction import RIGS, TOLERANCES, compare_archives, serve_rig, truth_error
+from twomass.drivers.rig.emulator import serve_process
+from twomass.prediction import RIGS, TOLERANCES, compare_archives, truth_error
 
 from .conftest import assert_one_line_error
 
@@ -240,7 +241,7 @@ def test_the_calibrated_twin_predicts_the_rig(tmp_path):
     truth.write_text(dumps_toml(RIG_B))  # sensor noise on: the default [sim] sensor_noise_std_m
     ident = tmp_path / "identified.toml"
     measured, predicted = tmp_path / "measured", tmp_path / "predicted"
-    with serve_rig(truth) as target:
+    with serve_process([truth]) as target:
         # the default host configuration: Table 1's model
         code, out, err = _cli("identify", "all", "--driver", "rig", "--target", target, "--grid", "2:18:4",
                               "--archive", measured, "--out", ident, "--json")

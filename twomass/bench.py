@@ -187,30 +187,22 @@ def _many_runs(root: Path, n: int, samples: int = 50) -> float:
 def _rig_numbers(cfg: Config, realtime: bool) -> dict:
     """A 20 s tracking run over the link: in-process emulator (throughput) or, for ``realtime``, a
     separate ``twomass rig serve --realtime`` process (deadline misses, host load)."""
-    import re
-
     from .drivers.rig.client import measure_stream
 
     if not realtime:
         m = measure_stream(cfg, realtime=False, horizon_s=20.0)
         return {"rig_stream_samples_per_s": m["samples_per_s"], "rig_load_s": m["load_s"], "rig_run_s": m["run_s"]}
-    proc = subprocess.Popen([sys.executable, "-m", "twomass", "rig", "serve", "--port", "0", "--realtime"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    from .drivers.rig.emulator import serve_process
+    from .errors import DriverError
+
     try:
-        line = proc.stdout.readline()
-        hit = re.search(r"listening on (\S+:\d+)", line)
-        if not hit:
-            return {"rig_realtime_error": line.strip()}
-        m = measure_stream(cfg, target=hit.group(1), horizon_s=20.0)
-        return {"rig_realtime_deadline_misses": m["deadline_misses"], "rig_realtime_blocks": m["blocks"],
-                "rig_realtime_max_lateness_s": m["max_lateness_s"], "rig_realtime_run_s": m["run_s"],
-                "rig_host_busy_fraction": m["host_busy_fraction"]}
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        with serve_process(realtime=True) as target:
+            m = measure_stream(cfg, target=target, horizon_s=20.0)
+    except DriverError as exc:
+        return {"rig_realtime_error": str(exc)}
+    return {"rig_realtime_deadline_misses": m["deadline_misses"], "rig_realtime_blocks": m["blocks"],
+            "rig_realtime_max_lateness_s": m["max_lateness_s"], "rig_realtime_run_s": m["run_s"],
+            "rig_host_busy_fraction": m["host_busy_fraction"]}
 
 
 def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] | None = None) -> dict:

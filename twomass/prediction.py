@@ -4,7 +4,7 @@ For one rig (a truth for the target emulator, sensor noise on), exactly what a
 user does, with the default host configuration:
 
 1. serve the rig: ``twomass --config truth.toml rig serve`` in its own process
-   (:func:`serve_rig`), its truth ``[sim]`` / ``[sim.plant]`` unknown to the host;
+   (:func:`twomass.drivers.rig.emulator.serve_process`), its truth ``[sim]`` / ``[sim.plant]`` unknown to the host;
 2. ``twomass identify all --driver rig`` -> ``identified.toml``
    (:func:`twomass.identify.calibrate.identify_all`);
 3. ``twomass --config identified.toml campaign --driver rig`` into the
@@ -20,13 +20,9 @@ prints the worst cell of each.
 
 from __future__ import annotations
 
-import contextlib
-import re
-import subprocess
-import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -35,12 +31,12 @@ from .archive import Archive
 from .archive import open as open_archive
 from .campaign import run_campaign
 from .evaluate.evaluation import evaluate_archive, metrics_table
-from .errors import DriverError
+from .drivers.rig.emulator import serve_process
 from .experiments import PROTOCOLS
 from .identify.calibrate import identify_all
 from .params import Config, dumps_toml, load_config
 
-__all__ = ["RIGS", "TOLERANCES", "METRICS", "compare_archives", "predict_rig", "serve_rig", "truth_error"]
+__all__ = ["RIGS", "TOLERANCES", "METRICS", "compare_archives", "predict_rig", "truth_error"]
 
 RIGS: dict[str, dict[str, Any]] = {
     "A": {"sim": {"plant": {"eta": 110.0}}},
@@ -98,35 +94,6 @@ def truth_error(identified: Config, truth: Config) -> dict[str, float]:
             "u_ss_max": float(np.max(np.abs(model.u_ss(identified.actuator.u_ss_coeffs, x) / u_t - 1)))}
 
 
-@contextlib.contextmanager
-def serve_rig(truth_toml: Path, log: Path | None = None, timeout_s: float = 60.0) -> Iterator[str]:
-    """``twomass --config TRUTH rig serve --port 0`` as its own process (the target); yields its ``HOST:PORT``.
-
-    The emulator's log goes to ``log`` (default ``TRUTH`` with suffix ``.log``), never into an undrained pipe.
-    """
-    log = Path(truth_toml).with_suffix(".log") if log is None else Path(log)
-    with open(log, "w", encoding="utf-8") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "twomass", "--config", str(truth_toml), "rig", "serve", "--port", "0"],
-                                stdout=fh, stderr=subprocess.STDOUT, text=True)
-    try:
-        t_end = time.monotonic() + timeout_s
-        hit = None
-        while hit is None and proc.poll() is None and time.monotonic() < t_end:
-            hit = re.search(r"listening on (\S+:\d+)", log.read_text(encoding="utf-8", errors="replace"))
-            if hit is None:
-                time.sleep(0.05)
-        if hit is None:
-            text = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
-            raise DriverError(f"the target emulator did not start: {text[-1] if text else 'no output'}")
-        yield hit.group(1)
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-
-
 def predict_rig(truth: Mapping[str, Any], root: Path, host_paths: Sequence[Path] = (), grid_mm: Sequence[float] | None = None,
                 workers: int = 2, say: Callable[[str], None] | None = None) -> dict[str, Any]:
     """The calibration workflow on one emulated rig (see the module docstring).
@@ -156,7 +123,7 @@ def predict_rig(truth: Mapping[str, Any], root: Path, host_paths: Sequence[Path]
     measured = open_archive(root / "measured", create=True)
     predicted = open_archive(root / "predicted", create=True)
     times: dict[str, float] = {}
-    with serve_rig(root / "truth.toml") as target:
+    with serve_process([root / "truth.toml"]) as target:
         note("identify all (rig)")
         t0 = time.perf_counter()
         cal = identify_all(host, "rig", target, measured, out=ident, grid_mm=grid_mm)

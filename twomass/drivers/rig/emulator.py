@@ -20,15 +20,20 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import select
 import selectors
 import socket
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 import zlib
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Iterator
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -41,7 +46,7 @@ from ..base import STATUS_ABORTED, STATUS_COMPLETE, STATUS_FAILED
 from ..sim import SimSession, Twin, twin_from_config
 from . import protocol as P
 
-__all__ = ["Fault", "parse_fault", "RunRecord", "Emulator", "EmulatorHandle", "start_emulator", "plan_from_load",
+__all__ = ["Fault", "parse_fault", "RunRecord", "Emulator", "EmulatorHandle", "start_emulator", "serve_process", "plan_from_load",
            "realtime_scheduling", "DEFAULT_PORT"]
 
 DEFAULT_PORT = 7700
@@ -806,3 +811,44 @@ def start_emulator(cfg: Config | None = None, host: str = "127.0.0.1", port: int
     th.start()
     return EmulatorHandle(emu, th)
 
+
+
+@contextlib.contextmanager
+def serve_process(config_paths: Sequence[str | Path] = (), realtime: bool = False, log: str | Path | None = None,
+                  timeout_s: float = 60.0) -> Iterator[str]:
+    """``twomass [--config F ..] rig serve --port 0 [--realtime]`` as a process of its own; yields its ``HOST:PORT``.
+
+    Its log goes to ``log`` (default: a temporary file), never into an undrained pipe.
+
+    Raises
+    ------
+    DriverError
+        If the emulator does not report its address within ``timeout_s``.
+    """
+    cmd = [sys.executable, "-m", "twomass"]
+    for p in config_paths:
+        cmd += ["--config", str(p)]
+    cmd += ["rig", "serve", "--port", "0"] + (["--realtime"] if realtime else [])
+    with contextlib.ExitStack() as stack:
+        if log is None:
+            log = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="twomass-emulator-"))) / "emulator.log"
+        log = Path(log)
+        with open(log, "w", encoding="utf-8") as fh:
+            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, text=True)
+        try:
+            t_end = time.monotonic() + timeout_s
+            hit = None
+            while hit is None and proc.poll() is None and time.monotonic() < t_end:
+                hit = re.search(r"listening on (\S+:\d+)", log.read_text(encoding="utf-8", errors="replace"))
+                if hit is None:
+                    time.sleep(0.05)
+            if hit is None:
+                lines = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
+                raise DriverError(f"the target emulator did not start: {lines[-1] if lines else 'no output'}")
+            yield hit.group(1)
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
