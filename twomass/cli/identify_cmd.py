@@ -19,6 +19,8 @@ TARGET_OPT = typer.Option(None, "--target", help="HOST:PORT of the real-time tar
 ARCHIVE_OPT = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
 JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON.")
 PLOTS_OPT = typer.Option(None, "--plots", help="Write the figure (PNG and PDF) into this directory.")
+GRID_OPT = typer.Option(None, "--grid", help="ku reference grid START:STOP:STEP in mm (default [identify] ku_grid_mm).")
+WORKERS_OPT = typer.Option(1, "--workers", help="Parallel processes for the ku runs (driver sim).")
 CONTROLLER_OPT = typer.Option("fo", "--controller", help="Controller with integral action: fo or hinf.")
 
 
@@ -35,14 +37,14 @@ def _check_driver(driver: str, target: Optional[str]) -> None:
 
 @app.command("ku")
 def ku(
-    grid: Optional[str] = typer.Option(None, "--grid", help="Reference grid START:STOP:STEP in mm (default [identify] ku_grid_mm)."),
+    grid: Optional[str] = GRID_OPT,
     driver: str = DRIVER_OPT,
     target: Optional[str] = TARGET_OPT,
     archive: Optional[Path] = ARCHIVE_OPT,
     out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML to write ([actuator] u_ss_coeffs; other keys kept)."),
     plots: Optional[Path] = PLOTS_OPT,
     controller: str = CONTROLLER_OPT,
-    workers: int = typer.Option(1, "--workers", help="Parallel processes (driver sim)."),
+    workers: int = WORKERS_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Closed-loop steady states on a grid from both ends of the stroke; least-squares u_ss(x1), k_u, mean(k_u^-1).
@@ -174,14 +176,14 @@ def gain(
 
 @app.command("all")
 def all_(
-    grid: Optional[str] = typer.Option(None, "--grid", help="ku grid START:STOP:STEP in mm (default [identify] ku_grid_mm)."),
+    grid: Optional[str] = GRID_OPT,
     driver: str = DRIVER_OPT,
     target: Optional[str] = TARGET_OPT,
     archive: Optional[Path] = ARCHIVE_OPT,
     out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML: [actuator] u_ss_coeffs, k_m and [plant] k, eta."),
     plots: Optional[Path] = PLOTS_OPT,
     controller: str = CONTROLLER_OPT,
-    workers: int = typer.Option(1, "--workers", help="Parallel processes for the ku runs (driver sim)."),
+    workers: int = WORKERS_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Calibrate the model: ku -> eigen -> gain -> validate, each stage on the model the previous ones calibrated.
