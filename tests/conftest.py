@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from twomass.design import build_controller
-from twomass.params import load_config
+from twomass.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

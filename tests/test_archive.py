@@ -23,7 +23,7 @@ from twomass.drivers.sim import SimDriver
 from twomass.engine import execute
 from twomass.errors import ArchiveError, InputError
 from twomass.experiments import disturbance_plan, tracking_plan
-from twomass.params import load_config
+from twomass.config import load_config
 
 from .conftest import assert_one_line_error, run_twomass
 

@@ -16,7 +16,7 @@ import pytest
 
 from twomass.archive import open_archive
 from twomass.errors import ArchiveError, InputError
-from twomass.params import MAX_REPETITIONS, load_config
+from twomass.config import MAX_REPETITIONS, load_config
 
 from .conftest import assert_one_line_error, run_twomass
 

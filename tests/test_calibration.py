@@ -25,7 +25,7 @@ from twomass.identify.common import with_model
 from twomass.identify.eigen import eigen_plan
 from twomass.identify.greybox import fit_plant, plant_from_pole
 from twomass.identify.ku import check_fit_support, fit_uss
-from twomass.params import dumps_toml, load_config
+from twomass.config import dumps_toml, load_config
 from twomass.drivers.rig.emulator import serve_process
 from twomass.prediction import RIGS, TOLERANCES, compare_archives, truth_error
 

@@ -76,7 +76,7 @@ def test_state_fitting_reference_outputs_the_reference(cfg):
 
 
 def test_feedforward_follows_the_plant_parameters(cfg):
-    from twomass.params import load_config
+    from twomass.config import load_config
 
     t = np.arange(0, 4, 2e-4)
     R = transition(t, 0.005, 0.010, 1.0, 2.0)

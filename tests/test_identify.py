@@ -36,7 +36,7 @@ from twomass.identify import (
 )
 from twomass.identify.common import IdentificationError
 from twomass.errors import InputError
-from twomass.params import dumps_toml, load_config
+from twomass.config import dumps_toml, load_config
 
 from .conftest import assert_one_line_error
 

@@ -8,7 +8,7 @@ import pytest
 
 from twomass import model
 from twomass.design.fo import design_fo
-from twomass.params import load_config
+from twomass.config import load_config
 from twomass.paper import printed_g_yu
 
 

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from twomass.errors import ConfigError
-from twomass.params import load_config
+from twomass.config import load_config
 
 from .conftest import assert_one_line_error, run_twomass
 

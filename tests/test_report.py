@@ -15,7 +15,7 @@ from twomass.campaign import run_campaign
 from twomass.evaluate.evaluation import evaluate_archive, metrics_table
 from twomass.evaluate.metrics import run_metrics
 from twomass.evaluate.table import comparison_table, fill_commands, missing_cells
-from twomass.params import load_config
+from twomass.config import load_config
 from twomass.report.build import build_report
 from twomass.report.render import to_latex, to_latex_document, to_markdown
 

@@ -15,7 +15,7 @@ from twomass.archive import open_archive
 from twomass.campaign import run_campaign
 from twomass.cli.common import jsonable
 from twomass.errors import ArchiveError, InputError
-from twomass.params import load_config
+from twomass.config import load_config
 from twomass.report.build import build_report
 from twomass.report.render import REL_DIFF_DEFINITION
 

@@ -29,7 +29,7 @@ from twomass.drivers.sim import SimDriver
 from twomass.engine import execute
 from twomass.errors import DriverError, InputError, RunAborted
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
-from twomass.params import load_config
+from twomass.config import load_config
 
 from .conftest import ROOT, assert_one_line_error
 

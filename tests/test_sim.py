@@ -10,7 +10,7 @@ from twomass import model
 from twomass.design import build_controller
 from twomass.drivers.sim import SimDriver, SimSession, twin_from_config
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
-from twomass.params import load_config
+from twomass.config import load_config
 
 
 def _run(cfg, plan, block=10**9):
@@ -222,7 +222,7 @@ def test_kernel_runs_from_a_read_only_install(tmp_path):
     from .test_archive import _read_only_command
 
     pkg = Path(twomass.__file__).parent
-    script = ("from twomass.params import load_config; from twomass.design import build_controller; "
+    script = ("from twomass.config import load_config; from twomass.design import build_controller; "
               "from twomass.experiments import tracking_plan; from twomass.drivers.sim import SimDriver; "
               "c = load_config(overrides={'protocol': {'tracking': {'horizon_s': 1.0}}}); d = SimDriver(c); "
               "d.load(tracking_plan(c, build_controller(c, 'hinf'), 1.0, 1, 1)); n = sum(len(b) for b in d.run()); "

@@ -28,7 +28,7 @@ from .design import build_controller
 from .drivers.sim import SimDriver, SimSession, twin_from_config
 from .engine import execute
 from .experiments import tracking_plan
-from .params import Config
+from .config import Config
 
 __all__ = ["run_bench", "kernel_ns_per_step", "c_reference_ns_per_step", "C_KERNEL"]
 

@@ -18,7 +18,7 @@ from .drivers import preflight
 from .engine import RunSummary, run_plans
 from .errors import InputError
 from .experiments import PROTOCOLS, campaign_plans
-from .params import MAX_REPETITIONS, Config
+from .config import MAX_REPETITIONS, Config
 
 __all__ = ["fill_missing", "prepare_protocol", "prepare_campaign", "execute_plans", "run_protocol", "run_campaign", "controller_documents", "expand_controllers"]
 

@@ -23,7 +23,7 @@ from .drivers.base import STATUS_ABORTED, STATUS_COMPLETE, STATUS_FAILED
 from .errors import DriverError, RunAborted, TwomassError
 from .evaluate.metrics import run_metrics
 from .experiments.plan import ExperimentPlan
-from .params import Config
+from .config import Config
 
 __all__ = ["RunSummary", "execute", "run_plans", "run_meta", "completed_keys"]
 

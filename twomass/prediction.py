@@ -34,7 +34,7 @@ from .evaluate.evaluation import evaluate_archive, metrics_table
 from .drivers.rig.emulator import serve_process
 from .experiments import PROTOCOLS
 from .identify.calibrate import identify_all
-from .params import Config, dumps_toml, load_config
+from .config import Config, dumps_toml, load_config
 
 __all__ = ["RIGS", "TOLERANCES", "METRICS", "compare_archives", "predict_rig", "truth_error"]
 

@@ -10,12 +10,12 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
-from ..params import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED
+from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED
 from .ids import check_name
 from .store import SAMPLE_COLUMNS, Archive
 
 if TYPE_CHECKING:
-    from ..params import RigParams
+    from ..config import RigParams
 
 __all__ = ["export_run", "import_measurement", "read_measurement", "check_eval_window", "EXPORT_FORMATS", "COLUMN_ALIASES",
            "MIN_IMPORT_SAMPLES"]
@@ -100,7 +100,7 @@ def read_measurement(path: Path, rig: "RigParams | None" = None) -> pd.DataFrame
         least :data:`MIN_IMPORT_SAMPLES` samples.
     """
     if rig is None:
-        from ..params import load_config
+        from ..config import load_config
 
         rig = load_config().rig
     path = Path(path)

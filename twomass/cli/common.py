@@ -10,7 +10,7 @@ from typing import Any, Iterable
 
 import typer
 
-from ..params import Config, load_config
+from ..config import Config, load_config
 
 __all__ = ["state", "config", "emit_json", "jsonable", "console", "err_console", "progress"]
 

@@ -43,7 +43,7 @@ def serve(
     Ctrl-C or SIGTERM stop it."""
     from ..drivers.rig.emulator import Emulator, parse_fault, realtime_scheduling
     from ..errors import InputError
-    from ..params import load_config
+    from ..config import load_config
 
     faults = [parse_fault(f) for f in fault or []]
     if not block_ms > 0:

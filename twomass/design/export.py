@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Mapping
 
@@ -12,29 +10,12 @@ import control as ct
 import numpy as np
 import scipy.io
 
-from ..params import Config
+from ..config import Config
+from ..files import atomic_write, atomic_write_bytes
 from .analysis import zpk_of
 from .controller import Controller, DiscreteController
 
-__all__ = ["controller_to_dict", "controller_documents", "write_controller_files", "atomic_write_bytes"]
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same directory and a rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+__all__ = ["controller_to_dict", "controller_documents", "write_controller_files"]
 
 
 def _tf_dict(G: ct.TransferFunction) -> dict:
@@ -90,7 +71,5 @@ def write_controller_files(ctrl: Controller, disc: DiscreteController, out_dir: 
         "num_y": np.asarray(ctrl.C_y.num[0][0], dtype=float), "den_y": np.asarray(ctrl.C_y.den[0][0], dtype=float),
         "name": ctrl.name,
     }
-    tmp = out_dir / f".{ctrl.name}.mat.tmp"
-    scipy.io.savemat(tmp, mat)
-    os.replace(tmp, mpath)
+    atomic_write(mpath, lambda tmp: scipy.io.savemat(tmp, mat, appendmat=False))
     return jpath, mpath

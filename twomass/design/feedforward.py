@@ -19,7 +19,7 @@ from scipy import signal
 
 from ..errors import DesignError
 from ..model import state_matrices
-from ..params import PlantParams
+from ..config import PlantParams
 
 __all__ = ["relative_degree", "state_fitting_reference", "flatness_feedforward", "inverse_plant_response"]
 

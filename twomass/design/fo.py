@@ -20,7 +20,7 @@ import control as ct
 import numpy as np
 
 from ..model import low_damped_pole, nominal_delay, pade_nmp_zero
-from ..params import Config
+from ..config import Config
 
 __all__ = ["oustaloup_corners", "oustaloup", "partial_compensator_inverse", "notch_filter", "pi_lead", "FODesign", "design_fo"]
 

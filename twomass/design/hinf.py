@@ -23,7 +23,7 @@ import scipy.linalg as sla
 
 from ..errors import DesignError
 from ..model import nominal_delay, pade, plant_ss
-from ..params import Config, HinfDesignParams
+from ..config import Config, HinfDesignParams
 
 __all__ = ["weights", "generalized_plant", "substitute_integrator", "HinfDesign", "design_hinf"]
 

@@ -12,7 +12,7 @@ import numpy as np
 from .. import model
 from ..errors import DesignError, InputError
 from ..paper import PAPER_ANALYSIS, PRINTED_TAU_N_S, printed_c_fo, printed_c_inf, printed_g_yu
-from ..params import Config
+from ..config import Config
 from .analysis import ControllerAnalysis, _pairs, analyze
 from .controller import Controller, from_error_feedback, from_two_dof
 from .export import write_controller_files

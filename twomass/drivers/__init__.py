@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..errors import InputError
-from ..params import Config
+from ..config import Config
 from .base import STATUS_ABORTED, STATUS_COMPLETE, STATUS_FAILED, Driver, Loadable, RunEnd, Runnable, SampleBatch, Stoppable
 
 __all__ = [

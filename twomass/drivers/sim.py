@@ -21,7 +21,7 @@ import scipy.linalg as sla
 
 from .. import model
 from ..experiments.plan import ExperimentPlan
-from ..params import Config, PlantParams, SimParams
+from ..config import Config, PlantParams, SimParams
 from .base import STATUS_ABORTED, STATUS_COMPLETE, RunEnd, SampleBatch
 from .kernel import STATUS_WATCHDOG, pack_params, step_block
 

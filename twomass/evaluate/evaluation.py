@@ -8,7 +8,6 @@ Runs whose files do not match the index are reported and skipped.
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Iterable
@@ -18,6 +17,7 @@ import pandas as pd
 
 from ..archive import Archive, check_run_id
 from ..errors import ArchiveError, InputError
+from ..files import sha256_file
 from .metrics import METRICS_VERSION, run_metrics
 
 __all__ = ["Evaluation", "evaluate_archive", "METRICS_TABLE", "metrics_table"]
@@ -37,14 +37,6 @@ class Evaluation:
     def to_dict(self) -> dict:
         return {"evaluated": self.evaluated, "up_to_date": self.up_to_date, "skipped": self.skipped,
                 "metrics": self.rows.to_dict(orient="records") if not self.rows.empty else []}
-
-
-def _sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def metrics_table(archive: Archive) -> pd.DataFrame:
@@ -96,7 +88,7 @@ def evaluate_archive(archive: Archive, run_ids: Iterable[str] | None = None, for
         try:
             if not path.is_file():
                 raise ArchiveError(f"run file {r.mcap} is missing")
-            if _sha256(path) != r.sha256:
+            if sha256_file(path) != r.sha256:
                 raise ArchiveError(f"{r.mcap} differs from the index (damaged); run 'twomass archive verify'")
             s = archive.samples(r.run_id, columns=["t_s", "r_m", "y_m", "u_V"])
             if len(s) != r.samples:

@@ -12,7 +12,7 @@ from ..design.controller import Controller, DiscreteController
 from ..design.feedforward import flatness_feedforward
 from ..design.sensitivity import disturbance_responses
 from ..errors import InputError
-from ..params import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED, Config
+from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED, Config
 from .plan import ExperimentPlan, Limits
 from .signals import bandlimited_noise, transition
 

@@ -24,7 +24,8 @@ from ..archive import Archive, resolve_path
 from ..archive import open as open_archive
 from ..design import build_controller
 from ..design.controller import Controller
-from ..design.export import atomic_write_bytes, controller_documents
+from ..design.export import controller_documents
+from ..files import atomic_write_bytes
 from ..drivers import check_driver, make_driver, preflight
 from ..drivers.sim import SimSession, Twin
 from ..engine import execute, run_plans
@@ -33,7 +34,7 @@ from ..design.controller import DiscreteController
 from ..design.feedforward import flatness_feedforward
 from ..experiments import setpoint_plan, transition
 from ..experiments.plan import ExperimentPlan
-from ..params import Config, dumps_toml, load_config
+from ..config import Config, dumps_toml, load_config
 
 __all__ = [
     "IdentificationError",
@@ -324,7 +325,7 @@ def write_identified(path: str | Path, updates: Mapping[str, Mapping[str, Any]],
     Returns
     -------
     Path
-        The file written; it is checked to load with :func:`twomass.params.load_config`.
+        The file written; it is checked to load with :func:`twomass.config.load_config`.
     """
     path = Path(path)
     data: dict[str, Any] = {}

@@ -55,7 +55,7 @@ from ..outputs import ensure_out_dir, ensure_out_file
 from ..archive import Archive
 from ..experiments import open_loop_plan
 from ..experiments.plan import ExperimentPlan
-from ..params import Config
+from ..config import Config
 from .common import IdentificationError, Record, jitter_mean, run_and_fetch, utc_stamp, write_identified
 from .greybox import FITTED, HELD, PlantFit, fit_plant, plant_from_pole
 

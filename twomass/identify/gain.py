@@ -52,7 +52,7 @@ from ..archive import Archive
 from ..design.controller import Controller
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
-from ..params import Config, PlantParams
+from ..config import Config, PlantParams
 from .common import (IdentificationError, Record, controller_for, identification_loop_plan, jitter_mean, model_twin,
                      nrmse_pct, run_and_fetch, simulate, utc_stamp, write_identified)
 

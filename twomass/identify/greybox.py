@@ -44,7 +44,7 @@ from scipy.optimize import least_squares
 
 from .. import model
 from ..experiments.plan import ExperimentPlan
-from ..params import Config, PlantParams
+from ..config import Config, PlantParams
 from .common import IdentificationError, model_twin, nrmse_pct, simulate
 
 __all__ = ["FITTED", "HELD", "PlantFit", "plant_from_pole", "fit_plant"]

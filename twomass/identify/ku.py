@@ -60,7 +60,7 @@ from ..archive import Archive
 from ..design.controller import Controller
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
-from ..params import Config
+from ..config import Config
 from .common import (IdentificationError, Record, controller_for, identification_loop_plan, open_or_create, run_and_fetch,
                      utc_stamp, write_identified)
 from .steady import SettleCriterion, SteadyState, find_steady_state

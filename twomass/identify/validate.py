@@ -31,7 +31,7 @@ from ..archive import open as open_archive
 from ..design.controller import Controller, DiscreteController
 from ..errors import ArchiveError, InputError
 from ..experiments.plan import ExperimentPlan
-from ..params import Config
+from ..config import Config
 from .common import identification_loop_plan, jitter_mean, model_twin, nrmse_pct, simulate
 
 __all__ = ["plan_from_run", "ValidationResult", "validate_run", "validation_plan", "VALIDATION_PROTOCOL"]

@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 from numpy.polynomial import polynomial as P
 
-from ..params import Config, PlantParams
+from ..config.schema import Config, PlantParams
 from .plant import gravity_feedforward
 
 __all__ = ["u_ss", "k_u", "mean_inverse_gain", "Precompensation", "precompensation"]

@@ -2,7 +2,7 @@
 
 State ``x = [x1, x1', x3, x3']`` (m, m/s, m, m/s), input ``u`` (V, around the
 gravity equilibrium), output ``y = x3`` (load position, m).  Every function
-takes a :class:`~twomass.params.PlantParams`; nothing here holds a number of
+takes a :class:`~twomass.config.PlantParams`; nothing here holds a number of
 its own.
 """
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import control as ct
 import numpy as np
 
-from ..params import PlantParams
+from ..config.schema import PlantParams
 
 __all__ = [
     "StateMatrices",

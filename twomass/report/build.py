@@ -45,7 +45,7 @@ from ..evaluate.table import (
     fill_commands,
     missing_cells,
 )
-from ..params import Config
+from ..config import Config
 from . import render
 
 __all__ = [

@@ -18,7 +18,7 @@ from ..design.controller import Controller
 from ..design.feedforward import inverse_plant_response
 from ..design.margins import frequency_response
 from ..design.sensitivity import syd_response
-from ..params import Config
+from ..config import Config
 
 matplotlib.use("Agg")  # files only; pyplot picks its backend at the first figure, so this may follow the import
 

@@ -28,7 +28,7 @@ import numpy as np
 from ... import __version__
 from ...errors import DriverError, InputError
 from ...experiments.plan import ExperimentPlan
-from ...params import Config, LinkParams, load_config
+from ...config import Config, LinkParams, load_config
 from ..base import STATUS_COMPLETE, RunEnd, SampleBatch
 from . import protocol as P
 

@@ -41,7 +41,7 @@ from ... import __version__
 from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError
 from ...experiments.plan import ExperimentPlan, Limits
-from ...params import Config, load_config
+from ...config import Config, load_config
 from ..base import STATUS_ABORTED, STATUS_COMPLETE, STATUS_FAILED
 from ..sim import SimSession, Twin, twin_from_config
 from . import protocol as P

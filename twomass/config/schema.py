@@ -1,10 +1,10 @@
-"""Parameters: Table 1, the design ingredients, the protocols and the twin's truth.
+"""The configuration's schema: every table of the TOML as a frozen dataclass, with its checks and units.
 
-One object, :class:`Config`, holds every number the pipeline uses.  Its
-defaults live in ``twomass/defaults.toml`` (the only place where the paper's
-values are written down); ``load_config`` merges user TOML files on top and
-validates every key: an unknown key, a wrong type, a NaN or a value outside its
-physical range raises :class:`ConfigError` naming the key.
+Each field carries its checks and a docstring with its unit (:func:`_f`); a
+table's ``__post_init__`` holds the checks across its own fields, and
+:class:`Config` those across tables that need no model.  The checks that need
+the model (a delay against the run length) live in :mod:`.load`, so the model
+depends on this module only.
 """
 
 from __future__ import annotations
@@ -13,14 +13,11 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
-import typing
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
-from .errors import ConfigError
+from ..errors import ConfigError
+from .toml import dumps_toml
 
 __all__ = [
     "Config",
@@ -36,8 +33,7 @@ __all__ = [
     "SimParams",
     "IdentifyParams",
     "LinkParams",
-    "load_config",
-    "default_config",
+    "TWIN_FROM_MODEL",
     "MAX_SEED",
     "MAX_REPETITIONS",
     "MAX_RUN_SAMPLES",
@@ -343,40 +339,14 @@ class Config:
         return dumps_toml(self.to_dict())
 
 
-def _nominal_delay_or_none(plant: PlantParams) -> float | None:
-    """``tau_n`` of the plant, or None if it cannot be computed (the design stage reports that)."""
-    import numpy as np
-
-    from .model import nominal_delay  # the model builds on these parameters
-
-    try:
-        with np.errstate(all="ignore"):
-            tau = float(nominal_delay(plant))
-    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
-        return None
-    return tau if math.isfinite(tau) and tau > 0 else None
-
-
 def _check_protocol_against_rig(cfg: Config) -> None:
-    """Cross-field checks: run lengths vs ``rig.Ts_s``, delays vs run lengths, references vs the stroke."""
+    """Cross-table checks: run lengths vs ``rig.Ts_s``, references vs the stroke."""
     rig, proto = cfg.rig, cfg.protocol
-    runs = {
-        "tracking": (proto.tracking.start_s, proto.tracking.horizon_s),
-        "disturbance": (proto.disturbance.start_s, proto.disturbance.horizon_s),
-    }
-    for name, (start, horizon) in runs.items():
+    for name, (start, horizon) in run_lengths_s(proto).items():
         n = round((start + horizon) / rig.Ts_s)
         if not 1 <= n <= MAX_RUN_SAMPLES:
             raise ConfigError(f"config: (protocol.{name}.start_s + protocol.{name}.horizon_s) / rig.Ts_s must be in "
                               f"1..{MAX_RUN_SAMPLES} samples, got {start + horizon:g} s / {rig.Ts_s:g} s = {n}")
-    tau_n = _nominal_delay_or_none(cfg.plant)
-    if tau_n is not None:
-        shortest = min(runs, key=lambda k: sum(runs[k]))
-        duration = sum(runs[shortest])
-        for i, f in enumerate(proto.delay_factors):
-            if not f * tau_n < duration:
-                raise ConfigError(f"config: 'protocol.delay_factors[{i}]' = {f:g} gives tau = {f * tau_n:.4g} s, not shorter than "
-                                  f"the {duration:g} s {shortest} run (protocol.{shortest}.start_s + horizon_s; tau_n = {tau_n:.4g} s)")
     lo, hi = rig.y_min_m, rig.y_max_m
     refs = {
         "protocol.tracking.r0_m": proto.tracking.r0_m,
@@ -388,6 +358,14 @@ def _check_protocol_against_rig(cfg: Config) -> None:
             raise ConfigError(f"config: '{key}' must lie inside the stroke rig.y_min_m..rig.y_max_m = {lo:g}..{hi:g} m, got {v:g}")
 
 
+def run_lengths_s(proto: ProtocolParams) -> dict[str, tuple[float, float]]:
+    """``(start_s, horizon_s)`` of each protocol's run [s]."""
+    return {
+        "tracking": (proto.tracking.start_s, proto.tracking.horizon_s),
+        "disturbance": (proto.disturbance.start_s, proto.disturbance.horizon_s),
+    }
+
+
 def _asdict(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj):
         return {f.name: _asdict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
@@ -396,189 +374,3 @@ def _asdict(obj: Any) -> Any:
     if isinstance(obj, Mapping):
         return {k: _asdict(v) for k, v in obj.items()}
     return obj
-
-
-# --------------------------------------------------------------------------
-# loading and validation
-
-
-def _read_toml(path: Path) -> dict[str, Any]:
-    try:
-        text = path.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(f"config: file not found: {path}") from None
-    except IsADirectoryError:
-        raise ConfigError(f"config: is a directory, not a TOML file: {path}") from None
-    except OSError as exc:
-        raise ConfigError(f"config: cannot read {path}: {exc.strerror}") from None
-    try:
-        return tomllib.loads(text.decode("utf-8"))
-    except UnicodeDecodeError:
-        raise ConfigError(f"config: {path} is not UTF-8 text") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config: malformed TOML in {path}: {exc}") from None
-
-
-def _defaults() -> dict[str, Any]:
-    text = resources.files("twomass").joinpath("defaults.toml").read_text(encoding="utf-8")
-    return tomllib.loads(text)
-
-
-def _merge(base: dict[str, Any], over: Mapping[str, Any], path: str = "") -> dict[str, Any]:
-    out = dict(base)
-    for key, value in over.items():
-        where = f"{path}{key}"
-        if key not in base and not (path == "sim." and key in TWIN_FROM_MODEL):
-            raise ConfigError(f"config: unknown key '{where}'")
-        if isinstance(base.get(key), dict):
-            if not isinstance(value, dict):
-                raise ConfigError(f"config: '{where}' must be a table")
-            if where == "sim.plant":  # partial table: keys are checked against [plant]
-                out[key] = {**base[key], **value}
-            else:
-                out[key] = _merge(base[key], value, where + ".")
-        else:
-            if isinstance(value, dict):
-                raise ConfigError(f"config: '{where}' must be a value, not a table")
-            out[key] = value
-    return out
-
-
-def _coerce(value: Any, hint: Any, where: str) -> Any:
-    origin = typing.get_origin(hint)
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"config: '{where}' must be a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"config: '{where}' must be finite, got {value}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):  # no floats: 1.0 is not an integer here
-            raise ConfigError(f"config: '{where}' must be an integer, got {value!r}")
-        return value
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"config: '{where}' must be a list, got {value!r}")
-        (item,) = {a for a in typing.get_args(hint) if a is not Ellipsis}
-        return tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value))
-    raise TypeError(f"unsupported type {hint!r} for {where}")  # programming error
-
-
-def _build(cls: type, data: Mapping[str, Any], path: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    kwargs: dict[str, Any] = {}
-    for f in dataclasses.fields(cls):
-        if f.name == "sources":
-            continue
-        where = f"{path}{f.name}"
-        if f.name not in data:
-            raise ConfigError(f"config: missing key '{where}'")
-        value = data[f.name]
-        hint = hints[f.name]
-        partial = f.metadata.get("partial")
-        if partial is not None:
-            kwargs[f.name] = _build_partial(partial, value, where)
-        elif dataclasses.is_dataclass(hint):
-            kwargs[f.name] = _build(hint, value, where + ".")
-        else:
-            value = _coerce(value, hint, where)
-            for check in f.metadata.get("checks", ()):
-                problem = check(value)
-                if problem:
-                    raise ConfigError(f"config: '{where}' {problem}, got {_show(value)}")
-            kwargs[f.name] = value
-    return cls(**kwargs)
-
-
-def _build_partial(cls: type, data: Mapping[str, Any], path: str) -> Mapping[str, float]:
-    """A table whose keys are a subset of ``cls``'s fields (e.g. ``[sim.plant]``)."""
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    hints = typing.get_type_hints(cls)
-    out: dict[str, float] = {}
-    for key, value in data.items():
-        where = f"{path}.{key}"
-        if key not in names:
-            raise ConfigError(f"config: unknown key '{where}'")
-        value = _coerce(value, hints[key], where)
-        for check in names[key].metadata.get("checks", ()):
-            problem = check(value)
-            if problem:
-                raise ConfigError(f"config: '{where}' {problem}, got {_show(value)}")
-        out[key] = value
-    return dict(sorted(out.items()))
-
-
-def _show(value: Any) -> str:
-    return repr(list(value)) if isinstance(value, tuple) else repr(value)
-
-
-def load_config(paths: Iterable[str | Path] = (), overrides: Mapping[str, Any] | None = None) -> Config:
-    """Load the defaults, then each TOML file of ``paths`` in order, then ``overrides``.
-
-    Parameters
-    ----------
-    paths : iterable of path-like
-        TOML files; later files override earlier ones.
-    overrides : mapping, optional
-        A nested dict applied last (same shape as the TOML), e.g. from tests.
-
-    Raises
-    ------
-    ConfigError
-        On a missing or malformed file, an unknown key, a wrong type, a
-        non-finite value or a value outside its range; the message names the key.
-    """
-    data = _defaults()
-    sources = []
-    for p in paths:
-        p = Path(p)
-        data = _merge(data, _read_toml(p))
-        sources.append(str(p))
-    if overrides:
-        data = _merge(data, overrides)
-    for key, table in TWIN_FROM_MODEL.items():  # the twin is the model unless [sim] says otherwise
-        data["sim"].setdefault(key, data[table][key])
-    cfg = _build(Config, data, "")
-    return dataclasses.replace(cfg, sources=tuple(sources))
-
-
-def default_config() -> Config:
-    """The paper's parameters and the documented defaults."""
-    return load_config()
-
-
-# --------------------------------------------------------------------------
-# a minimal TOML writer for our own flat-ish tables
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def dumps_toml(data: Mapping[str, Any], comment: str = "") -> str:
-    """Write nested dicts of numbers, strings and lists as TOML."""
-    lines: list[str] = [f"# {c}" for c in comment.splitlines()] if comment else []
-
-    def table(prefix: str, d: Mapping[str, Any]) -> None:
-        scalars = {k: v for k, v in d.items() if not isinstance(v, Mapping)}
-        subs = {k: v for k, v in d.items() if isinstance(v, Mapping)}
-        if prefix:
-            lines.append(f"\n[{prefix}]")
-        for k, v in scalars.items():
-            lines.append(f"{k} = {_toml_value(v)}")
-        for k, v in subs.items():
-            table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", data)
-    return "\n".join(lines).lstrip("\n") + "\n"

@@ -1,0 +1,56 @@
+"""Configuration: Table 1, the design ingredients, the protocols and the twin's truth.
+
+One object, :class:`Config`, holds every number the pipeline uses.
+
+- :mod:`.schema`: the tables as frozen dataclasses, their fields' checks and units;
+- :mod:`.load`: the defaults (``twomass/defaults.toml``) with the user's TOML files on top, validated;
+- :mod:`.toml`: writing TOML.
+
+The model depends on :mod:`.schema` only.
+"""
+
+from .load import check_delays, default_config, load_config
+from .schema import (
+    MAX_REPETITIONS,
+    MAX_RUN_SAMPLES,
+    MAX_SEED,
+    TWIN_FROM_MODEL,
+    ActuatorParams,
+    Config,
+    DesignParams,
+    DisturbanceParams,
+    FODesignParams,
+    HinfDesignParams,
+    IdentifyParams,
+    LinkParams,
+    PlantParams,
+    ProtocolParams,
+    RigParams,
+    SimParams,
+    TrackingParams,
+)
+from .toml import dumps_toml
+
+__all__ = [
+    "Config",
+    "PlantParams",
+    "RigParams",
+    "ActuatorParams",
+    "FODesignParams",
+    "HinfDesignParams",
+    "DesignParams",
+    "ProtocolParams",
+    "TrackingParams",
+    "DisturbanceParams",
+    "SimParams",
+    "IdentifyParams",
+    "LinkParams",
+    "TWIN_FROM_MODEL",
+    "load_config",
+    "default_config",
+    "check_delays",
+    "dumps_toml",
+    "MAX_SEED",
+    "MAX_REPETITIONS",
+    "MAX_RUN_SAMPLES",
+]

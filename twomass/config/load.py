@@ -1,0 +1,202 @@
+"""Reading a configuration: the defaults, the user's TOML files on top, every key validated.
+
+``load_config`` merges user TOML files over ``twomass/defaults.toml`` (the only
+place where the paper's values are written down) and validates every key: an
+unknown key, a wrong type, a NaN or a value outside its physical range raises
+:class:`ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from ..errors import ConfigError
+from .schema import TWIN_FROM_MODEL, Config, PlantParams, run_lengths_s
+
+__all__ = ["load_config", "default_config", "check_delays"]
+
+
+def _nominal_delay_or_none(plant: PlantParams) -> float | None:
+    """``tau_n`` of the plant, or None if it cannot be computed (the design stage reports that)."""
+    import numpy as np
+
+    from ..model import nominal_delay  # the loader is above the model (which depends on the schema only)
+
+    try:
+        with np.errstate(all="ignore"):
+            tau = float(nominal_delay(plant))
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return None
+    return tau if math.isfinite(tau) and tau > 0 else None
+
+
+def check_delays(cfg: Config) -> Config:
+    """Check every protocol delay ``delay_factor * tau_n`` against the shorter run; return ``cfg``.
+
+    Raises
+    ------
+    ConfigError
+        If a delay is not shorter than the shorter run (``start_s + horizon_s``).
+    """
+    tau_n = _nominal_delay_or_none(cfg.plant)
+    if tau_n is None:
+        return cfg
+    runs = run_lengths_s(cfg.protocol)
+    shortest = min(runs, key=lambda k: sum(runs[k]))
+    duration = sum(runs[shortest])
+    for i, f in enumerate(cfg.protocol.delay_factors):
+        if not f * tau_n < duration:
+            raise ConfigError(f"config: 'protocol.delay_factors[{i}]' = {f:g} gives tau = {f * tau_n:.4g} s, not shorter than "
+                              f"the {duration:g} s {shortest} run (protocol.{shortest}.start_s + horizon_s; tau_n = {tau_n:.4g} s)")
+    return cfg
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"config: file not found: {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config: is a directory, not a TOML file: {path}") from None
+    except OSError as exc:
+        raise ConfigError(f"config: cannot read {path}: {exc.strerror}") from None
+    try:
+        return tomllib.loads(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"config: {path} is not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config: malformed TOML in {path}: {exc}") from None
+
+
+def _defaults() -> dict[str, Any]:
+    text = resources.files("twomass").joinpath("defaults.toml").read_text(encoding="utf-8")
+    return tomllib.loads(text)
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any], path: str = "") -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        where = f"{path}{key}"
+        if key not in base and not (path == "sim." and key in TWIN_FROM_MODEL):
+            raise ConfigError(f"config: unknown key '{where}'")
+        if isinstance(base.get(key), dict):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config: '{where}' must be a table")
+            if where == "sim.plant":  # partial table: keys are checked against [plant]
+                out[key] = {**base[key], **value}
+            else:
+                out[key] = _merge(base[key], value, where + ".")
+        else:
+            if isinstance(value, dict):
+                raise ConfigError(f"config: '{where}' must be a value, not a table")
+            out[key] = value
+    return out
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config: '{where}' must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"config: '{where}' must be finite, got {value}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):  # no floats: 1.0 is not an integer here
+            raise ConfigError(f"config: '{where}' must be an integer, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config: '{where}' must be a list, got {value!r}")
+        (item,) = {a for a in typing.get_args(hint) if a is not Ellipsis}
+        return tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value))
+    raise TypeError(f"unsupported type {hint!r} for {where}")  # programming error
+
+
+def _build(cls: type, data: Mapping[str, Any], path: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.name == "sources":
+            continue
+        where = f"{path}{f.name}"
+        if f.name not in data:
+            raise ConfigError(f"config: missing key '{where}'")
+        value = data[f.name]
+        hint = hints[f.name]
+        partial = f.metadata.get("partial")
+        if partial is not None:
+            kwargs[f.name] = _build_partial(partial, value, where)
+        elif dataclasses.is_dataclass(hint):
+            kwargs[f.name] = _build(hint, value, where + ".")
+        else:
+            value = _coerce(value, hint, where)
+            for check in f.metadata.get("checks", ()):
+                problem = check(value)
+                if problem:
+                    raise ConfigError(f"config: '{where}' {problem}, got {_show(value)}")
+            kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def _build_partial(cls: type, data: Mapping[str, Any], path: str) -> Mapping[str, float]:
+    """A table whose keys are a subset of ``cls``'s fields (e.g. ``[sim.plant]``)."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    out: dict[str, float] = {}
+    for key, value in data.items():
+        where = f"{path}.{key}"
+        if key not in names:
+            raise ConfigError(f"config: unknown key '{where}'")
+        value = _coerce(value, hints[key], where)
+        for check in names[key].metadata.get("checks", ()):
+            problem = check(value)
+            if problem:
+                raise ConfigError(f"config: '{where}' {problem}, got {_show(value)}")
+        out[key] = value
+    return dict(sorted(out.items()))
+
+
+def _show(value: Any) -> str:
+    return repr(list(value)) if isinstance(value, tuple) else repr(value)
+
+
+def load_config(paths: Iterable[str | Path] = (), overrides: Mapping[str, Any] | None = None) -> Config:
+    """Load the defaults, then each TOML file of ``paths`` in order, then ``overrides``.
+
+    Parameters
+    ----------
+    paths : iterable of path-like
+        TOML files; later files override earlier ones.
+    overrides : mapping, optional
+        A nested dict applied last (same shape as the TOML), e.g. from tests.
+
+    Raises
+    ------
+    ConfigError
+        On a missing or malformed file, an unknown key, a wrong type, a
+        non-finite value or a value outside its range; the message names the key.
+    """
+    data = _defaults()
+    sources = []
+    for p in paths:
+        p = Path(p)
+        data = _merge(data, _read_toml(p))
+        sources.append(str(p))
+    if overrides:
+        data = _merge(data, overrides)
+    for key, table in TWIN_FROM_MODEL.items():  # the twin is the model unless [sim] says otherwise
+        data["sim"].setdefault(key, data[table][key])
+    cfg = _build(Config, data, "")
+    return check_delays(dataclasses.replace(cfg, sources=tuple(sources)))
+
+
+def default_config() -> Config:
+    """The paper's parameters and the documented defaults."""
+    return load_config()

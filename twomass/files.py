@@ -1,0 +1,100 @@
+"""Files written whole or not at all, and their checksums: the one home of the atomic write.
+
+Every file twomass writes for others to read (controllers, identified
+parameters, archive tables, reports) goes through :func:`atomic_write`: the
+content is written to a temporary file in the same directory, flushed to disk,
+given its final mode and renamed over the target, so a reader sees the old
+file or the new one, never half of one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+__all__ = ["FILE_MODE", "atomic_write", "atomic_write_bytes", "fsync_dir", "sha256_file"]
+
+FILE_MODE = 0o644
+"""Mode of every file twomass writes: the owner writes, everyone reads (``umask`` does not apply)."""
+
+
+def fsync_dir(path: str | Path) -> None:
+    """Flush a directory's entries (a rename into it) to disk; silently skipped where unsupported."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: str | Path, write: Callable[[Path], None], *, mode: int = FILE_MODE,
+                 tmp: str | Path | None = None) -> Path:
+    """Create ``path`` whole or not at all.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to create or replace.
+    write : callable
+        ``write(tmp_path)`` writes the content to the temporary file (it may
+        open it by name, as ``scipy.io.savemat`` or ``pyarrow`` do).
+    mode : int
+        Permission bits of the final file.
+    tmp : str or Path, optional
+        The temporary file's path (in ``path``'s directory), when a reader must
+        recognise it (the archive's ``.partial`` files); by default a unique
+        hidden name next to ``path``.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    OSError
+        Whatever the write raised; the temporary file is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    if tmp is None:
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        os.close(fd)
+        tmp_path = Path(name)
+    else:
+        tmp_path = Path(tmp)
+    try:
+        write(tmp_path)
+        with open(tmp_path, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp_path, mode)
+        os.replace(tmp_path, path)
+    except BaseException:
+        try:
+            os.unlink(tmp_path)
+        except OSError:
+            pass
+        raise
+    fsync_dir(path.parent)
+    return path
+
+
+def atomic_write_bytes(path: str | Path, data: bytes, *, mode: int = FILE_MODE, tmp: str | Path | None = None) -> Path:
+    """Create ``path`` holding ``data``, whole or not at all (see :func:`atomic_write`)."""
+    return atomic_write(path, lambda p: p.write_bytes(data), mode=mode, tmp=tmp)
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file's content, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
