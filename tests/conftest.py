@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from twomass.design import build_controller
 from twomass.config import load_config
+from twomass.design import build_controller
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -19,11 +19,11 @@ from mcap.reader import make_reader
 
 from twomass.archive import check_run_id, open_archive
 from twomass.archive.exchange import export_run, import_measurement
+from twomass.config import load_config
 from twomass.drivers.sim import SimDriver
 from twomass.engine import execute
 from twomass.errors import ArchiveError, InputError
 from twomass.experiments import disturbance_plan, tracking_plan
-from twomass.config import load_config
 
 from .conftest import assert_one_line_error, run_twomass
 

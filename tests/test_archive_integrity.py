@@ -15,8 +15,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from twomass.archive import open_archive
-from twomass.errors import ArchiveError, InputError
 from twomass.config import MAX_REPETITIONS, load_config
+from twomass.errors import ArchiveError, InputError
 
 from .conftest import assert_one_line_error, run_twomass
 

@@ -19,14 +19,14 @@ import pytest
 
 from twomass import model
 from twomass.cli.main import main
+from twomass.config import dumps_toml, load_config
 from twomass.design.fo import design_fo
+from twomass.drivers.rig.emulator import serve_process
 from twomass.identify import IdentificationError, model_twin, simulate
 from twomass.identify.common import with_model
 from twomass.identify.eigen import eigen_plan
 from twomass.identify.greybox import fit_plant, plant_from_pole
 from twomass.identify.ku import check_fit_support, fit_uss
-from twomass.config import dumps_toml, load_config
-from twomass.drivers.rig.emulator import serve_process
 from twomass.prediction import RIGS, TOLERANCES, compare_archives, truth_error
 
 from .conftest import assert_one_line_error

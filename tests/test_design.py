@@ -10,7 +10,14 @@ import pytest
 import scipy.io
 
 from twomass import model
-from twomass.design import analyze_controller, analyze_printed, delay_margins, design_fo, design_hinf, syd_peak
+from twomass.design import (
+    analyze_controller,
+    analyze_printed,
+    delay_margins,
+    design_fo,
+    design_hinf,
+    syd_peak,
+)
 from twomass.design.export import write_controller_files
 from twomass.design.fo import oustaloup, oustaloup_corners
 from twomass.design.hinf import generalized_plant, substitute_integrator, weights
@@ -125,8 +132,8 @@ def test_integrator_substitution_moves_one_pole_and_keeps_its_residue(cfg):
 
 def test_hinf_design_is_not_fragile_to_the_regularisation(cfg):
     """The measurement-noise weight is a numerical device: a decade either way changes little."""
-    from twomass.design import build_controller
     from twomass.config import load_config
+    from twomass.design import build_controller
 
     base = analyze_controller(cfg, build_controller(cfg, "hinf"))
     for eps in (3e-7, 3e-6):
@@ -216,9 +223,9 @@ def test_steady_state_start_is_at_rest(cfg, ctrls):
     ],
 )
 def test_numerical_failures_are_design_errors(overrides, controller, match):
+    from twomass.config import load_config
     from twomass.design import build_controller
     from twomass.errors import DesignError
-    from twomass.config import load_config
 
     with pytest.raises(DesignError, match=match) as exc:
         build_controller(load_config(overrides=overrides), controller)
@@ -226,9 +233,9 @@ def test_numerical_failures_are_design_errors(overrides, controller, match):
 
 
 def test_no_gain_crossover_is_a_design_error_without_warnings(recwarn):
+    from twomass.config import load_config
     from twomass.design import design_stage
     from twomass.errors import DesignError
-    from twomass.config import load_config
 
     with pytest.raises(DesignError, match="cannot design C_FO with these parameters: the open loop has no gain crossover"):
         design_stage(load_config(overrides={"plant": {"k": 1e26}}), ["fo"])

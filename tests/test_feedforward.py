@@ -9,7 +9,11 @@ import numpy as np
 import pytest
 
 from twomass import model
-from twomass.design.feedforward import flatness_feedforward, relative_degree, state_fitting_reference
+from twomass.design.feedforward import (
+    flatness_feedforward,
+    relative_degree,
+    state_fitting_reference,
+)
 from twomass.experiments.signals import transition, transition_coefficients
 
 

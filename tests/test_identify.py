@@ -18,6 +18,8 @@ import pytest
 from twomass import model
 from twomass.archive import open as open_archive
 from twomass.cli.main import main
+from twomass.config import dumps_toml, load_config
+from twomass.errors import InputError
 from twomass.identify import (
     SettleCriterion,
     equivalent_k_m,
@@ -35,8 +37,6 @@ from twomass.identify import (
     validate_run,
 )
 from twomass.identify.common import IdentificationError
-from twomass.errors import InputError
-from twomass.config import dumps_toml, load_config
 
 from .conftest import assert_one_line_error
 

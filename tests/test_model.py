@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from twomass import model
-from twomass.design.fo import design_fo
 from twomass.config import load_config
+from twomass.design.fo import design_fo
 from twomass.paper import printed_g_yu
 
 

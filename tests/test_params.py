@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from twomass.errors import ConfigError
 from twomass.config import load_config
+from twomass.errors import ConfigError
 
 from .conftest import assert_one_line_error, run_twomass
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import pytest
 
-from twomass.errors import ConfigError
 from twomass.config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED, load_config
+from twomass.errors import ConfigError
 
 from .conftest import assert_one_line_error, run_twomass
 

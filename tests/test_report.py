@@ -12,10 +12,11 @@ import pytest
 
 from twomass.archive import open_archive
 from twomass.campaign import run_campaign
+from twomass.config import load_config
+from twomass.engine import RunSummary
 from twomass.evaluate.evaluation import evaluate_archive, metrics_table
 from twomass.evaluate.metrics import run_metrics
 from twomass.evaluate.table import comparison_table, fill_commands, missing_cells
-from twomass.config import load_config
 from twomass.report.build import build_report
 from twomass.report.render import to_latex, to_latex_document, to_markdown
 
@@ -31,7 +32,7 @@ def small_cfg():
 def campaign_archive(tmp_path_factory, small_cfg):
     root = tmp_path_factory.mktemp("camp") / "archive"
     res = run_campaign(small_cfg, open_archive(root, create=True), workers=2)
-    assert len(res) == 12 and all(not isinstance(r, dict) for r in res)
+    assert len(res) == 12 and all(isinstance(r, RunSummary) for r in res)
     return root
 
 

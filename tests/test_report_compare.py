@@ -14,8 +14,9 @@ import pytest
 from twomass.archive import open_archive
 from twomass.campaign import run_campaign
 from twomass.cli.common import jsonable
-from twomass.errors import ArchiveError, InputError
 from twomass.config import load_config
+from twomass.engine import RunSummary
+from twomass.errors import ArchiveError, InputError
 from twomass.report.build import build_report
 from twomass.report.render import REL_DIFF_DEFINITION
 
@@ -42,7 +43,7 @@ def archives(tmp_path_factory, small_cfg):
     a, b = base / "measured", base / "predicted"
     for root, cfg in ((a, small_cfg), (b, other_cfg)):
         res = run_campaign(cfg, open_archive(root, create=True), workers=2)
-        assert len(res) == 4 and all(not isinstance(r, dict) for r in res)
+        assert len(res) == 4 and all(isinstance(r, RunSummary) for r in res)
     return a, b
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from twomass.archive import open_archive
+from twomass.config import load_config
 from twomass.drivers.rig import RigDriver, start_emulator
 from twomass.drivers.rig import protocol as P
 from twomass.drivers.rig.client import load_message, measure_stream, parse_target, ping
@@ -29,7 +30,6 @@ from twomass.drivers.sim import SimDriver
 from twomass.engine import execute
 from twomass.errors import DriverError, InputError, RunAborted
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
-from twomass.config import load_config
 
 from .conftest import ROOT, assert_one_line_error
 

@@ -10,11 +10,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from twomass.config import load_config
 from twomass.drivers.rig import RigDriver, start_emulator
 from twomass.drivers.rig import protocol as P
 from twomass.drivers.rig.client import ping
 from twomass.experiments import tracking_plan
-from twomass.config import load_config
 
 FAST = settings(max_examples=300, deadline=1000, suppress_health_check=[HealthCheck.too_slow])
 

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from twomass import model
+from twomass.config import load_config
 from twomass.design import build_controller
 from twomass.drivers.sim import SimDriver, SimSession, twin_from_config
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
-from twomass.config import load_config
 
 
 def _run(cfg, plan, block=10**9):

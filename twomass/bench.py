@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import ctypes
 import resource
-import sys
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,11 +24,11 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .archive import open_archive
+from .config import Config
 from .design import build_controller
 from .drivers.sim import SimDriver, SimSession, twin_from_config
 from .engine import execute
 from .experiments import tracking_plan
-from .config import Config
 
 __all__ = ["run_bench", "kernel_ns_per_step", "c_reference_ns_per_step", "C_KERNEL"]
 

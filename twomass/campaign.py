@@ -12,13 +12,14 @@ from typing import Callable, Iterable, Sequence
 
 from .archive import Archive, resolve_path
 from .archive import open as open_archive
-from .design import CONTROLLERS, build_controller
+from .config import Config
+from .design import CONTROLLERS, build_controller, check_controller
 from .design.export import controller_documents
 from .drivers import preflight
-from .engine import RunSummary, run_plans
+from .engine import RunResult, run_plans
 from .errors import InputError
 from .experiments import PROTOCOLS, campaign_plans
-from .config import MAX_REPETITIONS, Config
+from .experiments.protocols import check_repetitions
 
 __all__ = ["fill_missing", "prepare_protocol", "prepare_campaign", "execute_plans", "run_protocol", "run_campaign", "controller_documents", "expand_controllers"]
 
@@ -26,13 +27,8 @@ __all__ = ["fill_missing", "prepare_protocol", "prepare_campaign", "execute_plan
 def expand_controllers(names: Iterable[str]) -> list[str]:
     out: list[str] = []
     for n in names:
-        if n == "all":
-            out.extend(c for c in CONTROLLERS if c not in out)
-        elif n in CONTROLLERS:
-            if n not in out:
-                out.append(n)
-        else:
-            raise InputError(f"unknown controller '{n}' (choose from {', '.join(CONTROLLERS)}, all)")
+        chosen = CONTROLLERS if check_controller(n, also=("all",)) == "all" else (n,)
+        out.extend(c for c in chosen if c not in out)
     return out
 
 
@@ -43,8 +39,8 @@ def prepare_protocol(cfg: Config, protocol: str, controllers: Sequence[str], del
     if protocol not in PROTOCOLS:
         raise InputError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
     names = expand_controllers(controllers)
-    if repetitions is not None and not 1 <= repetitions <= MAX_REPETITIONS:
-        raise InputError(f"--reps must be in 1..{MAX_REPETITIONS}, got {repetitions}")
+    if repetitions is not None:
+        check_repetitions(repetitions, "--reps")
     ctrls = {n: build_controller(cfg, n) for n in names}
     plans = campaign_plans(cfg, ctrls, [protocol], delay_factors, repetitions, seed, amplitude_V)
     return plans, controller_documents(cfg, ctrls)
@@ -58,7 +54,7 @@ def prepare_campaign(cfg: Config) -> tuple[list, dict[str, bytes]]:
 
 def execute_plans(cfg: Config, plans: list, docs: dict[str, bytes], archive: Archive | str | Path | None = None,
                   driver: str = "sim", target: str | None = None, workers: int = 1, resume: bool = False,
-                  on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+                  on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
     """Run prepared plans into the archive (created if missing)."""
     preflight(driver, cfg, target)  # an unreachable target ends here, before anything is archived
     arch = archive if isinstance(archive, Archive) else open_archive(resolve_path(archive), create=True)
@@ -70,14 +66,14 @@ def execute_plans(cfg: Config, plans: list, docs: dict[str, bytes], archive: Arc
 def run_protocol(cfg: Config, protocol: str, controllers: Sequence[str], delay_factors: Sequence[float] | None = None,
                  repetitions: int | None = None, seed: int | None = None, amplitude_V: float | None = None,
                  archive: Archive | str | Path | None = None, driver: str = "sim", target: str | None = None,
-                 workers: int = 1, on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+                 workers: int = 1, on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
     """``twomass run``: one protocol, the given controllers, delays and repetitions; every run archived."""
     plans, docs = prepare_protocol(cfg, protocol, controllers, delay_factors, repetitions, seed, amplitude_V)
     return execute_plans(cfg, plans, docs, archive, driver, target, workers, resume=False, on_result=on_result)
 
 
 def run_campaign(cfg: Config, archive: Archive | str | Path | None = None, driver: str = "sim", target: str | None = None,
-                 workers: int = 2, on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+                 workers: int = 2, on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
     """The whole paper.  Runs already complete in the archive (same plan, configuration and
     driver) are not repeated, so a killed campaign resumes where it stopped."""
     plans, docs = prepare_campaign(cfg)
@@ -85,6 +81,6 @@ def run_campaign(cfg: Config, archive: Archive | str | Path | None = None, drive
 
 
 def fill_missing(cfg: Config, archive: Archive, driver: str = "sim", target: str | None = None, workers: int = 2,
-                 on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+                 on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
     """Run the campaign plans whose runs the archive lacks (same configuration and driver)."""
     return run_campaign(cfg, archive, driver, target, workers, on_result)

@@ -18,14 +18,14 @@ import numpy as np
 
 from . import __version__
 from .archive import Archive, open_archive
-from .drivers import make_driver
-from .drivers.base import STATUS_ABORTED, STATUS_COMPLETE, STATUS_FAILED
+from .config import Config
+from .drivers import Driver, Stoppable, make_driver
 from .errors import DriverError, RunAborted, TwomassError
 from .evaluate.metrics import run_metrics
 from .experiments.plan import ExperimentPlan
-from .config import Config
+from .status import RunStatus
 
-__all__ = ["RunSummary", "execute", "run_plans", "run_meta", "completed_keys"]
+__all__ = ["RunSummary", "RunFailure", "RunResult", "execute", "run_plans", "run_meta", "completed_keys"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,26 @@ class RunSummary:
 
     def to_dict(self) -> dict[str, Any]:
         return dict(vars(self))
+
+
+@dataclass(frozen=True)
+class RunFailure:
+    """A plan whose run did not complete: what :func:`run_plans` gives in its place.
+
+    ``status`` is how the run ended (aborted or failed), ``error`` the one-line
+    reason, ``run_id`` the archived partial run when there is one.
+    """
+
+    plan_key: str
+    status: RunStatus
+    error: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"run_id": None, "plan_key": self.plan_key, "status": str(self.status), "error": self.error}
+
+
+RunResult = RunSummary | RunFailure
+"""One entry of :func:`run_plans`' results."""
 
 
 def run_meta(plan: ExperimentPlan, cfg: Config, driver_name: str, driver_info: dict | None = None) -> dict[str, Any]:
@@ -84,7 +104,7 @@ def _attachments(plan: ExperimentPlan, cfg: Config, controller_doc: bytes | None
     return att
 
 
-def execute(plan: ExperimentPlan, driver, archive: Archive, cfg: Config, controller_doc: bytes | None = None,
+def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config, controller_doc: bytes | None = None,
             progress: Callable[[int, int], None] | None = None) -> RunSummary:
     """Run one plan on ``driver`` and archive it (also when it ends early).
 
@@ -95,11 +115,11 @@ def execute(plan: ExperimentPlan, driver, archive: Archive, cfg: Config, control
     KeyboardInterrupt
         After stopping the driver safely and archiving the partial run as aborted.
     """
-    info = driver.describe() if hasattr(driver, "describe") else {}
+    info = driver.describe()
     writer = archive.begin_run(run_meta(plan, cfg, driver.name, info), _attachments(plan, cfg, controller_doc))
     Ts = plan.Ts_s
     ys, us = [], []
-    status, reason = STATUS_FAILED, ""
+    status, reason = RunStatus.FAILED, ""
     try:
         driver.load(plan)
         for batch in driver.run():
@@ -111,20 +131,20 @@ def execute(plan: ExperimentPlan, driver, archive: Archive, cfg: Config, control
             if progress:
                 progress(int(k[-1]) + 1, plan.n_samples)
         end = driver.end
-        status, reason = (end.status, end.reason) if end else (STATUS_FAILED, "driver reported no end")
+        status, reason = (end.status, end.reason) if end else (RunStatus.FAILED, "driver reported no end")
         extra = {"driver_end": end.info if end else {}}
     except KeyboardInterrupt:
         _safe_stop(driver)
-        writer.finish(STATUS_ABORTED, "interrupted (Ctrl-C)")
+        writer.finish(RunStatus.ABORTED, "interrupted (Ctrl-C)")
         raise
     except DriverError as exc:
         _safe_stop(driver)
-        st = exc.status if isinstance(exc, RunAborted) else STATUS_ABORTED
+        st = exc.status if isinstance(exc, RunAborted) else RunStatus.ABORTED
         row = writer.finish(st, str(exc))
         raise RunAborted(f"run {row['run_id']} {st}: {exc}", status=st) from None
     except BaseException as exc:
         _safe_stop(driver)
-        writer.finish(STATUS_FAILED, f"{type(exc).__name__}: {exc}")
+        writer.finish(RunStatus.FAILED, f"{type(exc).__name__}: {exc}")
         raise
     row = writer.finish(status, reason, extra)
     n = sum(a.size for a in ys)
@@ -134,12 +154,12 @@ def execute(plan: ExperimentPlan, driver, archive: Archive, cfg: Config, control
     summary = RunSummary(run_id=row["run_id"], protocol=plan.protocol, controller=plan.controller_name,
                          delay_factor=plan.delay_factor, tau_s=plan.tau_s, repetition=plan.repetition, seed=plan.seed,
                          e_rms_mm=m.e_rms_mm, e_max_mm=m.e_max_mm, u_max_V=m.u_max_V, status=status, reason=reason)
-    if status != STATUS_COMPLETE:
+    if status != RunStatus.COMPLETE:
         raise RunAborted(f"run {row['run_id']} {status}: {reason}", status=status)
     return summary
 
 
-def _safe_stop(driver) -> None:
+def _safe_stop(driver: Stoppable) -> None:
     try:
         driver.stop(success=False)
     except Exception:  # the run is being archived as aborted anyway
@@ -148,7 +168,7 @@ def _safe_stop(driver) -> None:
 
 def completed_keys(archive: Archive, cfg: Config, driver_name: str) -> dict[str, str]:
     """``plan_key -> run_id`` of the complete runs made with this configuration and driver."""
-    df = archive.runs(status=STATUS_COMPLETE, driver=driver_name)
+    df = archive.runs(status=RunStatus.COMPLETE, driver=driver_name)
     df = df[df["config_digest"] == cfg.digest()]
     return dict(zip(df["plan_key"], df["run_id"]))
 
@@ -158,39 +178,39 @@ def _summary_from_archive(archive: Archive, plan: ExperimentPlan, run_id: str) -
     m = run_metrics(s["t_s"].to_numpy(), s["r_m"].to_numpy(), s["y_m"].to_numpy(), s["u_V"].to_numpy(), plan.eval_start_s, plan.eval_stop_s)
     return RunSummary(run_id=run_id, protocol=plan.protocol, controller=plan.controller_name, delay_factor=plan.delay_factor,
                       tau_s=plan.tau_s, repetition=plan.repetition, seed=plan.seed, e_rms_mm=m.e_rms_mm,
-                      e_max_mm=m.e_max_mm, u_max_V=m.u_max_V, status=STATUS_COMPLETE, skipped=True)
+                      e_max_mm=m.e_max_mm, u_max_V=m.u_max_V, status=RunStatus.COMPLETE, skipped=True)
 
 
-def _worker(args: tuple) -> dict[str, Any]:
+def _worker(args: tuple) -> RunResult:
     plan, cfg, root, driver_name, driver_opts, controller_doc = args
     archive = open_archive(root)
     driver = make_driver(driver_name, cfg, **driver_opts)
     try:
-        return execute(plan, driver, archive, cfg, controller_doc).to_dict()
+        return execute(plan, driver, archive, cfg, controller_doc)
     except TwomassError as exc:
-        return {"error": str(exc), "plan_key": plan.key, "status": getattr(exc, "status", STATUS_FAILED)}
+        return RunFailure(plan.key, RunStatus(getattr(exc, "status", RunStatus.FAILED)), str(exc))
 
 
 def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, driver_name: str = "sim",
               driver_opts: dict | None = None, workers: int = 1, resume: bool = True,
               controller_docs: dict[str, bytes] | None = None,
-              on_result: Callable[[RunSummary | dict], None] | None = None) -> list[RunSummary | dict]:
+              on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
     """Run many plans, skipping those already complete in the archive (``resume``).
 
     With ``workers > 1`` the plans run in that many processes, each writing its
     own runs into the shared archive.  Results come back in plan order; a run
-    that aborted yields a dict with ``error``.
+    that did not complete yields a :class:`RunFailure`.
     """
     driver_opts = driver_opts or {}
     docs = controller_docs or {}
     done = completed_keys(archive, cfg, driver_name) if resume else {}
-    results: list[RunSummary | dict | None] = [None] * len(plans)
+    results: list[RunResult | None] = [None] * len(plans)
     todo = []
     for i, plan in enumerate(plans):
         if plan.key in done:
-            results[i] = _summary_from_archive(archive, plan, done[plan.key])
+            results[i] = summary = _summary_from_archive(archive, plan, done[plan.key])
             if on_result:
-                on_result(results[i])
+                on_result(summary)
         else:
             todo.append(i)
     if workers > 1 and len(todo) > 1:
@@ -200,10 +220,9 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
             try:
                 for fut in as_completed(futs):
                     i = futs[fut]
-                    res = fut.result()
-                    results[i] = RunSummary(**res) if "error" not in res else res
+                    results[i] = res = fut.result()
                     if on_result:
-                        on_result(results[i])
+                        on_result(res)
             except KeyboardInterrupt:
                 for f in futs:
                     f.cancel()
@@ -211,10 +230,12 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
     else:
         driver = make_driver(driver_name, cfg, **driver_opts)
         for i in todo:
+            res: RunResult
             try:
-                results[i] = execute(plans[i], driver, archive, cfg, docs.get(plans[i].controller_name))
+                res = execute(plans[i], driver, archive, cfg, docs.get(plans[i].controller_name))
             except RunAborted as exc:
-                results[i] = {"error": str(exc), "plan_key": plans[i].key, "status": exc.status}
+                res = RunFailure(plans[i].key, RunStatus(exc.status), str(exc))
+            results[i] = res
             if on_result:
-                on_result(results[i])
+                on_result(res)
     return [r for r in results if r is not None]

@@ -7,6 +7,8 @@ prints ``error: <message>`` and exits with :attr:`TwomassError.exit_code`.
 
 from __future__ import annotations
 
+from .status import RunStatus
+
 
 class TwomassError(Exception):
     """Base of all errors reported to the user as one line."""
@@ -37,7 +39,7 @@ class DriverError(TwomassError):
 class RunAborted(DriverError):
     """A run ended early; the partial run is archived with this reason."""
 
-    def __init__(self, reason: str, status: str = "aborted") -> None:
+    def __init__(self, reason: str, status: RunStatus = RunStatus.ABORTED) -> None:
         super().__init__(reason)
         self.reason = reason
         self.status = status

@@ -30,11 +30,11 @@ from . import model
 from .archive import Archive
 from .archive import open as open_archive
 from .campaign import run_campaign
-from .evaluate.evaluation import evaluate_archive, metrics_table
+from .config import Config, dumps_toml, load_config
 from .drivers.rig.emulator import serve_process
+from .evaluate.evaluation import evaluate_archive, metrics_table
 from .experiments import PROTOCOLS
 from .identify.calibrate import identify_all
-from .config import Config, dumps_toml, load_config
 
 __all__ = ["RIGS", "TOLERANCES", "METRICS", "compare_archives", "predict_rig", "truth_error"]
 

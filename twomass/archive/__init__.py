@@ -11,7 +11,15 @@ import os
 from pathlib import Path
 
 from .ids import check_run_id, new_run_id
-from .store import FORMAT_VERSION, INDEX_SCHEMA, SAMPLE_COLUMNS, Archive, RunWriter, VerifyReport, open_archive
+from .store import (
+    FORMAT_VERSION,
+    INDEX_SCHEMA,
+    SAMPLE_COLUMNS,
+    Archive,
+    RunWriter,
+    VerifyReport,
+    open_archive,
+)
 
 __all__ = [
     "Archive",

@@ -9,8 +9,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from ..errors import InputError
 from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED
+from ..errors import InputError
+from ..status import RunStatus
 from .ids import check_name
 from .store import SAMPLE_COLUMNS, Archive
 
@@ -248,8 +249,8 @@ def check_import(path: Path, protocol: str, controller: str, delay_factor: float
     ------
     InputError
     """
-    from ..experiments import PROTOCOLS
     from ..design import CONTROLLERS
+    from ..experiments import PROTOCOLS
 
     check_name("protocol", protocol)
     check_name("controller", controller)
@@ -323,4 +324,4 @@ def import_measurement(archive: Archive, path: Path, protocol: str, controller: 
     media = "text/csv" if Path(path).suffix.lower() != ".mat" else "application/x-matlab-data"
     with archive.begin_run(meta, {f"source{Path(path).suffix.lower()}": (media, raw)}) as w:
         w.append({c: df[c].to_numpy() for c in SAMPLE_COLUMNS})
-        return w.finish("complete")
+        return w.finish(RunStatus.COMPLETE)

@@ -48,6 +48,7 @@ import pyarrow.parquet as pq
 
 from .. import __version__
 from ..errors import ArchiveError, InputError
+from ..status import RunStatus
 from .ids import check_name, check_run_id, new_run_id
 
 if TYPE_CHECKING:  # pandas and the MCAP codec are imported where used: listing an archive needs neither
@@ -817,11 +818,11 @@ class RunWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if self.finished is None:
             if exc_type is None:
-                self.finish("complete")
+                self.finish(RunStatus.COMPLETE)
             elif issubclass(exc_type, KeyboardInterrupt):
-                self.finish("aborted", "interrupted (Ctrl-C)")
+                self.finish(RunStatus.ABORTED, "interrupted (Ctrl-C)")
             else:
-                self.finish("failed", f"{exc_type.__name__}: {exc}")
+                self.finish(RunStatus.FAILED, f"{exc_type.__name__}: {exc}")
 
 
 def open_archive(path: str | Path, create: bool = False) -> Archive:

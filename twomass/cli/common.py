@@ -78,7 +78,13 @@ def progress(enabled: bool = True):
     Transient: it leaves nothing behind, so an error stays one line (off a
     terminal rich would still print an empty line when it stops).
     """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
 
     con = err_console()
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),

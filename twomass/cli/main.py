@@ -44,7 +44,15 @@ def _root(
 
 
 def _register() -> None:
-    from . import archive_cmd, bench_cmd, design_cmd, identify_cmd, report_cmd, rig_cmd, run_cmd
+    from . import (
+        archive_cmd,
+        bench_cmd,
+        design_cmd,
+        identify_cmd,
+        report_cmd,
+        rig_cmd,
+        run_cmd,
+    )
 
     design_cmd.register(app)
     run_cmd.register(app)

@@ -41,9 +41,9 @@ def serve(
 
     The first line printed is 'listening on HOST:PORT (...)'; one line follows per session event.
     Ctrl-C or SIGTERM stop it."""
+    from ..config import load_config
     from ..drivers.rig.emulator import Emulator, parse_fault, realtime_scheduling
     from ..errors import InputError
-    from ..config import load_config
 
     faults = [parse_fault(f) for f in fault or []]
     if not block_ms > 0:

@@ -8,20 +8,21 @@ from typing import List, Optional
 
 import typer
 
+from ..engine import RunFailure, RunResult
 from .common import config, emit_json, fmt, progress, split_list
 
 
-def _line(r) -> str:
-    if isinstance(r, dict):
-        return f"{r.get('plan_key', '?')}: {r.get('status', 'failed')}: {r['error']}"
+def _line(r: RunResult) -> str:
+    if isinstance(r, RunFailure):
+        return f"{r.plan_key}: {r.status}: {r.error}"
     tag = " (already archived)" if r.skipped else ""
     return (f"{r.run_id}  {r.protocol:<11} {r.controller:<4} τ={r.delay_factor:g}τn rep {r.repetition} seed {r.seed}: "
             f"e_RMS {fmt(r.e_rms_mm)} mm  |e_max| {fmt(r.e_max_mm)} mm  |u_max| {fmt(r.u_max_V)} V  {r.status}{tag}")
 
 
-def _row(r) -> dict:
-    if isinstance(r, dict):
-        return {"run_id": None, "status": r.get("status", "failed"), "error": r["error"], "plan_key": r.get("plan_key")}
+def _row(r: RunResult) -> dict:
+    if isinstance(r, RunFailure):
+        return r.to_dict()
     d = r.to_dict()
     return {k: d[k] for k in ("run_id", "protocol", "controller", "delay_factor", "tau_s", "repetition", "seed",
                               "e_rms_mm", "e_max_mm", "u_max_V", "status")} | ({"skipped": True} if r.skipped else {})
@@ -46,10 +47,10 @@ def _execute(cfg, plans, docs, arch, driver, target, workers, resume, as_json, t
 
 
 def _exit_if_failed(results: list, as_json: bool) -> None:
-    failed = [r for r in results if isinstance(r, dict)]
+    failed = [r for r in results if isinstance(r, RunFailure)]
     if failed:
         # one plain line (a rich console would wrap it)
-        print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0]['error']}", file=sys.stderr)
+        print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0].error}", file=sys.stderr)
         raise typer.Exit(1)
 
 

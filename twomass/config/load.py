@@ -26,7 +26,9 @@ def _nominal_delay_or_none(plant: PlantParams) -> float | None:
     """``tau_n`` of the plant, or None if it cannot be computed (the design stage reports that)."""
     import numpy as np
 
-    from ..model import nominal_delay  # the loader is above the model (which depends on the schema only)
+    from ..model import (
+        nominal_delay,  # the loader is above the model (which depends on the schema only)
+    )
 
     try:
         with np.errstate(all="ignore"):

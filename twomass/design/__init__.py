@@ -1,16 +1,30 @@
 """Stage 2: controller design and analysis (paper Sec. 3)."""
 
 from .analysis import ControllerAnalysis, analyze
-from .controller import Controller, DiscreteController, from_error_feedback, from_two_dof
+from .controller import (
+    Controller,
+    DiscreteController,
+    from_error_feedback,
+    from_two_dof,
+)
 from .feedforward import flatness_feedforward, state_fitting_reference
 from .fo import FODesign, design_fo
 from .hinf import HinfDesign, design_hinf
 from .margins import Margins, delay_margins
 from .sensitivity import SydPeak, disturbance_responses, syd_peak, syd_response
-from .stage import CONTROLLERS, analyze_controller, analyze_printed, build_controller, design_stage, plant_summary
+from .stage import (
+    CONTROLLERS,
+    analyze_controller,
+    analyze_printed,
+    build_controller,
+    check_controller,
+    design_stage,
+    plant_summary,
+)
 
 __all__ = [
     "CONTROLLERS",
+    "check_controller",
     "Controller",
     "ControllerAnalysis",
     "DiscreteController",

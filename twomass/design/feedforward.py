@@ -17,9 +17,9 @@ from __future__ import annotations
 import numpy as np
 from scipy import signal
 
+from ..config import PlantParams
 from ..errors import DesignError
 from ..model import state_matrices
-from ..config import PlantParams
 
 __all__ = ["relative_degree", "state_fitting_reference", "flatness_feedforward", "inverse_plant_response"]
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import control as ct
 import numpy as np
 
-from ..model import low_damped_pole, nominal_delay, pade_nmp_zero
 from ..config import Config
+from ..model import low_damped_pole, nominal_delay, pade_nmp_zero
 
 __all__ = ["oustaloup_corners", "oustaloup", "partial_compensator_inverse", "notch_filter", "pi_lead", "FODesign", "design_fo"]
 

@@ -21,9 +21,9 @@ import control as ct
 import numpy as np
 import scipy.linalg as sla
 
+from ..config import Config, HinfDesignParams
 from ..errors import DesignError
 from ..model import nominal_delay, pade, plant_ss
-from ..config import Config, HinfDesignParams
 
 __all__ = ["weights", "generalized_plant", "substitute_integrator", "HinfDesign", "design_hinf"]
 

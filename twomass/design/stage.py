@@ -10,18 +10,37 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from .. import model
-from ..errors import DesignError, InputError
-from ..paper import PAPER_ANALYSIS, PRINTED_TAU_N_S, printed_c_fo, printed_c_inf, printed_g_yu
 from ..config import Config
+from ..errors import DesignError, InputError
+from ..paper import (
+    PAPER_ANALYSIS,
+    PRINTED_TAU_N_S,
+    printed_c_fo,
+    printed_c_inf,
+    printed_g_yu,
+)
 from .analysis import ControllerAnalysis, _pairs, analyze
 from .controller import Controller, from_error_feedback, from_two_dof
 from .export import write_controller_files
 from .fo import design_fo
 from .hinf import design_hinf
 
-__all__ = ["CONTROLLERS", "build_controller", "analyze_controller", "analyze_printed", "plant_summary", "design_stage"]
+__all__ = ["CONTROLLERS", "check_controller", "build_controller", "analyze_controller", "analyze_printed", "plant_summary", "design_stage"]
 
 CONTROLLERS = ("fo", "hinf")
+
+
+def check_controller(name: str, also: tuple[str, ...] = ()) -> str:
+    """``name`` if it names a controller (or one of ``also``, e.g. ``"all"``); the one check of controller names.
+
+    Raises
+    ------
+    InputError
+        ``unknown controller 'pid' (choose from fo, hinf)``.
+    """
+    if name not in CONTROLLERS + also:
+        raise InputError(f"unknown controller '{name}' (choose from {', '.join(CONTROLLERS + also)})")
+    return name
 LABELS = {"fo": "C_FO", "hinf": "C_inf"}
 
 # What numerical code raises when the parameters are valid one by one but the
@@ -83,9 +102,7 @@ def build_controller(cfg: Config, name: str) -> Controller:
         ``cannot design C_FO with these parameters: ...`` when the design fails
         numerically (overflow, singular matrices, non-finite results).
     """
-    if name not in CONTROLLERS:
-        raise InputError(f"unknown controller '{name}' (choose from {', '.join(CONTROLLERS)})")
-    label = LABELS[name]
+    label = LABELS[check_controller(name)]
     with _design_numerics(label):
         ctrl = _build(cfg, name)
         ss = ctrl.ss
@@ -132,10 +149,7 @@ def design_stage(cfg: Config, names: Iterable[str] = CONTROLLERS, out_dir: Path 
     controller, the designed values (top level), ``"paper"`` (as reported) and
     ``"printed"`` (the printed controller evaluated here).
     """
-    names = list(names)
-    for n in names:
-        if n not in CONTROLLERS:
-            raise InputError(f"unknown controller '{n}' (choose from {', '.join(CONTROLLERS)})")
+    names = [check_controller(n) for n in names]
     ctrls = {name: build_controller(cfg, name) for name in names}  # first, so that a failure names the controller
     with _design_numerics("the plant summary"):
         _nominal_delay(cfg)

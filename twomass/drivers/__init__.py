@@ -2,21 +2,29 @@
 
 from __future__ import annotations
 
-from ..errors import InputError
+from typing import Any
+
 from ..config import Config
-from .base import STATUS_ABORTED, STATUS_COMPLETE, STATUS_FAILED, Driver, Loadable, RunEnd, Runnable, SampleBatch, Stoppable
+from ..errors import InputError
+from .base import (
+    Describable,
+    Driver,
+    Loadable,
+    RunEnd,
+    Runnable,
+    SampleBatch,
+    Stoppable,
+)
 
 __all__ = [
     "DRIVERS",
     "Driver",
+    "Describable",
     "Loadable",
     "Runnable",
     "Stoppable",
     "RunEnd",
     "SampleBatch",
-    "STATUS_ABORTED",
-    "STATUS_COMPLETE",
-    "STATUS_FAILED",
     "check_driver",
     "make_driver",
     "preflight",
@@ -49,7 +57,7 @@ def preflight(name: str, cfg: Config, target: str | None = None) -> dict | None:
     return None
 
 
-def make_driver(name: str, cfg: Config, target: str | None = None, **opts):
+def make_driver(name: str, cfg: Config, target: str | None = None, **opts: Any) -> Driver:
     """A driver by name: ``"sim"`` or ``"rig"`` (which needs ``target="HOST:PORT"``)."""
     if name == "sim":
         from .sim import SimDriver

@@ -1,8 +1,9 @@
 """What the engine needs from a driver, one capability per Protocol (after bluesky).
 
 A driver loads an :class:`~twomass.experiments.ExperimentPlan`, runs it while
-handing out the recorded samples in batches, and can always be stopped;
-``stop(success=False)`` puts the hardware into its safe state.
+handing out the recorded samples in batches, describes itself for the run's
+record, and can always be stopped; ``stop(success=False)`` puts the hardware
+into its safe state.  :class:`Driver` is exactly what the engine calls.
 """
 
 from __future__ import annotations
@@ -13,12 +14,10 @@ from typing import Any, Iterator, Protocol, runtime_checkable
 import numpy as np
 
 from ..experiments.plan import ExperimentPlan
+from ..status import RunStatus
 
-__all__ = ["SampleBatch", "RunEnd", "Loadable", "Runnable", "Stoppable", "Driver", "STATUS_COMPLETE", "STATUS_ABORTED", "STATUS_FAILED"]
+__all__ = ["SampleBatch", "RunEnd", "Loadable", "Runnable", "Stoppable", "Describable", "Driver"]
 
-STATUS_COMPLETE = "complete"
-STATUS_ABORTED = "aborted"
-STATUS_FAILED = "failed"
 
 
 @dataclass(frozen=True)
@@ -42,7 +41,7 @@ class SampleBatch:
 class RunEnd:
     """How a run ended: ``status`` is complete, aborted or failed; ``reason`` says why."""
 
-    status: str
+    status: RunStatus
     reason: str = ""
     n_samples: int = 0
     info: dict[str, Any] = field(default_factory=dict)
@@ -70,5 +69,13 @@ class Stoppable(Protocol):
 
 
 @runtime_checkable
-class Driver(Loadable, Runnable, Stoppable, Protocol):
+class Describable(Protocol):
+    def describe(self) -> dict[str, Any]:
+        """What executes the run (driver, target, versions), recorded with every run."""
+
+
+@runtime_checkable
+class Driver(Loadable, Runnable, Stoppable, Describable, Protocol):
+    """Everything :func:`twomass.engine.execute` calls on a driver."""
+
     name: str

@@ -20,9 +20,10 @@ import numpy as np
 import scipy.linalg as sla
 
 from .. import model
-from ..experiments.plan import ExperimentPlan
 from ..config import Config, PlantParams, SimParams
-from .base import STATUS_ABORTED, STATUS_COMPLETE, RunEnd, SampleBatch
+from ..experiments.plan import ExperimentPlan
+from ..status import RunStatus
+from .base import RunEnd, SampleBatch
 from .kernel import STATUS_WATCHDOG, pack_params, step_block
 
 __all__ = ["Twin", "twin_from_config", "SimSession", "SimDriver", "zoh"]
@@ -102,12 +103,12 @@ class SimSession:
         self.u = np.zeros(n)
         self.x1 = np.zeros(n)
         self.k = 0
-        self.status = "running"
+        self.status = RunStatus.RUNNING
         self.reason = ""
 
     @property
     def done(self) -> bool:
-        return self.status != "running"
+        return self.status != RunStatus.RUNNING
 
     def step(self, n: int) -> tuple[int, int]:
         """Advance up to ``n`` samples; returns the range ``(k0, k1)`` that was recorded."""
@@ -121,10 +122,10 @@ class SimSession:
                                 self.par, self.y, self.u, self.x1)
         self.k = kn
         if status == STATUS_WATCHDOG:
-            self.status = STATUS_ABORTED
+            self.status = RunStatus.ABORTED
             self.reason = f"stroke watchdog: y = {self.y[kn - 1] * 1e3:.3f} mm outside [{p.limits.y_min_m * 1e3:g}, {p.limits.y_max_m * 1e3:g}] mm at t = {(kn - 1) * p.Ts_s:.4f} s"
         elif kn >= p.n_samples:
-            self.status = STATUS_COMPLETE
+            self.status = RunStatus.COMPLETE
         return k0, kn
 
     def batch(self, k0: int, k1: int, know_x1: bool = True) -> SampleBatch:
@@ -163,7 +164,7 @@ class SimDriver:
             raise RuntimeError("load a plan first")
         while not s.done:
             if self._stop:
-                s.status, s.reason = STATUS_ABORTED, "stopped by the host"
+                s.status, s.reason = RunStatus.ABORTED, "stopped by the host"
                 break
             k0, k1 = s.step(self.block_samples)
             if k1 > k0:

@@ -18,6 +18,7 @@ import pandas as pd
 from ..archive import Archive, check_run_id
 from ..errors import ArchiveError, InputError
 from ..files import sha256_file
+from ..status import RunStatus
 from .metrics import METRICS_VERSION, run_metrics
 
 __all__ = ["Evaluation", "evaluate_archive", "METRICS_TABLE", "metrics_table"]
@@ -73,8 +74,8 @@ def evaluate_archive(archive: Archive, run_ids: Iterable[str] | None = None, for
             raise InputError(f"no run {unknown[0]} in {archive.root}")
         idx = idx[idx["run_id"].isin(wanted)]
     ev = Evaluation()
-    complete = idx[idx["status"] == "complete"]
-    for r in idx[idx["status"] != "complete"].itertuples(index=False):
+    complete = idx[idx["status"] == RunStatus.COMPLETE]
+    for r in idx[idx["status"] != RunStatus.COMPLETE].itertuples(index=False):
         ev.skipped.append({"run_id": r.run_id, "problem": f"status {r.status}: {r.reason}"})
     have = metrics_table(archive)
     have = have.set_index("run_id") if not have.empty else have

@@ -8,11 +8,11 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from .. import model
+from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED, Config
 from ..design.controller import Controller, DiscreteController
 from ..design.feedforward import flatness_feedforward
 from ..design.sensitivity import disturbance_responses
 from ..errors import InputError
-from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED, Config
 from .plan import ExperimentPlan, Limits
 from .signals import bandlimited_noise, transition
 
@@ -27,6 +27,8 @@ __all__ = [
     "max_disturbance_amplitude",
     "campaign_plans",
     "check_delay_factor",
+    "check_repetitions",
+    "check_seeds",
 ]
 
 PROTOCOLS = ("tracking", "disturbance")
@@ -41,6 +43,13 @@ def check_delay_factor(f: float, cfg: Config | None = None, duration_s: float | 
         if tau_s >= duration_s:
             raise InputError(f"delay factor {f:g} gives tau = {tau_s:.4g} s, not shorter than the {duration_s:g} s run")
     return float(f)
+
+
+def check_repetitions(repetitions: int, what: str = "repetitions") -> int:
+    """``repetitions`` if it lies in ``1 .. MAX_REPETITIONS``; the one check of a repetition count."""
+    if not 1 <= repetitions <= MAX_REPETITIONS:
+        raise InputError(f"{what} must be in 1..{MAX_REPETITIONS}, got {repetitions}")
+    return repetitions
 
 
 def check_seeds(seed: int, repetitions: int) -> None:
@@ -251,8 +260,7 @@ def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols
     factors = list(cfg.protocol.delay_factors if delay_factors is None else delay_factors)
     reps = cfg.protocol.repetitions if repetitions is None else int(repetitions)
     base = cfg.protocol.seed if seed is None else int(seed)
-    if not 1 <= reps <= MAX_REPETITIONS:
-        raise InputError(f"repetitions must be in 1..{MAX_REPETITIONS}, got {reps}")
+    check_repetitions(reps)
     if not factors:
         raise InputError("no delay factors given")
     check_seeds(base, reps)

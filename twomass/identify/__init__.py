@@ -16,10 +16,40 @@ driver.  ``ku`` and ``gain`` write ``[actuator]`` keys to an
 identified-parameters TOML that ``--config`` feeds back into design and run.
 """
 
-from .common import IdentificationError, Record, model_twin, nrmse_pct, simulate, write_identified
-from .eigen import EigenResult, OscillationFit, eigen_plan, fit_free_oscillation, identify_eigen
-from .gain import GainFit, GainResult, equivalent_k_m, fit_km, gain_plan, identify_gain, low_frequency_gain
-from .ku import KuResult, UssFit, fit_uss, grid_points, identify_ku, ku_plans, parse_grid, settle_criterion
+from .common import (
+    IdentificationError,
+    Record,
+    model_twin,
+    nrmse_pct,
+    simulate,
+    write_identified,
+)
+from .eigen import (
+    EigenResult,
+    OscillationFit,
+    eigen_plan,
+    fit_free_oscillation,
+    identify_eigen,
+)
+from .gain import (
+    GainFit,
+    GainResult,
+    equivalent_k_m,
+    fit_km,
+    gain_plan,
+    identify_gain,
+    low_frequency_gain,
+)
+from .ku import (
+    KuResult,
+    UssFit,
+    fit_uss,
+    grid_points,
+    identify_ku,
+    ku_plans,
+    parse_grid,
+    settle_criterion,
+)
 from .steady import SettleCriterion, SteadyState, find_steady_state
 from .validate import ValidationResult, plan_from_run, validate_run
 

@@ -30,10 +30,19 @@ from typing import Any, Callable, Sequence
 
 from .. import model
 from ..archive import Archive
-from ..outputs import ensure_out_dir, ensure_out_file
 from ..config import Config
-from .common import (IdentificationError, Record, check_driver, controller_for, open_or_create, run_and_fetch, utc_stamp,
-                     with_model, write_identified)
+from ..outputs import ensure_out_dir, ensure_out_file
+from .common import (
+    IdentificationError,
+    Record,
+    check_driver,
+    controller_for,
+    open_or_create,
+    run_and_fetch,
+    utc_stamp,
+    with_model,
+    write_identified,
+)
 from .eigen import EigenResult, identify_eigen
 from .gain import GainResult, identify_gain
 from .greybox import FITTED, HELD

@@ -22,19 +22,19 @@ import numpy as np
 from .. import model
 from ..archive import Archive, resolve_path
 from ..archive import open as open_archive
+from ..config import Config, dumps_toml, load_config
 from ..design import build_controller
-from ..design.controller import Controller
+from ..design.controller import Controller, DiscreteController
 from ..design.export import controller_documents
-from ..files import atomic_write_bytes
+from ..design.feedforward import flatness_feedforward
 from ..drivers import check_driver, make_driver, preflight
 from ..drivers.sim import SimSession, Twin
-from ..engine import execute, run_plans
+from ..engine import RunFailure, RunResult, execute, run_plans
 from ..errors import ConfigError, DriverError, InputError, RunAborted, TwomassError
-from ..design.controller import DiscreteController
-from ..design.feedforward import flatness_feedforward
 from ..experiments import setpoint_plan, transition
 from ..experiments.plan import ExperimentPlan
-from ..config import Config, dumps_toml, load_config
+from ..files import atomic_write_bytes
+from ..status import RunStatus
 
 __all__ = [
     "IdentificationError",
@@ -136,7 +136,7 @@ def simulate(plan: ExperimentPlan, twin: Twin, n_samples: int | None = None) -> 
     if s.k < n:
         y[s.k:] = np.nan
         u[s.k:] = np.nan
-    return y, u, ("complete" if s.k >= n else s.status)
+    return y, u, (RunStatus.COMPLETE if s.k >= n else s.status)
 
 
 def jitter_mean(u_V: np.ndarray, plan: ExperimentPlan) -> np.ndarray:
@@ -274,8 +274,8 @@ def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[s
             raise InputError("identification plans must have distinct keys (repetition, seed)")
         fetched: dict[str, Record] = {}
 
-        def arrived(res) -> None:  # as each run finishes, in completion order
-            if isinstance(res, dict):
+        def arrived(res: RunResult) -> None:  # as each run finishes, in completion order
+            if isinstance(res, RunFailure):
                 return
             plan = by_key[str(arch.row(res.run_id)["plan_key"])]
             fetched[plan.key] = rec = _record(arch, res.run_id, plan)
@@ -285,8 +285,8 @@ def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[s
         results = run_plans(list(plans), cfg, arch, "sim", {}, workers=workers, resume=False, controller_docs=docs,
                             on_result=arrived)
         for res in results:
-            if isinstance(res, dict):
-                raise DriverError(f"{res.get('plan_key', 'identification')} run did not complete: {res['error']}")
+            if isinstance(res, RunFailure):
+                raise DriverError(f"{res.plan_key} run did not complete: {res.error}")
         return [fetched[plan.key] for plan in plans]
     drv = open_driver(cfg, driver, target)
     for plan in plans:

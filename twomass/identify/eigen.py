@@ -51,12 +51,19 @@ from numpy.polynomial import polynomial as P
 from scipy.optimize import least_squares
 
 from .. import model
-from ..outputs import ensure_out_dir, ensure_out_file
 from ..archive import Archive
+from ..config import Config
 from ..experiments import open_loop_plan
 from ..experiments.plan import ExperimentPlan
-from ..config import Config
-from .common import IdentificationError, Record, jitter_mean, run_and_fetch, utc_stamp, write_identified
+from ..outputs import ensure_out_dir, ensure_out_file
+from .common import (
+    IdentificationError,
+    Record,
+    jitter_mean,
+    run_and_fetch,
+    utc_stamp,
+    write_identified,
+)
 from .greybox import FITTED, HELD, PlantFit, fit_plant, plant_from_pole
 
 __all__ = ["eigen_plan", "OscillationFit", "fit_free_oscillation", "EigenResult", "identify_eigen"]

@@ -47,14 +47,26 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .. import model
-from ..outputs import ensure_out_dir, ensure_out_file
 from ..archive import Archive
+from ..config import Config, PlantParams
+from ..design import check_controller
 from ..design.controller import Controller
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
-from ..config import Config, PlantParams
-from .common import (IdentificationError, Record, controller_for, identification_loop_plan, jitter_mean, model_twin,
-                     nrmse_pct, run_and_fetch, simulate, utc_stamp, write_identified)
+from ..outputs import ensure_out_dir, ensure_out_file
+from .common import (
+    IdentificationError,
+    Record,
+    controller_for,
+    identification_loop_plan,
+    jitter_mean,
+    model_twin,
+    nrmse_pct,
+    run_and_fetch,
+    simulate,
+    utc_stamp,
+    write_identified,
+)
 
 __all__ = ["K_M_BOUNDS", "gain_plan", "GainFit", "fit_km", "GainResult", "identify_gain", "low_frequency_gain",
            "equivalent_k_m"]
@@ -221,8 +233,7 @@ def identify_gain(cfg: Config, driver: str = "sim", target: str | None = None,
     IdentificationError
         The fit runs into its bounds.
     """
-    if controller not in ("fo", "hinf"):
-        raise InputError(f"unknown controller '{controller}' (choose from fo, hinf)")
+    check_controller(controller)
     if plots is not None:
         ensure_out_dir(plots, "--plots")
     if out is not None:

@@ -43,8 +43,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .. import model
-from ..experiments.plan import ExperimentPlan
 from ..config import Config, PlantParams
+from ..experiments.plan import ExperimentPlan
 from .common import IdentificationError, model_twin, nrmse_pct, simulate
 
 __all__ = ["FITTED", "HELD", "PlantFit", "plant_from_pole", "fit_plant"]

@@ -55,14 +55,23 @@ import numpy as np
 from scipy import stats
 
 from .. import model
-from ..outputs import ensure_out_dir, ensure_out_file
 from ..archive import Archive
+from ..config import Config
+from ..design import check_controller
 from ..design.controller import Controller
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
-from ..config import Config
-from .common import (IdentificationError, Record, controller_for, identification_loop_plan, open_or_create, run_and_fetch,
-                     utc_stamp, write_identified)
+from ..outputs import ensure_out_dir, ensure_out_file
+from .common import (
+    IdentificationError,
+    Record,
+    controller_for,
+    identification_loop_plan,
+    open_or_create,
+    run_and_fetch,
+    utc_stamp,
+    write_identified,
+)
 from .steady import SettleCriterion, SteadyState, find_steady_state
 
 __all__ = ["SIDES", "parse_grid", "grid_points", "settle_criterion", "ku_plans", "steady_point", "UssFit", "fit_uss",
@@ -346,8 +355,7 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
     IdentificationError
         Fewer than 3 distinct positions settled, or a fit that is not a positive voltage over the stroke.
     """
-    if controller not in ("fo", "hinf"):
-        raise InputError(f"unknown controller '{controller}' (choose from fo, hinf)")
+    check_controller(controller)
     grid = tuple(float(v) for v in (cfg.identify.ku_grid_mm if grid_mm is None else grid_mm))
     pts = grid_points(cfg, grid)
     if plots is not None:

@@ -25,14 +25,20 @@ from typing import Any
 
 import numpy as np
 
-from ..outputs import ensure_out_dir
 from ..archive import Archive, resolve_path
 from ..archive import open as open_archive
+from ..config import Config
 from ..design.controller import Controller, DiscreteController
 from ..errors import ArchiveError, InputError
 from ..experiments.plan import ExperimentPlan
-from ..config import Config
-from .common import identification_loop_plan, jitter_mean, model_twin, nrmse_pct, simulate
+from ..outputs import ensure_out_dir
+from .common import (
+    identification_loop_plan,
+    jitter_mean,
+    model_twin,
+    nrmse_pct,
+    simulate,
+)
 
 __all__ = ["plan_from_run", "ValidationResult", "validate_run", "validation_plan", "VALIDATION_PROTOCOL"]
 

@@ -34,6 +34,7 @@ import pandas as pd
 
 from .. import __version__
 from ..archive import Archive, open_archive
+from ..config import Config
 from ..design import CONTROLLERS, build_controller
 from ..errors import ArchiveError, InputError
 from ..evaluate.evaluation import Evaluation, evaluate_archive
@@ -45,7 +46,7 @@ from ..evaluate.table import (
     fill_commands,
     missing_cells,
 )
-from ..config import Config
+from ..status import RunStatus
 from . import render
 
 __all__ = [
@@ -186,7 +187,7 @@ def _evaluated_metrics(archive: Archive) -> tuple[Evaluation, pd.DataFrame]:
     ev = evaluate_archive(archive)
     all_metrics = metrics_table(archive)
     if not all_metrics.empty:
-        ok = set(archive.runs(status="complete")["run_id"]) - {p["run_id"] for p in ev.skipped}
+        ok = set(archive.runs(status=RunStatus.COMPLETE)["run_id"]) - {p["run_id"] for p in ev.skipped}
         all_metrics = all_metrics[all_metrics["run_id"].isin(ok)]
     return ev, all_metrics
 

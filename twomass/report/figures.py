@@ -14,11 +14,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from .. import model
+from ..config import Config
 from ..design.controller import Controller
 from ..design.feedforward import inverse_plant_response
 from ..design.margins import frequency_response
 from ..design.sensitivity import syd_response
-from ..config import Config
 
 matplotlib.use("Agg")  # files only; pyplot picks its backend at the first figure, so this may follow the import
 

@@ -6,7 +6,13 @@
 """
 
 from .client import RigDriver, measure_stream, parse_target, ping
-from .emulator import DEFAULT_PORT, Emulator, EmulatorHandle, parse_fault, start_emulator
+from .emulator import (
+           DEFAULT_PORT,
+           Emulator,
+           EmulatorHandle,
+           parse_fault,
+           start_emulator,
+)
 from .protocol import VERSION, ProtocolError
 
 __all__ = ["RigDriver", "ping", "measure_stream", "parse_target", "Emulator", "EmulatorHandle", "start_emulator",

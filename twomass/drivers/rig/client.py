@@ -26,10 +26,11 @@ from typing import Any, Iterator
 import numpy as np
 
 from ... import __version__
+from ...config import Config, LinkParams, load_config
 from ...errors import DriverError, InputError
 from ...experiments.plan import ExperimentPlan
-from ...config import Config, LinkParams, load_config
-from ..base import STATUS_COMPLETE, RunEnd, SampleBatch
+from ...status import RunStatus
+from ..base import RunEnd, SampleBatch
 from . import protocol as P
 
 __all__ = ["RigDriver", "parse_target", "load_message", "ping", "measure_stream"]
@@ -415,7 +416,7 @@ class RigDriver:
         if done.n_samples != st.k:
             self._fail(f"target {self.target} reports {done.n_samples} samples in DONE, the host received {st.k}", st)
         status = done.status_name
-        reason = "" if status == STATUS_COMPLETE else (done.reason or done.cause_name)
+        reason = "" if status == RunStatus.COMPLETE else (done.reason or done.cause_name)
         self._end = RunEnd(status=status, reason=reason, n_samples=st.k, info=self._end_info(done, st))
 
     def _end_info(self, done: P.Done, st: _Stream) -> dict[str, Any]:

@@ -38,11 +38,11 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 from ... import __version__
+from ...config import Config, load_config
 from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError
 from ...experiments.plan import ExperimentPlan, Limits
-from ...config import Config, load_config
-from ..base import STATUS_ABORTED, STATUS_COMPLETE, STATUS_FAILED
+from ...status import RunStatus
 from ..sim import SimSession, Twin, twin_from_config
 from . import protocol as P
 
@@ -106,7 +106,7 @@ class RunRecord:
     label: str
     n_plan: int
     n_samples: int = 0
-    status: str = "running"
+    status: str = RunStatus.RUNNING
     cause: str = ""
     reason: str = ""
     realtime: bool = False
@@ -417,7 +417,7 @@ class _Session:
             self.emu.log(f"host {self.peer}: internal error: {type(exc).__name__}: {exc}")
             if self.run is not None:
                 self.run.end = (P.Cause.TARGET_FAULT, f"target internal error: {type(exc).__name__}: {exc}")
-                self.finish_run(status=STATUS_FAILED)
+                self.finish_run(status=RunStatus.FAILED)
             self.error(P.ErrorCode.INTERNAL, f"target internal error: {type(exc).__name__}")
         finally:
             if self.run is not None:  # interrupted (Ctrl-C of the emulator)
@@ -692,7 +692,7 @@ class _Session:
             if late > self.emu.block_samples * p.Ts_s:
                 rec.deadline_misses += 1
         if s.done:
-            run.end = (P.Cause.COMPLETE if s.status == STATUS_COMPLETE else P.Cause.WATCHDOG, s.reason)
+            run.end = (P.Cause.COMPLETE if s.status == RunStatus.COMPLETE else P.Cause.WATCHDOG, s.reason)
 
     def _sample_fault(self) -> Fault | None:
         """The next unfired sample-count fault (drop, stall, corrupt) this run can reach."""
@@ -729,13 +729,13 @@ class _Session:
         self.run = None
         emu = self.emu
         cause, reason = run.end or (P.Cause.TARGET_FAULT, "run ended without a cause")
-        st = status or (STATUS_COMPLETE if cause == P.Cause.COMPLETE else STATUS_ABORTED)
+        st = status or (RunStatus.COMPLETE if cause == P.Cause.COMPLETE else RunStatus.ABORTED)
         emu.output_V = emu.safe_output_V
         rec = run.record
         rec.status, rec.cause, rec.reason = st, cause.name.lower(), reason
         rec.elapsed_s = time.monotonic() - run.t0
         rec.output_V, rec.safe_output = emu.output_V, True
-        code = {STATUS_COMPLETE: P.RunStatus.COMPLETE, STATUS_ABORTED: P.RunStatus.ABORTED}.get(st, P.RunStatus.FAILED)
+        code = {RunStatus.COMPLETE: P.RunStatus.COMPLETE, RunStatus.ABORTED: P.RunStatus.ABORTED}.get(st, P.RunStatus.FAILED)
         if not run.link_dead and self.open:
             rec.done_sent = self.send(P.Done(int(code), int(cause), True, rec.realtime, rec.n_samples, rec.deadline_misses,
                                              rec.n_blocks, rec.output_V, rec.max_lateness_s, rec.elapsed_s, reason))
