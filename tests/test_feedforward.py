@@ -30,10 +30,15 @@ def test_transition_boundary_conditions():
     assert abs(p.deriv(4)(0.0)) > 1  # order 7: the 4th derivative does not vanish
 
 
-def test_the_printed_sum_is_the_erratum():
-    """With (k-2)! as printed the polynomial does not even reach r1."""
-    printed = sum(840 * (-1) ** (k - 2) / (k * factorial(k - 2) * factorial(7 - k)) for k in range(4, 8))
-    assert abs(printed - 1.0) > 0.1
+def test_the_set_point_change_reaches_r1_with_the_erratum_fixed():
+    """The printed (k-2)! would end the change at r0 + 8.3 (r1 - r0) (SPEC erratum); the fixed one lands on r1, at rest."""
+    printed_end = sum(840 * (-1) ** (k - 2) / (k * factorial(k - 2) * factorial(7 - k)) for k in range(4, 8))
+    r0, r1, start, T = 0.005, 0.010, 1.0, 2.0
+    t = np.array([0.0, start, start + T, start + T + 1.0])
+    R = transition(t, r0, r1, start, T, n_derivs=3)
+    assert R[0] == pytest.approx([r0, r0, r1, r1], abs=1e-15)
+    assert R[1:] == pytest.approx(np.zeros((3, 4)), abs=1e-12)  # at rest at both ends
+    assert abs(r0 + (r1 - r0) * printed_end - r1) > 0.1 * (r1 - r0)  # what the printed formula would give
 
 
 def test_transition_derivatives_agree_with_finite_differences():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 
@@ -101,6 +102,39 @@ def test_cli_missing_config_exit_2(tmp_path):
     assert "nope.toml" in res.stderr
 
 
-def test_nan_is_not_finite_guard():
-    # TOML's nan parses to a float that the loader must refuse (it would poison every derived number)
-    assert math.isnan(float("nan"))
+def _float_fields(cls, prefix=""):
+    """Every float (and tuple-of-float) key of the schema, as dotted paths."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if f.name == "sources":  # where the config came from, not a parameter
+            continue
+        if dataclasses.is_dataclass(hint):
+            yield from _float_fields(hint, f"{prefix}{f.name}.")
+        elif hint is float or typing.get_origin(hint) is tuple:
+            yield f"{prefix}{f.name}", hint is float
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_every_float_key_refuses_non_finite_values(bad):
+    """TOML's nan/inf parse to floats the loader must refuse: they would poison every derived number."""
+    from twomass.config import Config
+
+    default = load_config().to_dict()
+    keys = list(_float_fields(Config))
+    assert len(keys) > 60  # the whole schema, not a sample of it
+    for key, scalar in keys:
+        *tables, name = key.split(".")
+        over: dict = {}
+        node = over
+        for t in tables:
+            node = node.setdefault(t, {})
+        value = default
+        for part in key.split("."):
+            value = value[part]
+        node[name] = bad if scalar else [bad] + list(value)[1:]
+        with pytest.raises(ConfigError, match=rf"'{re.escape(key)}(\[0\])?' must be finite"):
+            load_config(overrides=over)
