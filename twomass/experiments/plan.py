@@ -13,24 +13,206 @@ Signal chain at sample ``k`` (all drivers, see docs/protocol.md)::
     plant input = clip(u[k - n_d] + d[k], u_min, u_max)          [V]
 
 with ``u[k - n_d] = u_hold`` for ``k < n_d``.
+
+:data:`PLAN_FIELDS` is the one table of the plan's fields (name, kind, dtype,
+unit, meaning, check, whether LOAD carries it).  :meth:`ExperimentPlan.describe`,
+:meth:`~ExperimentPlan.from_description`, the JSON form and the rig protocol's
+LOAD message (:mod:`twomass.drivers.rig.protocol`) are derived from it, so a new
+plan field is one row there (plus the code that uses it).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import operator
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from ..design.controller import DiscreteController
 
-__all__ = ["Limits", "ExperimentPlan"]
+__all__ = ["PLAN_FIELDS", "ExperimentPlan", "Limits", "PlanField", "check_problems"]
+
+FieldKind = Literal["str", "int", "scalar", "array", "controller", "mapping"]
+
+
+@dataclass(frozen=True)
+class PlanField:
+    """One row of :data:`PLAN_FIELDS`: a field of :class:`ExperimentPlan`.
+
+    Attributes
+    ----------
+    name : str
+        Attribute of the plan (of its :class:`Limits` for ``group="limits"``).
+    kind : {"str", "int", "scalar", "array", "controller", "mapping"}
+        ``str``, ``int``, ``scalar`` (float), ``array`` (floats, see ``size``),
+        ``controller`` (:class:`DiscreteController` or ``None``), ``mapping`` (a JSON-ready dict).
+    unit : str
+        Physical unit, ``"-"`` for none.
+    doc : str
+        What it means.
+    dtype : str
+        numpy dtype it is carried as (arrays, and the rig protocol's LOAD); floats default to ``"<f8"``.
+    size : int or str
+        Length of an array: a number (held as a tuple), ``"nc"`` (the controller order) or
+        ``"N"`` (one value per sample); both of the latter are held as 1-D ``ndarray``.
+    check : str
+        What a runnable plan satisfies, as ``"OP BOUND"`` with OP one of ``<, <=, >, >=`` and
+        BOUND a number or another field (``"> 0"``, ``"< u_max_V"``); a LOAD failing it is refused.
+        Every float must also be finite.
+    wire : bool
+        The rig protocol's LOAD carries it (protocol v1 fixes which; a field it does not
+        carry stays with the host, and the target sets its own value).
+    key : str
+        Its key in :meth:`ExperimentPlan.describe` / :meth:`~ExperimentPlan.to_json` when not ``name``.
+    group : str
+        ``"limits"``: a member of ``plan.limits``, described nested under that key.
+    derived : bool
+        A property computed from other fields (described and sent, not a constructor argument).
+    optional : bool
+        An older description may lack it; it then reads as empty.
+    """
+
+    name: str
+    kind: FieldKind
+    unit: str
+    doc: str
+    dtype: str = ""
+    size: int | str = 0
+    check: str = ""
+    wire: bool = True
+    key: str = ""
+    group: str = ""
+    derived: bool = False
+    optional: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.dtype and self.kind in ("scalar", "array"):
+            object.__setattr__(self, "dtype", "<f8")
+        if self.kind == "int" and not self.dtype:
+            raise TypeError(f"plan field {self.name}: an int needs its dtype")
+
+    @property
+    def json_key(self) -> str:
+        """Its key in the description (and the JSON form)."""
+        return self.key or self.name
+
+    @property
+    def described(self) -> bool:
+        """In :meth:`ExperimentPlan.describe` (per-sample arrays and the controller are not: see ``to_json``)."""
+        return self.kind != "controller" and self.size != "N"
+
+    def value(self, plan: ExperimentPlan) -> Any:
+        """This field of ``plan``."""
+        return getattr(getattr(plan, self.group) if self.group else plan, self.name)
+
+    def coerce(self, v: Any) -> Any:
+        """``v`` as this field holds it (``float``, ``int``, ``str``, tuple or float64 ``ndarray``, ``dict``).
+
+        Raises ``TypeError`` or ``ValueError`` if ``v`` does not convert.
+        """
+        if self.kind == "array":
+            if isinstance(self.size, int):
+                return tuple(float(x) for x in v)
+            return np.ascontiguousarray(v, dtype=float)
+        conv: dict[str, Callable[[Any], Any]] = {"str": str, "int": int, "scalar": float, "mapping": dict}
+        return conv[self.kind](v) if self.kind in conv else v
+
+    def to_jsonable(self, v: Any) -> Any:
+        """``v`` (a value of this field) for JSON."""
+        if self.kind == "controller":
+            return None if v is None else v.to_dict()
+        if self.kind == "array":
+            return v.tolist() if isinstance(v, np.ndarray) else list(v)
+        return v
+
+    def from_jsonable(self, v: Any) -> Any:
+        """Inverse of :meth:`to_jsonable` (up to :meth:`coerce`)."""
+        if self.kind == "controller":
+            return None if v is None else DiscreteController.from_dict(v)
+        return v
+
+
+PLAN_FIELDS: tuple[PlanField, ...] = (
+    # in the order of describe() (the archived plan.json); then what only to_json() adds
+    PlanField("protocol", "str", "-", '"tracking", "disturbance", "identify-ku", "identify-eigen" or "identify-gain"',
+              wire=False),
+    PlanField("controller_name", "str", "-", '"fo", "hinf" or "none" (open loop)', key="controller", wire=False),
+    PlanField("delay_factor", "scalar", "-", "tau / tau_n", wire=False),
+    PlanField("tau_s", "scalar", "s", "input delay; realised as delay_samples"),
+    PlanField("delay_samples", "int", "samples", "the delay realised to the sample, round(tau / Ts)", "<u4", derived=True),
+    PlanField("Ts_s", "scalar", "s", "sample time", check="> 0"),
+    PlanField("n_samples", "int", "samples", "length of the plan (of r_m, u_ff_V, d_V)", "<u4", derived=True),
+    PlanField("u_bias_V", "scalar", "V", "pre-compensation bias: command = u_bias + u_gain (u_c + u_ff) (+ jitter)"),
+    PlanField("u_gain", "scalar", "-", "pre-compensation gain"),
+    PlanField("u_hold_V", "scalar", "V", "command assumed before the start (fills the delay line)"),
+    PlanField("jitter_amplitude_V", "scalar", "V", "square-wave jitter amplitude (0: off)", check=">= 0"),
+    PlanField("jitter_freq_rad_s", "scalar", "rad/s", "jitter frequency", check=">= 0"),
+    PlanField("jitter_phase_rad", "scalar", "rad", "jitter phase"),
+    PlanField("x0", "array", "m, m/s, m, m/s", "initial plant state [x1, x1', x3, x3'] of a simulated rig", size=4),
+    PlanField("u_min_V", "scalar", "V", "lowest command", check="< u_max_V", group="limits"),
+    PlanField("u_max_V", "scalar", "V", "highest command", group="limits"),
+    PlanField("y_min_m", "scalar", "m", "stroke watchdog: lowest measured load position", check="< y_max_m",
+              group="limits"),
+    PlanField("y_max_m", "scalar", "m", "stroke watchdog: highest measured load position", group="limits"),
+    PlanField("eval_start_s", "scalar", "s", "start of the evaluation window", wire=False),
+    PlanField("eval_stop_s", "scalar", "s", "end of the evaluation window", wire=False),
+    PlanField("seed", "int", "-", "seed of the (simulated) sensor noise", "<u8"),
+    PlanField("repetition", "int", "-", "repetition of the experiment", "<i8", wire=False),
+    PlanField("controller_x0", "array", "-", "initial controller state (empty without a controller)", size="nc",
+              optional=True),
+    PlanField("info", "mapping", "-", "what the protocol adds (JSON-ready)", wire=False, optional=True),
+    PlanField("controller", "controller", "-", "what the target runs at Ts, inputs [r, y]; None: open loop",
+              key="controller_matrices"),
+    PlanField("r_m", "array", "m", "reference, one value per sample", size="N"),
+    PlanField("u_ff_V", "array", "V", "feedforward in model volts, one value per sample", size="N"),
+    PlanField("d_V", "array", "V", "input disturbance, one value per sample", size="N"),
+)
+"""The plan's fields: the one place that lists them (see :class:`PlanField`)."""
+
+_OPS: dict[str, Callable[[Any, Any], bool]] = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge}
+
+
+def check_problems(values: Mapping[str, Any], fields: Iterable[PlanField] = PLAN_FIELDS) -> list[str]:
+    """The checks of ``fields`` that ``values`` fail, as ``"NAME must be CHECK"`` (NaN fails every check).
+
+    Parameters
+    ----------
+    values : mapping
+        Field name -> value (in the field's unit); fields (or bounds) absent here are not checked.
+    fields : iterable of PlanField
+        Whose ``check`` to apply (default: the whole table).
+
+    Returns
+    -------
+    list of str
+        One text per failed check, in table order; empty if all pass.
+    """
+    out = []
+    for f in fields:
+        if not f.check or f.name not in values:
+            continue
+        op, _, bound = f.check.partition(" ")
+        try:
+            ref: Any = float(bound)
+        except ValueError:
+            if bound not in values:
+                continue
+            ref = values[bound]
+        if not _OPS[op](values[f.name], ref):
+            out.append(f"{f.name} must be {f.check}")
+    return out
 
 
 @dataclass(frozen=True)
 class Limits:
-    """Safety limits enforced by the driver / target."""
+    """Safety limits enforced by the driver / target (see :data:`PLAN_FIELDS`, group ``"limits"``).
+
+    Lower bounds are named ``*_min_*``, upper bounds ``*_max_*``.
+    """
 
     u_min_V: float
     u_max_V: float
@@ -38,12 +220,30 @@ class Limits:
     y_max_m: float
 
     def to_dict(self) -> dict[str, float]:
-        return {"u_min_V": self.u_min_V, "u_max_V": self.u_max_V, "y_min_m": self.y_min_m, "y_max_m": self.y_max_m}
+        """``{name: value}`` in declaration order [V, m]."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def of(cls, obj: Any) -> Limits:
+        """The limits held by ``obj``'s attributes of the same names (a config's ``[rig]``, a LOAD)."""
+        return cls(**{f.name: getattr(obj, f.name) for f in dataclasses.fields(cls)})
+
+    def intersect(self, other: Limits) -> Limits:
+        """The tighter of both: each lower bound the larger, each upper bound the smaller."""
+        return Limits(**{f.name: (max if "_min_" in f.name else min)(getattr(self, f.name), getattr(other, f.name))
+                         for f in dataclasses.fields(self)})
+
+    def problems(self) -> list[str]:
+        """The table's checks these limits fail (e.g. ``"u_min_V must be < u_max_V"``); empty: consistent."""
+        return check_problems(self.to_dict(), (f for f in PLAN_FIELDS if f.group == "limits"))
+
+
+_GROUPS: dict[str, type] = {"limits": Limits}
 
 
 @dataclass(frozen=True, eq=False)
 class ExperimentPlan:
-    """One run, fully specified.
+    """One run, fully specified: the fields of :data:`PLAN_FIELDS` (units and meaning there).
 
     Attributes
     ----------
@@ -97,19 +297,22 @@ class ExperimentPlan:
 
     @property
     def n_samples(self) -> int:
+        """Length of the plan [samples]."""
         return int(self.r_m.size)
 
     @property
     def delay_samples(self) -> int:
-        """The delay realised to the sample, ``round(tau / Ts)``."""
+        """The delay realised to the sample, ``round(tau / Ts)`` [samples]."""
         return int(round(self.tau_s / self.Ts_s))
 
     @property
     def duration_s(self) -> float:
+        """``n_samples Ts`` [s]."""
         return self.n_samples * self.Ts_s
 
     @property
     def t_s(self) -> np.ndarray:
+        """Sample times ``k Ts`` [s]."""
         return np.arange(self.n_samples) * self.Ts_s
 
     @property
@@ -118,76 +321,101 @@ class ExperimentPlan:
         return f"{self.protocol}/{self.controller_name}/{self.delay_factor:g}/{self.repetition}/{self.seed}"
 
     def describe(self) -> dict[str, Any]:
-        """The plan's scalar description (no arrays), JSON-ready."""
-        return {
-            "protocol": self.protocol,
-            "controller": self.controller_name,
-            "delay_factor": self.delay_factor,
-            "tau_s": self.tau_s,
-            "delay_samples": self.delay_samples,
-            "Ts_s": self.Ts_s,
-            "n_samples": self.n_samples,
-            "u_bias_V": self.u_bias_V,
-            "u_gain": self.u_gain,
-            "u_hold_V": self.u_hold_V,
-            "jitter_amplitude_V": self.jitter_amplitude_V,
-            "jitter_freq_rad_s": self.jitter_freq_rad_s,
-            "jitter_phase_rad": self.jitter_phase_rad,
-            "x0": list(self.x0),
-            "limits": self.limits.to_dict(),
-            "eval_start_s": self.eval_start_s,
-            "eval_stop_s": self.eval_stop_s,
-            "seed": self.seed,
-            "repetition": self.repetition,
-            "controller_x0": self.controller_x0.tolist(),
-            "info": self.info,
-        }
+        """The plan's description (no per-sample arrays, no controller), JSON-ready, keys in table order.
+
+        Returns
+        -------
+        dict
+            ``{json_key: value}`` of every described field of :data:`PLAN_FIELDS`; a group
+            (``limits``) is one nested dict.
+        """
+        out: dict[str, Any] = {}
+        for f in PLAN_FIELDS:
+            if f.described:
+                v = f.to_jsonable(f.value(self))
+                if f.group:
+                    out.setdefault(f.group, {})[f.name] = v
+                else:
+                    out[f.json_key] = v
+        return out
 
     def to_json(self) -> bytes:
         """The whole plan (arrays included) as JSON; :meth:`from_json` restores it exactly."""
         d = self.describe()
-        d["controller_matrices"] = None if self.controller is None else self.controller.to_dict()
-        d["r_m"] = self.r_m.tolist()
-        d["u_ff_V"] = self.u_ff_V.tolist()
-        d["d_V"] = self.d_V.tolist()
+        d.update({f.json_key: f.to_jsonable(f.value(self)) for f in PLAN_FIELDS if not f.described})
         return json.dumps(d).encode()
 
     @classmethod
-    def from_json(cls, blob: bytes | str) -> "ExperimentPlan":
+    def from_json(cls, blob: bytes | str) -> ExperimentPlan:
+        """The plan :meth:`to_json` wrote.
+
+        Raises ``KeyError``, ``TypeError`` or ``ValueError`` on an incomplete document.
+        """
         d = json.loads(blob)
-        ctrl = None if d["controller_matrices"] is None else DiscreteController.from_dict(d["controller_matrices"])
-        return cls.from_description(d, np.asarray(d["r_m"], dtype=float), np.asarray(d["u_ff_V"], dtype=float),
-                                    np.asarray(d["d_V"], dtype=float), ctrl)
+        rest = {f.name: f.from_jsonable(d[f.json_key]) for f in PLAN_FIELDS if not f.described}
+        return cls._from_description(d, rest)
 
     @classmethod
-    def from_description(cls, d: dict, r_m: np.ndarray, u_ff_V: np.ndarray, d_V: np.ndarray,
-                         controller: DiscreteController | None) -> "ExperimentPlan":
+    def from_description(cls, d: Mapping[str, Any], r_m: np.ndarray, u_ff_V: np.ndarray, d_V: np.ndarray,
+                         controller: DiscreteController | None) -> ExperimentPlan:
         """Rebuild a plan from :meth:`describe`'s dict, the per-sample signals and the controller.
 
-        Raises ``KeyError``, ``TypeError`` or ``ValueError`` on an incomplete description.
+        Parameters
+        ----------
+        d : mapping
+            What :meth:`describe` returned (derived entries such as ``n_samples`` are ignored).
+        r_m, u_ff_V, d_V : ndarray
+            Reference [m], feedforward [V], disturbance [V], one value per sample.
+        controller : DiscreteController or None
+            The controller (``None``: open loop; ``controller_x0`` is then empty).
+
+        Raises
+        ------
+        KeyError, TypeError, ValueError
+            On an incomplete description.
         """
-        return cls(
-            protocol=str(d["protocol"]),
-            controller_name=str(d["controller"]),
-            controller=controller,
-            controller_x0=np.asarray(d.get("controller_x0", []), dtype=float) if controller is not None else np.zeros(0),
-            delay_factor=float(d["delay_factor"]),
-            tau_s=float(d["tau_s"]),
-            Ts_s=float(d["Ts_s"]),
-            r_m=np.ascontiguousarray(r_m, dtype=float),
-            u_ff_V=np.ascontiguousarray(u_ff_V, dtype=float),
-            d_V=np.ascontiguousarray(d_V, dtype=float),
-            u_bias_V=float(d["u_bias_V"]),
-            u_gain=float(d["u_gain"]),
-            u_hold_V=float(d["u_hold_V"]),
-            jitter_amplitude_V=float(d["jitter_amplitude_V"]),
-            jitter_freq_rad_s=float(d["jitter_freq_rad_s"]),
-            jitter_phase_rad=float(d["jitter_phase_rad"]),
-            x0=tuple(float(v) for v in d["x0"]),  # type: ignore[arg-type]
-            limits=Limits(**d["limits"]),
-            eval_start_s=float(d["eval_start_s"]),
-            eval_stop_s=float(d["eval_stop_s"]),
-            seed=int(d["seed"]),
-            repetition=int(d["repetition"]),
-            info=dict(d.get("info", {})),
-        )
+        return cls._from_description(d, {"r_m": r_m, "u_ff_V": u_ff_V, "d_V": d_V, "controller": controller})
+
+    @classmethod
+    def _from_description(cls, d: Mapping[str, Any], rest: Mapping[str, Any]) -> ExperimentPlan:
+        values = dict(rest)
+        for f in PLAN_FIELDS:
+            if f.described and not f.derived:
+                src = d[f.group] if f.group else d
+                if f.json_key in src or not f.optional:
+                    values[f.name] = src[f.json_key]
+        return cls.from_values(values)
+
+    @classmethod
+    def from_values(cls, values: Mapping[str, Any]) -> ExperimentPlan:
+        """A plan from one value per field of :data:`PLAN_FIELDS`, each converted by :meth:`PlanField.coerce`.
+
+        Parameters
+        ----------
+        values : mapping
+            Field name -> value (group members such as ``u_min_V`` flat); derived fields
+            and unknown names are ignored, an absent optional field is empty, and an array of
+            controller size (``controller_x0``) is empty when ``controller`` is ``None``.
+
+        Raises
+        ------
+        KeyError
+            A required field is missing.
+        TypeError, ValueError
+            A value does not convert.
+        """
+        args: dict[str, Any] = {}
+        groups: dict[str, dict[str, Any]] = {g: {} for g in _GROUPS}
+        open_loop = values["controller"] is None
+        for f in PLAN_FIELDS:
+            if f.derived:
+                continue
+            if f.size == "nc" and open_loop:
+                v: Any = np.zeros(0)
+            elif f.optional and f.name not in values:
+                v = f.coerce({} if f.kind == "mapping" else [])
+            else:
+                v = f.coerce(values[f.name])
+            (groups[f.group] if f.group else args)[f.name] = v
+        args.update({g: _GROUPS[g](**kw) for g, kw in groups.items()})
+        return cls(**args)

@@ -12,6 +12,7 @@ and a :class:`~twomass.errors.DriverError` that the engine archives as
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import selectors
@@ -20,20 +21,22 @@ import statistics
 import time
 import zlib
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from ... import __version__
 from ...config import Config, LinkParams, load_config
+from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError
-from ...experiments.plan import ExperimentPlan
+from ...experiments.plan import PLAN_FIELDS, ExperimentPlan
 from ...status import RunStatus
 from ..base import RunEnd, SampleBatch
 from . import protocol as P
 
-__all__ = ["RigDriver", "parse_target", "load_message", "ping", "measure_stream"]
+__all__ = ["RigDriver", "load_message", "measure_stream", "parse_target", "ping"]
 
 _RECV_BYTES = 1 << 20
 _ABORT_GRACE_S = 1.0
@@ -70,38 +73,45 @@ def parse_target(target: str) -> tuple[str, int]:
 
 
 def load_message(plan: ExperimentPlan) -> P.Load:
-    """The LOAD that uploads ``plan`` (open loop: a controller of order 0 with ``D = 0``).
+    """The LOAD that uploads ``plan``: every plan field the protocol carries (see :data:`PLAN_FIELDS`).
+
+    Open loop is a controller of order 0 with ``D = 0``; the label is the plan's key.
 
     Raises
     ------
     InputError
-        If the plan cannot be expressed in protocol v1 (negative seed, inconsistent controller, non-finite values).
+        If the plan cannot be expressed in protocol v1 (an integer out of its wire range, e.g.
+        a negative seed, an inconsistent controller, a delay over the protocol's limit,
+        non-finite or inconsistent values).
     """
-    c = plan.controller
-    if c is None:
-        A, B, C, D = np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), np.zeros((1, 2))
-    else:
-        A, B, C, D = (np.asarray(M, dtype=float) for M in (c.A, c.B, c.C, c.D))
-    nc = int(np.asarray(plan.controller_x0).size)
-    if A.shape != (nc, nc) or B.shape != (nc, 2) or C.shape != (1, nc) or D.shape != (1, 2):
-        raise InputError(f"plan {plan.key}: controller matrices do not match its order {nc}")
-    if not 0 <= plan.seed < 2**64:
-        raise InputError(f"plan {plan.key}: the rig protocol carries seeds in [0, 2^64), got {plan.seed}")
-    if plan.delay_samples > P.MAX_DELAY_SAMPLES:
-        raise InputError(f"plan {plan.key}: delay of {plan.delay_samples} samples exceeds the protocol's {P.MAX_DELAY_SAMPLES}")
-    lim = plan.limits
-    msg = P.Load(
-        n_samples=plan.n_samples, delay_samples=plan.delay_samples, seed=int(plan.seed), Ts_s=plan.Ts_s, tau_s=plan.tau_s,
-        u_bias_V=plan.u_bias_V, u_gain=plan.u_gain, u_hold_V=plan.u_hold_V, jitter_amplitude_V=plan.jitter_amplitude_V,
-        jitter_freq_rad_s=plan.jitter_freq_rad_s, jitter_phase_rad=plan.jitter_phase_rad,
-        u_min_V=lim.u_min_V, u_max_V=lim.u_max_V, y_min_m=lim.y_min_m, y_max_m=lim.y_max_m,
-        x0=np.asarray(plan.x0, dtype=float), A=A, B=B, C=C, D=D, xc0=np.asarray(plan.controller_x0, dtype=float),
-        r_m=plan.r_m, u_ff_V=plan.u_ff_V, d_V=plan.d_V, label=plan.key,
-    )
+    values: dict[str, Any] = {"label": plan.key}
+    for f in PLAN_FIELDS:
+        if not f.wire:
+            continue
+        v = f.value(plan)
+        names = P.load_names(f)
+        if f.kind == "controller":
+            values.update(zip(names, _matrices(v), strict=True))
+            continue
+        if f.kind == "int" and not 0 <= v < 2 ** np.iinfo(f.dtype).bits:
+            raise InputError(f"plan {plan.key}: the rig protocol carries {f.name} in [0, 2^{np.iinfo(f.dtype).bits}), got {v}")
+        values[names[0]] = np.asarray(v, dtype=f.dtype) if f.kind == "array" else v
+    msg = P.Load(**values)
+    if any(np.shape(getattr(msg, k)) != msg.shape_of(k) for k in P.LOAD_NAMES["controller"]):
+        raise InputError(f"plan {plan.key}: controller matrices do not match its order {msg.order}")
+    if msg.delay_samples > P.MAX_DELAY_SAMPLES:
+        raise InputError(f"plan {plan.key}: delay of {msg.delay_samples} samples exceeds the protocol's {P.MAX_DELAY_SAMPLES}")
     problems = msg.problems()
     if problems:
         raise InputError(f"plan {plan.key} cannot be uploaded: {'; '.join(problems)}")
     return msg
+
+
+def _matrices(c: DiscreteController | None) -> tuple[np.ndarray, ...]:
+    """``A, B, C, D`` of ``c`` as float arrays; open loop (``None``): order 0, ``D = 0``."""
+    if c is None:
+        return np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), np.zeros((1, 2))
+    return tuple(np.asarray(M, dtype=float) for M in (c.A, c.B, c.C, c.D))
 
 
 # --------------------------------------------------------------------------
@@ -124,12 +134,12 @@ class _Link:
         self.wait_s = 0.0
 
     @classmethod
-    def open(cls, host: str, port: int, lp: LinkParams) -> tuple["_Link", P.Hello]:
+    def open(cls, host: str, port: int, lp: LinkParams) -> tuple[_Link, P.Hello]:
         """Connect (``connect_timeout_s``) and exchange HELLO (``reply_timeout_s``)."""
         where = f"{host}:{port}"
         try:
             sock = socket.create_connection((host, port), timeout=lp.connect_timeout_s)
-        except socket.timeout:
+        except TimeoutError:
             raise DriverError(f"cannot reach target {where}: no answer within {lp.connect_timeout_s:g} s") from None
         except OSError as exc:
             raise DriverError(f"cannot reach target {where}: {exc.strerror or exc}") from None
@@ -158,7 +168,7 @@ class _Link:
         self.tx_seq += 1
         try:
             self.sock.sendall(data)
-        except socket.timeout:
+        except TimeoutError:
             self.dead = True
             raise DriverError(f"target {self.where} stopped reading (send timed out)") from None
         except OSError as exc:
@@ -191,7 +201,7 @@ class _Link:
     def _read(self) -> None:
         try:
             data = self.sock.recv(_RECV_BYTES)
-        except (BlockingIOError, InterruptedError, socket.timeout):
+        except (TimeoutError, BlockingIOError, InterruptedError):
             return
         except OSError as exc:
             self.dead = True
@@ -248,10 +258,8 @@ class _Link:
     def close(self) -> None:
         self.dead = True
         self.sel.close()
-        try:
+        with contextlib.suppress(OSError):
             self.sock.close()
-        except OSError:
-            pass
 
 
 # --------------------------------------------------------------------------
@@ -415,7 +423,7 @@ class RigDriver:
     def _finish(self, done: P.Done, st: _Stream) -> None:
         if done.n_samples != st.k:
             self._fail(f"target {self.target} reports {done.n_samples} samples in DONE, the host received {st.k}", st)
-        status = done.status_name
+        status = RunStatus(done.status_name)
         reason = "" if status == RunStatus.COMPLETE else (done.reason or done.cause_name)
         self._end = RunEnd(status=status, reason=reason, n_samples=st.k, info=self._end_info(done, st))
 
@@ -465,7 +473,7 @@ class RigDriver:
             link.send(P.Stop("stopped by the host"))
             done = link.wait_done(self.lp.reply_timeout_s)
             if done is not None and self._plan is not None:
-                self._end = RunEnd(status=done.status_name, reason=done.reason, n_samples=done.n_samples,
+                self._end = RunEnd(status=RunStatus(done.status_name), reason=done.reason, n_samples=done.n_samples,
                                    info={"cause": done.cause_name, "output_V": done.output_V, "safe_output": done.safe_output})
         except DriverError:
             pass

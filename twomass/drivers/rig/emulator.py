@@ -31,9 +31,10 @@ import threading
 import time
 import zlib
 from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Self
 
 import numpy as np
 
@@ -46,8 +47,18 @@ from ...status import RunStatus
 from ..sim import SimSession, Twin, twin_from_config
 from . import protocol as P
 
-__all__ = ["Fault", "parse_fault", "RunRecord", "Emulator", "EmulatorHandle", "start_emulator", "serve_process", "plan_from_load",
-           "realtime_scheduling", "DEFAULT_PORT"]
+__all__ = [
+    "DEFAULT_PORT",
+    "Emulator",
+    "EmulatorHandle",
+    "Fault",
+    "RunRecord",
+    "parse_fault",
+    "plan_from_load",
+    "realtime_scheduling",
+    "serve_process",
+    "start_emulator",
+]
 
 DEFAULT_PORT = 7700
 FAULT_KINDS = ("drop-after", "stall-after", "corrupt-after", "bad-version")
@@ -138,8 +149,10 @@ class _RunState:
 def plan_from_load(msg: P.Load, cfg: Config) -> ExperimentPlan:
     """The plan a LOAD describes, as this target will run it.
 
-    The limits are the intersection of the plan's and the target's ``[rig]``
-    limits; the sample time must be the target's.
+    Every plan field LOAD carries is taken as sent, except: the delay is the one
+    realised, ``tau_s = delay_samples Ts``; the limits are the intersection of the
+    plan's and the target's ``[rig]`` limits; the sample time must be the target's.
+    The fields LOAD does not carry get this target's values (see below).
 
     Raises
     ------
@@ -150,33 +163,26 @@ def plan_from_load(msg: P.Load, cfg: Config) -> ExperimentPlan:
     rig = cfg.rig
     if not problems and abs(msg.Ts_s - rig.Ts_s) > 1e-9 * rig.Ts_s:
         problems.append(f"plan Ts = {msg.Ts_s:g} s, this target runs at Ts = {rig.Ts_s:g} s")
-    lim = Limits(u_min_V=max(msg.u_min_V, rig.u_min_V), u_max_V=min(msg.u_max_V, rig.u_max_V),
-                 y_min_m=max(msg.y_min_m, rig.y_min_m), y_max_m=min(msg.y_max_m, rig.y_max_m))
-    if not problems and not (lim.u_min_V < lim.u_max_V and lim.y_min_m < lim.y_max_m):
+    lim = Limits.of(msg).intersect(Limits.of(rig))
+    if not problems and lim.problems():
         problems.append("the plan's limits do not overlap the target's")
     if problems:
         raise P.ProtocolError("plan refused: " + "; ".join(problems), P.ErrorCode.BAD_PLAN)
     has_ctrl = msg.order > 0 or bool(np.any(msg.D != 0.0))
     ctrl = DiscreteController("uploaded", msg.Ts_s, msg.A, msg.B, msg.C, msg.D) if has_ctrl else None
-    return ExperimentPlan(
-        protocol="uploaded", controller_name="uploaded" if has_ctrl else "none", controller=ctrl,
-        controller_x0=msg.xc0, delay_factor=1.0, tau_s=msg.delay_samples * msg.Ts_s, Ts_s=msg.Ts_s,
-        r_m=msg.r_m, u_ff_V=msg.u_ff_V, d_V=msg.d_V, u_bias_V=msg.u_bias_V, u_gain=msg.u_gain, u_hold_V=msg.u_hold_V,
-        jitter_amplitude_V=msg.jitter_amplitude_V, jitter_freq_rad_s=msg.jitter_freq_rad_s,
-        jitter_phase_rad=msg.jitter_phase_rad, x0=tuple(float(v) for v in msg.x0),  # type: ignore[arg-type]
-        limits=lim, eval_start_s=0.0, eval_stop_s=msg.duration_s, seed=int(msg.seed), repetition=0,
-        info={"label": msg.label},
-    )
+    values = msg.plan_values()
+    values.update(lim.to_dict(), controller=ctrl, tau_s=msg.delay_samples * msg.Ts_s)
+    # what LOAD does not carry (the host keeps its own values): this target's
+    values.update(protocol="uploaded", controller_name="uploaded" if has_ctrl else "none", delay_factor=1.0,
+                  eval_start_s=0.0, eval_stop_s=msg.duration_s, repetition=0, info={"label": msg.label})
+    return ExperimentPlan.from_values(values)
 
 
 def _warm_kernel(twin: Twin, cfg: Config) -> None:
     """Compile (or load from numba's cache) the stepping kernel before the first real-time run."""
-    n = 4
-    msg = P.Load(n_samples=n, delay_samples=1, seed=0, Ts_s=cfg.rig.Ts_s, tau_s=cfg.rig.Ts_s, u_bias_V=0.0, u_gain=1.0,
-                 u_hold_V=0.0, jitter_amplitude_V=0.0, jitter_freq_rad_s=0.0, jitter_phase_rad=0.0,
-                 u_min_V=cfg.rig.u_min_V, u_max_V=cfg.rig.u_max_V, y_min_m=-1e3, y_max_m=1e3,
-                 x0=np.zeros(4), A=np.eye(1), B=np.zeros((1, 2)), C=np.zeros((1, 1)), D=np.zeros((1, 2)),
-                 xc0=np.zeros(1), r_m=np.zeros(n), u_ff_V=np.zeros(n), d_V=np.zeros(n))
+    n, rig = 4, cfg.rig
+    msg = P.Load.zeros(n, 1, delay_samples=1, Ts_s=rig.Ts_s, tau_s=rig.Ts_s, u_gain=1.0, u_min_V=rig.u_min_V,
+                       u_max_V=rig.u_max_V, y_min_m=-1e3, y_max_m=1e3, A=np.eye(1))
     SimSession(plan_from_load(msg, cfg), twin).step(n)
 
 
@@ -262,7 +268,7 @@ class Emulator:
             "realtime": self.realtime, "scheduling": self.scheduling, "Ts_s": self.cfg.rig.Ts_s,
             "block_samples": self.block_samples,
             "silence_timeout_s": self.silence_timeout_s, "safe_output_V": self.safe_output_V,
-            "limits": {k: getattr(self.cfg.rig, k) for k in ("u_min_V", "u_max_V", "y_min_m", "y_max_m")},
+            "limits": Limits.of(self.cfg.rig).to_dict(),
             "twin": {"u_ss_coeffs": list(sim.u_ss_coeffs), "k_m": sim.k_m, "sensor_noise_std_m": sim.sensor_noise_std_m,
                      "static_friction_N": sim.static_friction_N, "coulomb_friction_N": sim.coulomb_friction_N,
                      "plant": dict(sim.plant)},
@@ -432,10 +438,8 @@ class _Session:
     def close(self) -> None:
         if self.open:
             self.open = False
-            try:
+            with contextlib.suppress(OSError):
                 self.conn.close()
-            except OSError:
-                pass
         self.state = "closed"
 
     def send(self, msg: P.Message, raw: bytes | None = None) -> bool:
@@ -479,7 +483,7 @@ class _Session:
     def _read(self) -> None:
         try:
             data = self.conn.recv(_RECV_BYTES)
-        except (BlockingIOError, InterruptedError, socket.timeout):
+        except (TimeoutError, BlockingIOError, InterruptedError):
             return
         except OSError as exc:
             data = b""
@@ -524,8 +528,10 @@ class _Session:
             self.close()
             return
         self.frame = fr
-        handler = {P.Hello: self.on_hello, P.Load: self.on_load, P.Start: self.on_start, P.Heartbeat: self.on_heartbeat,
-                   P.Stop: self.on_stop, P.Abort: self.on_stop, P.Error: self.on_host_error}.get(type(msg))
+        handlers: dict[type, Callable[[Any], None]] = {
+            P.Hello: self.on_hello, P.Load: self.on_load, P.Start: self.on_start, P.Heartbeat: self.on_heartbeat,
+            P.Stop: self.on_stop, P.Abort: self.on_stop, P.Error: self.on_host_error}
+        handler = handlers.get(type(msg))
         if handler is None:
             self.out_of_state(P.MsgType(fr.type).name)
         else:
@@ -735,7 +741,8 @@ class _Session:
         rec.status, rec.cause, rec.reason = st, cause.name.lower(), reason
         rec.elapsed_s = time.monotonic() - run.t0
         rec.output_V, rec.safe_output = emu.output_V, True
-        code = {RunStatus.COMPLETE: P.RunStatus.COMPLETE, RunStatus.ABORTED: P.RunStatus.ABORTED}.get(st, P.RunStatus.FAILED)
+        codes: dict[str, P.RunStatus] = {RunStatus.COMPLETE: P.RunStatus.COMPLETE, RunStatus.ABORTED: P.RunStatus.ABORTED}
+        code = codes.get(st, P.RunStatus.FAILED)
         if not run.link_dead and self.open:
             rec.done_sent = self.send(P.Done(int(code), int(cause), True, rec.realtime, rec.n_samples, rec.deadline_misses,
                                              rec.n_blocks, rec.output_V, rec.max_lateness_s, rec.elapsed_s, reason))
@@ -792,7 +799,7 @@ class EmulatorHandle:
         self.thread.join(timeout)
         self.emulator.close()
 
-    def __enter__(self) -> "EmulatorHandle":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

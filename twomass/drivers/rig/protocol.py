@@ -27,20 +27,53 @@ import dataclasses
 import math
 import struct
 import zlib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar, NamedTuple, Self
 
 import numpy as np
 
 from ...errors import DriverError
+from ...experiments.plan import PLAN_FIELDS, PlanField, check_problems
 
 __all__ = [
-    "VERSION", "MAGIC", "HEADER_SIZE", "MAX_PAYLOAD", "MAX_ORDER", "MAX_DELAY_SAMPLES", "MAX_SAMPLES",
-    "MsgType", "ErrorCode", "Cause", "RunStatus", "ProtocolError",
-    "Frame", "FrameDecoder", "encode_frame",
-    "Hello", "Load", "Ready", "Start", "Samples", "Heartbeat", "Stop", "Abort", "Done", "Error",
-    "Message", "decode_message", "encode_message", "FLAG_REALTIME", "FLAG_SIMULATED", "ROLE_HOST", "ROLE_TARGET",
+    "FLAG_REALTIME",
+    "FLAG_SIMULATED",
+    "HEADER_SIZE",
+    "LOAD_NAMES",
+    "MAGIC",
+    "MAX_DELAY_SAMPLES",
+    "MAX_ORDER",
+    "MAX_PAYLOAD",
+    "MAX_SAMPLES",
+    "ROLE_HOST",
+    "ROLE_TARGET",
+    "VERSION",
+    "Abort",
+    "Cause",
+    "Done",
+    "Error",
+    "ErrorCode",
+    "Frame",
+    "FrameDecoder",
+    "Heartbeat",
+    "Hello",
+    "Load",
+    "Message",
+    "MsgType",
+    "ProtocolError",
+    "Ready",
+    "RunStatus",
+    "Samples",
+    "Start",
+    "Stop",
+    "WireItem",
+    "decode_message",
+    "encode_frame",
+    "encode_message",
+    "load_layout",
+    "load_names",
 ]
 
 VERSION = 1
@@ -324,7 +357,7 @@ class Hello:
         return struct.pack("<HBBId", self.version, self.role, self.flags, self.max_payload, self.Ts_s) + _text(self.name) + _text(self.info)
 
     @classmethod
-    def decode(cls, payload: bytes) -> "Hello":
+    def decode(cls, payload: bytes) -> Hello:
         r = _Reader(payload, "HELLO")
         version, role, flags, max_payload, Ts = r.unpack("HBBId")
         name, info = r.text(), r.text()
@@ -332,13 +365,65 @@ class Hello:
         return cls(version, role, flags, max_payload, Ts, name, info)
 
 
-# LOAD: fixed part (after which come the label, the matrices and the arrays)
-_LOAD_FIXED = struct.Struct("<IIIIQ" + "d" * 16)
+# --------------------------------------------------------------------------
+# LOAD: the plan on the wire.  Its fields are the plan's as listed by the plan table
+# (twomass.experiments.plan.PLAN_FIELDS: dtype, unit, checks); what the table cannot say is here.
+
+LOAD_NAMES: dict[str, tuple[str, ...]] = {
+    # plan field -> the LOAD fields that carry it, where these are not just its own name:
+    # protocol v1 calls the controller state ``xc0`` and sends the controller as its matrices
+    "controller_x0": ("xc0",),
+    "controller": ("A", "B", "C", "D"),
+}
+
+Shape = tuple[int | str, ...]
+"""An array's shape; ``"nc"`` stands for the controller order, ``"N"`` for the number of samples."""
+
+_LOAD_SPECS: dict[str, tuple[str, Shape]] = {
+    # (dtype, shape) of the LOAD fields the plan table does not describe (docs/protocol.md, "LOAD"):
+    "nc": ("<u4", ()),                # controller order (0: open loop), a field of its own on the wire
+    "flags": ("<u4", ()),             # reserved, 0
+    "label": ("str", ()),             # the plan's key, for logs
+    "A": ("<f8", ("nc", "nc")),       # the controller for inputs [r, y], row-major
+    "B": ("<f8", ("nc", 2)),
+    "C": ("<f8", (1, "nc")),
+    "D": ("<f8", (1, 2)),
+}
+_STRUCT_CODES = {"<u4": "I", "<u8": "Q", "<f8": "d"}
 
 
-@dataclass(frozen=True, eq=False)
+def load_names(f: PlanField) -> tuple[str, ...]:
+    """The LOAD fields that carry plan field ``f`` (none if it stays on the host)."""
+    return LOAD_NAMES.get(f.name, (f.name,)) if f.wire else ()
+
+
+class WireItem(NamedTuple):
+    """One LOAD field on the wire: its ``name``, numpy ``dtype`` (``"str"``: a string) and ``shape``."""
+
+    name: str
+    dtype: str
+    shape: Shape
+
+    def dims(self, nc: int, n: int) -> tuple[int, ...]:
+        """The shape for a controller of order ``nc`` and a plan of ``n`` samples."""
+        return tuple(nc if d == "nc" else n if d == "N" else int(d) for d in self.shape)
+
+    def elements(self, nc: int, n: int) -> int:
+        """Number of elements (1 for a scalar)."""
+        return math.prod(self.dims(nc, n))
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Load:
     """LOAD: everything a target needs to run one plan (see docs/protocol.md, "LOAD").
+
+    The fields are declared in wire order, and that declaration is the layout
+    (:func:`load_layout`): a fixed part, the label, then the arrays.  Those that
+    are plan fields (all but ``nc``, ``flags``, ``label`` and the controller
+    matrices ``A, B, C, D``) take their dtype, unit, meaning and checks from
+    :data:`~twomass.experiments.plan.PLAN_FIELDS`.  They are written out here,
+    not generated, so that type checkers know them and the byte order stays
+    the documented one whatever order the table has.
 
     Arrays are float64; the controller has inputs ``[r, y]`` and order ``nc``
     (``nc = 0`` and ``D = 0``: open loop, the command is the feedforward).
@@ -347,6 +432,8 @@ class Load:
     TYPE: ClassVar[MsgType] = MsgType.LOAD
     n_samples: int
     delay_samples: int
+    nc: int = dataclasses.field(init=False)   # = xc0.size, set from it
+    flags: int = 0
     seed: int
     Ts_s: float
     tau_s: float
@@ -361,6 +448,7 @@ class Load:
     y_min_m: float
     y_max_m: float
     x0: np.ndarray          # (4,) [m, m/s, m, m/s]
+    label: str = ""
     A: np.ndarray           # (nc, nc)
     B: np.ndarray           # (nc, 2)
     C: np.ndarray           # (1, nc)
@@ -369,81 +457,128 @@ class Load:
     r_m: np.ndarray         # (N,)
     u_ff_V: np.ndarray      # (N,)
     d_V: np.ndarray         # (N,)
-    label: str = ""
-    flags: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "nc", int(np.size(self.xc0)))
 
     @property
     def order(self) -> int:
+        """Controller order ``nc``."""
         return int(self.xc0.size)
 
     @property
     def duration_s(self) -> float:
+        """``n_samples Ts`` [s]."""
         return self.n_samples * self.Ts_s
 
     @staticmethod
     def size(n_samples: int, order: int, label: str = "") -> int:
         """Payload size [bytes] of a LOAD with ``n_samples`` and a controller of ``order``."""
-        nc = order
-        return _LOAD_FIXED.size + 2 + len(label.encode("utf-8")) + 8 * (nc * nc + 2 * nc + nc + 2 + nc + 3 * n_samples)
+        return _LOAD_FIXED.size + 2 + len(label.encode("utf-8")) + 8 * sum(it.elements(order, n_samples) for it in _LOAD_ARRAYS)
+
+    def shape_of(self, name: str) -> tuple[int, ...]:
+        """The shape the layout gives field ``name`` for this message's order and length."""
+        return _LOAD_ITEM[name].dims(self.order, self.n_samples)
+
+    @classmethod
+    def zeros(cls, n_samples: int, order: int, **values: Any) -> Load:
+        """A LOAD of ``n_samples`` and a controller of ``order`` that is all zeros but for ``values``."""
+        base: dict[str, Any] = {}
+        for it in _LOAD_ITEMS:
+            if it.name in _LOAD_INIT:
+                zero = "" if it.dtype == "str" else 0.0 if it.dtype == "<f8" else 0
+                base[it.name] = np.zeros(it.dims(order, n_samples)) if it.shape else zero
+        return cls(**{**base, "n_samples": n_samples, **values})
+
+    def plan_values(self) -> dict[str, Any]:
+        """The plan fields this LOAD carries under a single LOAD field, by plan name (the controller is not among them)."""
+        return {f.name: getattr(self, names[0]) for f in PLAN_FIELDS if len(names := load_names(f)) == 1}
 
     def encode(self) -> bytes:
-        nc = self.order
-        fixed = _LOAD_FIXED.pack(self.n_samples, self.delay_samples, nc, self.flags, self.seed,
-                                 self.Ts_s, self.tau_s, self.u_bias_V, self.u_gain, self.u_hold_V,
-                                 self.jitter_amplitude_V, self.jitter_freq_rad_s, self.jitter_phase_rad,
-                                 self.u_min_V, self.u_max_V, self.y_min_m, self.y_max_m, *map(float, self.x0))
-        parts = [fixed, _text(self.label)]
-        parts += [_f64(np.reshape(M, -1)) for M in (self.A, self.B, self.C, self.D, self.xc0, self.r_m, self.u_ff_V, self.d_V)]
+        fixed: list[Any] = []
+        for it in _LOAD_FIXED_ITEMS:
+            v = getattr(self, it.name)
+            fixed += map(float, v) if it.shape else [v]
+        parts = [_LOAD_FIXED.pack(*fixed), _text(self.label)]
+        parts += [_f64(np.reshape(getattr(self, it.name), -1)) for it in _LOAD_ARRAYS]
         return b"".join(parts)
 
     @classmethod
-    def decode(cls, payload: bytes) -> "Load":
+    def decode(cls, payload: bytes) -> Load:
         r = _Reader(payload, "LOAD")
-        vals = r.unpack(_LOAD_FIXED.format[1:])
-        n, nd, nc, flags, seed = vals[:5]
-        sc = vals[5:]
+        raw = iter(r.unpack(_LOAD_FIXED.format[1:]))
+        v: dict[str, Any] = {}
+        for it in _LOAD_FIXED_ITEMS:
+            v[it.name] = np.array([next(raw) for _ in range(it.elements(0, 0))]) if it.shape else next(raw)
+        n, nd, nc = v["n_samples"], v["delay_samples"], v["nc"]
         if not 1 <= n <= MAX_SAMPLES:
             raise ProtocolError(f"LOAD: n_samples = {n} outside [1, {MAX_SAMPLES}]", ErrorCode.BAD_PLAN)
         if nc > MAX_ORDER:
             raise ProtocolError(f"LOAD: controller order {nc} > {MAX_ORDER}", ErrorCode.BAD_PLAN)
         if nd > MAX_DELAY_SAMPLES:
             raise ProtocolError(f"LOAD: delay of {nd} samples > {MAX_DELAY_SAMPLES}", ErrorCode.BAD_PLAN)
-        label = r.text()
+        label = v["label"] = r.text()
         expect = cls.size(n, nc, label)
         if len(payload) != expect:
             raise ProtocolError(f"LOAD: {len(payload)} bytes, the layout for N = {n}, nc = {nc} needs {expect}", ErrorCode.BAD_MESSAGE)
-        A = r.f64s(nc * nc).reshape(nc, nc)
-        B = r.f64s(2 * nc).reshape(nc, 2)
-        C = r.f64s(nc).reshape(1, nc)
-        D = r.f64s(2).reshape(1, 2)
-        xc0 = r.f64s(nc)
-        r_m, u_ff, d = r.f64s(n), r.f64s(n), r.f64s(n)
+        for it in _LOAD_ARRAYS:
+            v[it.name] = r.f64s(it.elements(nc, n)).reshape(it.dims(nc, n))
         r.end()
-        return cls(n, nd, seed, *sc[:12], x0=np.array(sc[12:16]), A=A, B=B, C=C, D=D, xc0=xc0,
-                   r_m=r_m, u_ff_V=u_ff, d_V=d, label=label, flags=flags)
+        return cls(**{k: x for k, x in v.items() if k in _LOAD_INIT})
 
     def problems(self) -> list[str]:
-        """What makes this plan unrunnable regardless of the target (empty: fine)."""
-        out = []
-        scal = {"Ts_s": self.Ts_s, "tau_s": self.tau_s, "u_bias_V": self.u_bias_V, "u_gain": self.u_gain,
-                "u_hold_V": self.u_hold_V, "jitter_amplitude_V": self.jitter_amplitude_V,
-                "jitter_freq_rad_s": self.jitter_freq_rad_s, "jitter_phase_rad": self.jitter_phase_rad,
-                "u_min_V": self.u_min_V, "u_max_V": self.u_max_V, "y_min_m": self.y_min_m, "y_max_m": self.y_max_m}
-        out += [f"{k} is not finite" for k, v in scal.items() if not math.isfinite(v)]
-        arrs = {"x0": self.x0, "A": self.A, "B": self.B, "C": self.C, "D": self.D, "xc0": self.xc0,
-                "r_m": self.r_m, "u_ff_V": self.u_ff_V, "d_V": self.d_V}
-        out += [f"{k} has non-finite entries" for k, v in arrs.items() if not np.all(np.isfinite(v))]
+        """What makes this plan unrunnable regardless of the target (empty: fine).
+
+        Every float must be finite, ``flags`` 0, and the checks of the plan table must hold
+        (``Ts_s > 0``, ``u_min_V < u_max_V``, ``y_min_m < y_max_m``, jitter amplitude and frequency ``>= 0``).
+        """
+        floats = [(it, getattr(self, it.name)) for it in _LOAD_ITEMS if it.dtype == "<f8"]
+        out = [f"{it.name} is not finite" for it, v in floats if not it.shape and not math.isfinite(v)]
+        out += [f"{it.name} has non-finite entries" for it, v in floats if it.shape and not np.all(np.isfinite(v))]
         if self.flags:
             out.append(f"unknown LOAD flags 0x{self.flags:08x}")
-        if not self.Ts_s > 0:
-            out.append("Ts_s must be > 0")
-        if not self.u_min_V < self.u_max_V:
-            out.append("u_min_V must be < u_max_V")
-        if not self.y_min_m < self.y_max_m:
-            out.append("y_min_m must be < y_max_m")
-        if self.jitter_amplitude_V < 0 or self.jitter_freq_rad_s < 0:
-            out.append("jitter amplitude and frequency must be >= 0")
-        return out
+        return out + check_problems(self.plan_values())
+
+
+def load_layout(fields: Sequence[PlanField] = PLAN_FIELDS) -> tuple[WireItem, ...]:
+    """The fields of :class:`Load` in wire order with their dtype and shape (from ``fields`` or this module).
+
+    Raises
+    ------
+    TypeError
+        If ``fields`` and :class:`Load` disagree: a plan field marked ``wire`` that LOAD
+        lacks (add it to LOAD, a protocol change, or mark it ``wire=False``), a LOAD field
+        nothing describes, or a layout that is not fixed part, label, arrays.
+    """
+    specs: dict[str, tuple[str, Shape]] = dict(_LOAD_SPECS)
+    carried: set[str] = set()
+    for f in fields:
+        carried.update(load_names(f))
+        if f.wire and f.kind != "controller":
+            (name,) = load_names(f)
+            specs[name] = (f.dtype, (f.size,) if f.kind == "array" else ())
+    declared = [x.name for x in dataclasses.fields(Load)]
+    missing = sorted(carried - set(declared))
+    unknown = [n for n in declared if n not in specs]
+    if missing or unknown:
+        raise TypeError(f"LOAD and the plan table disagree: plan fields {missing} are not in LOAD, LOAD fields {unknown} have no description")
+    items = tuple(WireItem(n, *specs[n]) for n in declared)
+    strings = [i for i, it in enumerate(items) if it.dtype == "str"]
+    if len(strings) == 1:
+        head, tail = items[:strings[0]], items[strings[0] + 1:]
+        if (all(it.dtype in _STRUCT_CODES and all(isinstance(d, int) for d in it.shape) for it in head)
+                and all(it.dtype == "<f8" and it.shape for it in tail)):
+            return items
+    raise TypeError("LOAD must be fixed-size fields (u32, u64, f64), one string (the label), then f64 arrays; "
+                    f"got {[(it.name, it.dtype, it.shape) for it in items]}")
+
+
+_LOAD_ITEMS = load_layout()
+_LOAD_ITEM = {it.name: it for it in _LOAD_ITEMS}
+_LOAD_INIT = {f.name for f in dataclasses.fields(Load) if f.init}
+_LOAD_FIXED_ITEMS = _LOAD_ITEMS[:[it.dtype for it in _LOAD_ITEMS].index("str")]
+_LOAD_ARRAYS = _LOAD_ITEMS[len(_LOAD_FIXED_ITEMS) + 1:]
+_LOAD_FIXED = struct.Struct("<" + "".join(_STRUCT_CODES[it.dtype] * it.elements(0, 0) for it in _LOAD_FIXED_ITEMS))
 
 
 @dataclass(frozen=True)
@@ -456,7 +591,7 @@ class _Fixed:
         return struct.pack("<" + self.FMT, *dataclasses.astuple(self))
 
     @classmethod
-    def decode(cls, payload: bytes):
+    def decode(cls, payload: bytes) -> Self:
         r = _Reader(payload, cls.TYPE.name)  # type: ignore[attr-defined]
         v = r.unpack(cls.FMT)
         r.end()
@@ -507,7 +642,7 @@ class Samples:
         return b"".join((_SAMPLES_HEAD.pack(self.k0, n), _f64(self.r_m), _f64(self.y_m), _f64(self.u_V), _f64(self.d_V)))
 
     @classmethod
-    def decode(cls, payload: bytes) -> "Samples":
+    def decode(cls, payload: bytes) -> Samples:
         if len(payload) < _SAMPLES_HEAD.size:
             raise ProtocolError("SAMPLES: payload too short", ErrorCode.BAD_MESSAGE)
         k0, n = _SAMPLES_HEAD.unpack_from(payload)
@@ -535,7 +670,7 @@ class _Reason:
         return _text(self.reason)
 
     @classmethod
-    def decode(cls, payload: bytes):
+    def decode(cls, payload: bytes) -> Self:
         r = _Reader(payload, cls.TYPE.name)  # type: ignore[attr-defined]
         s = r.text()
         r.end()
@@ -582,13 +717,12 @@ class Done:
                                 self.elapsed_s) + _text(self.reason)
 
     @classmethod
-    def decode(cls, payload: bytes) -> "Done":
+    def decode(cls, payload: bytes) -> Done:
         r = _Reader(payload, "DONE")
-        v = list(r.unpack(_DONE_FIXED.format[1:]))
+        status, cause, safe, realtime, n, misses, blocks, output, lateness, elapsed = r.unpack(_DONE_FIXED.format[1:])
         reason = r.text()
         r.end()
-        v[2], v[3] = bool(v[2]), bool(v[3])
-        return cls(*v, reason=reason)
+        return cls(status, cause, bool(safe), bool(realtime), n, misses, blocks, output, lateness, elapsed, reason)
 
     @property
     def status_name(self) -> str:
@@ -617,7 +751,7 @@ class Error:
         return struct.pack("<H", self.code) + _text(self.text)
 
     @classmethod
-    def decode(cls, payload: bytes) -> "Error":
+    def decode(cls, payload: bytes) -> Error:
         r = _Reader(payload, "ERROR")
         code = r.one("H")
         text = r.text()
