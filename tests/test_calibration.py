@@ -58,7 +58,7 @@ def test_the_twin_is_the_model_unless_sim_says_otherwise(tmp_path):
     # the defaults' twin is Table 1's model, so the paper's Table 2 and digests stay as they were
     d = load_config()
     assert d.sim.u_ss_coeffs == d.actuator.u_ss_coeffs and d.sim.k_m == d.actuator.k_m
-    with pytest.raises(Exception, match="sim.k_m"):
+    with pytest.raises(Exception, match=r"sim\.k_m"):
         load_config(overrides={"sim": {"k_m": "fast"}})
 
 
@@ -208,7 +208,7 @@ def test_a_two_point_grid_is_refused_before_anything_runs(tmp_path, args):
     out = tmp_path / "identified.toml"
     out.write_text("# a previous calibration\n[actuator]\nk_m = 1.25\n")
     before = out.read_bytes()
-    code, stdout, err = _cli(*args, "--archive", tmp_path / "arch", "--out", out)
+    code, _stdout, err = _cli(*args, "--archive", tmp_path / "arch", "--out", out)
     assert code == 2
     assert_one_line_error(err)
     assert "needs at least 3" in err
@@ -224,7 +224,7 @@ def test_nothing_settled_is_refused_and_writes_nothing(tmp_path, cmd):
     out = tmp_path / "identified.toml"
     out.write_text("# a previous calibration\n[actuator]\nk_m = 1.25\n")
     before = out.read_bytes()
-    code, stdout, err = _cli("--config", short, "identify", cmd, "--grid", "4:16:6", "--archive", tmp_path / "arch",
+    code, _stdout, err = _cli("--config", short, "identify", cmd, "--grid", "4:16:6", "--archive", tmp_path / "arch",
                              "--out", out)
     assert code == 2
     assert_one_line_error(err)
@@ -243,16 +243,16 @@ def test_the_calibrated_twin_predicts_the_rig(tmp_path):
     measured, predicted = tmp_path / "measured", tmp_path / "predicted"
     with serve_process([truth]) as target:
         # the default host configuration: Table 1's model
-        code, out, err = _cli("identify", "all", "--driver", "rig", "--target", target, "--grid", "2:18:4",
+        code, _out, err = _cli("identify", "all", "--driver", "rig", "--target", target, "--grid", "2:18:4",
                               "--archive", measured, "--out", ident, "--json")
         assert code == 0, err
-        code, out, err = _cli("--config", ident, "campaign", "--driver", "rig", "--target", target,
+        code, _out, err = _cli("--config", ident, "campaign", "--driver", "rig", "--target", target,
                               "--archive", measured, "--json")
         assert code == 0, err
     err_truth = truth_error(load_config([ident]), load_config([truth]))
     assert abs(err_truth["k"]) < 0.02 and abs(err_truth["eta"]) < 0.05
     assert abs(err_truth["k_m"]) < 0.03 and err_truth["u_ss_max"] < 0.02
-    code, out, err = _cli("--config", ident, "campaign", "--archive", predicted, "--json")  # the twin: the model
+    code, _out, err = _cli("--config", ident, "campaign", "--archive", predicted, "--json")  # the twin: the model
     assert code == 0, err
     from twomass.archive import open as open_archive
 

@@ -186,7 +186,7 @@ def test_syd_peak_against_a_dense_sweep(cfg, ctrls):
 
 # --------------------------------------------------------------------- export
 def test_controller_files_round_trip(tmp_path, cfg, ctrls):
-    for name, c in ctrls.items():
+    for c in ctrls.values():
         disc = c.discretize(cfg.rig.Ts_s)
         jpath, mpath = write_controller_files(c, disc, tmp_path)
         doc = json.loads(jpath.read_text())

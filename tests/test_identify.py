@@ -68,7 +68,7 @@ def _cli(*args):
 
 
 def _crit(**kw):
-    base = dict(window_s=1.0, tolerance_m=2e-5, tolerance_V=5e-3, jitter_freq_rad_s=450.0, Ts_s=2e-4)
+    base = {"window_s": 1.0, "tolerance_m": 2e-5, "tolerance_V": 5e-3, "jitter_freq_rad_s": 450.0, "Ts_s": 2e-4}
     return SettleCriterion(**{**base, **kw})
 
 
@@ -132,7 +132,7 @@ def test_uss_fit_exact_and_confidence_intervals_cover_the_truth():
     covered = 0
     for _ in range(200):
         fit = fit_uss(x, model.u_ss(TRUE_USS, x) + rng.normal(0, 5e-3, x.size))
-        covered += all(lo <= c <= hi for c, (lo, hi) in zip(TRUE_USS, fit.ci95))
+        covered += all(lo <= c <= hi for c, (lo, hi) in zip(TRUE_USS, fit.ci95, strict=False))
         assert fit.residual_rms_V == pytest.approx(np.sqrt(np.mean(fit.residuals_V**2)))
     assert 0.80 < covered / 200 <= 1.0  # three 95 % intervals jointly: ~86 %
 
@@ -207,7 +207,7 @@ def test_uss_recovered_within_2_percent_over_the_stroke(chain):
     assert ku.ku_inv_mean == pytest.approx(mu)
     true_mu = model.mean_inverse_gain(chain["cfg"].plant, TRUE_USS, 0.0, 0.02)
     assert ku.ku_inv_mean == pytest.approx(true_mu, rel=2e-3)
-    for (lo, hi), c in zip(ku.fit.ci95, ku.fit.coeffs):
+    for (lo, hi), c in zip(ku.fit.ci95, ku.fit.coeffs, strict=False):
         assert lo < c < hi
 
 
@@ -412,12 +412,13 @@ def test_cli_eigen_and_gain_json(ku_cli, cli, tmp_path):
     ("identify", "ku", "--controller", "pid"),  # printed an empty line before the error
 ])
 def test_cli_input_errors(cli, tmp_path, args):
-    code, out, err = cli(*args, "--archive", tmp_path)
+    code, _out, err = cli(*args, "--archive", tmp_path)
     assert code == 2
     assert_one_line_error(err)
 
 
-@pytest.mark.parametrize("cmd", [("ku", "--plots"), ("eigen", "--plots"), ("gain", "--plots"), ("validate", "20261213T000000000000Z-tracking-fo-d1.000-r1-abcdef", "--plots"),
+@pytest.mark.parametrize("cmd", [("ku", "--plots"), ("eigen", "--plots"), ("gain", "--plots"),
+                                 ("validate", "20261213T000000000000Z-tracking-fo-d1.000-r1-abcdef", "--plots"),
                                  ("ku", "--out", "DIR"), ("gain", "--out", "DIR")])
 def test_cli_output_path_refused_before_any_run(cli, tmp_path, cmd):
     # --plots naming a file failed with FileExistsError only after all the runs
@@ -426,7 +427,7 @@ def test_cli_output_path_refused_before_any_run(cli, tmp_path, cmd):
     args = [str(tmp_path) if a == "DIR" else a for a in cmd]
     if args[-1] == "--plots":
         args.append(str(afile))
-    code, out, err = cli("identify", *args, "--archive", tmp_path / "arch")
+    code, _out, err = cli("identify", *args, "--archive", tmp_path / "arch")
     assert code == 2, err
     assert_one_line_error(err)
     assert ("not a directory" in err) or ("is a directory" in err) or ("does not exist" in err)
@@ -436,7 +437,7 @@ def test_cli_output_path_refused_before_any_run(cli, tmp_path, cmd):
 
 @pytest.mark.parametrize("cmd", [("ku", "--grid", GRID), ("eigen",), ("gain",)])
 def test_cli_unreachable_rig(cli, tmp_path, cmd):
-    code, out, err = cli("identify", *cmd, "--driver", "rig", "--target", "127.0.0.1:1", "--archive", tmp_path,
+    code, _out, err = cli("identify", *cmd, "--driver", "rig", "--target", "127.0.0.1:1", "--archive", tmp_path,
                          "--out", tmp_path / "id.toml") if cmd[0] != "eigen" else \
         cli("identify", *cmd, "--driver", "rig", "--target", "127.0.0.1:1", "--archive", tmp_path)
     assert code == 2

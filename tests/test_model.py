@@ -85,5 +85,5 @@ def test_changing_k_moves_every_derived_number():
 
 def test_pade_zero_is_two_over_tau():
     assert model.pade_nmp_zero(0.5, 1) == pytest.approx(4.0)
-    num, den = ct.pade(0.5, 2)
+    num, _den = ct.pade(0.5, 2)
     assert model.pade_nmp_zero(0.5, 2) == pytest.approx(np.min(np.abs(np.roots(num))))

@@ -135,6 +135,6 @@ def test_every_float_key_refuses_non_finite_values(bad):
         value = default
         for part in key.split("."):
             value = value[part]
-        node[name] = bad if scalar else [bad] + list(value)[1:]
+        node[name] = bad if scalar else [bad, *list(value)[1:]]
         with pytest.raises(ConfigError, match=rf"'{re.escape(key)}(\[0\])?' must be finite"):
             load_config(overrides=over)

@@ -62,7 +62,7 @@ def test_limits_are_inclusive_where_they_should_be():
     })
     assert ok.protocol.seed + ok.protocol.repetitions == MAX_SEED
     assert ok.design.fo.oustaloup_N == 20 and ok.rig.Ts_s == 0.01
-    with pytest.raises(ConfigError, match="protocol.seed"):
+    with pytest.raises(ConfigError, match=r"protocol\.seed"):
         load_config(overrides={"protocol": {"repetitions": 2, "seed": MAX_SEED - 1}})
 
 

@@ -290,7 +290,7 @@ def test_measured_and_simulated_runs_are_overlaid(campaign_archive, tmp_path, sm
     csv = export_run(a, sim, "csv", tmp_path / "measured.csv")
     row = import_measurement(a, csv, "tracking", "hinf", 1.0, eval_window_s=(1.0, 5.0))
     evaluate_archive(a)
-    files, shown = _run_figures(small_cfg, a, metrics_table(a), None, tmp_path / "figs")
+    _files, shown = _run_figures(small_cfg, a, metrics_table(a), None, tmp_path / "figs")
     assert row["run_id"] in shown and sim in shown
     rep = build_report(small_cfg, a, tmp_path / "rep", figures=False)
     assert rep.source == "measured"  # the table prefers measured runs when there are any

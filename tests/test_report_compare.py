@@ -126,7 +126,7 @@ def test_every_format_shows_the_compare_values(report, archives):
     tab = pd.read_csv(out / "table.csv")
     assert len(tab) == 12
     assert {"compare_mean", "compare_std", "compare_n", "compare_rel_diff", "compare_run_ids"} <= set(tab.columns)
-    for c, row in zip(doc["cells"], tab.itertuples(index=False)):
+    for c, row in zip(doc["cells"], tab.itertuples(index=False), strict=False):
         assert (row.experiment, row.controller, row.metric) == (c["experiment"], c["controller"], c["metric"])
         assert row.compare_mean == c["compare"]["mean"] and row.compare_rel_diff == c["compare"]["rel_diff"]
         assert row.compare_n == 1 and row.compare_run_ids == c["compare"]["run_ids"][0]

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 import pytest
@@ -204,7 +205,7 @@ def test_plan_for_another_sample_time_is_refused(tmp_path, short_cfg, ctrls, emu
     slow = load_config(overrides={**SHORT, "rig": {"Ts_s": 1e-3}})
     p = tracking_plan(slow, ctrls["fo"], 1.0, 1, 1)
     arch = open_archive(tmp_path / "a", create=True)
-    with pytest.raises(RunAborted, match="refused LOAD: BAD_PLAN: plan refused: plan Ts = 0.001 s"):
+    with pytest.raises(RunAborted, match=r"refused LOAD: BAD_PLAN: plan refused: plan Ts = 0\.001 s"):
         execute(p, RigDriver(slow, emu.target), arch, slow)
     assert arch.runs().iloc[-1]["status"] == "aborted" and arch.runs().iloc[-1]["samples"] == 0
 
@@ -224,7 +225,7 @@ def test_cli_unreachable_target_one_line_exit_2_nothing_archived(tmp_path, cli):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     for args in (["run", "tracking", "--controller", "fo", "--reps", "1", "--delay", "1"], ["campaign"]):
-        code, out, err = cli(*args, "--driver", "rig", "--target", f"127.0.0.1:{port}", "--archive", tmp_path / "a")
+        code, _out, err = cli(*args, "--driver", "rig", "--target", f"127.0.0.1:{port}", "--archive", tmp_path / "a")
         assert code == 2, err
         assert_one_line_error(err)
         assert f"127.0.0.1:{port}" in err
@@ -282,7 +283,7 @@ class RawHost:
             self.sock.settimeout(max(0.01, end - time.monotonic()))
             try:
                 data = self.sock.recv(1 << 16)
-            except (socket.timeout, ConnectionResetError):
+            except (TimeoutError, ConnectionResetError):
                 break
             if not data:
                 break
@@ -423,7 +424,7 @@ def test_bad_stream_during_a_run_aborts_it_safely(short_cfg, plan):
         h.send_raw(b"garbage!" * 4)
         got = h.messages()
         h.close()
-        done = [m for m in got if isinstance(m, P.Done)][0]
+        done = next(m for m in got if isinstance(m, P.Done))
         assert done.cause == P.Cause.PROTOCOL and done.safe_output
         assert _error_codes(got) == [P.ErrorCode.BAD_FRAME]
         assert emu.wait_idle()
@@ -486,7 +487,7 @@ class Serve:
             out, err = self.proc.communicate()
         return "".join(self.out) + out + err
 
-    def __enter__(self) -> "Serve":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -538,7 +539,7 @@ def test_cli_ctrl_c_aborts_the_target_and_archives(tmp_path, short_cfg):
                 time.sleep(0.02)
             assert emu.emulator.live.get("k", 0) >= 2000, "the run never started"
             proc.send_signal(signal.SIGINT)
-            out, err = proc.communicate(timeout=30)
+            _out, err = proc.communicate(timeout=30)
         finally:
             if proc.poll() is None:
                 proc.kill()

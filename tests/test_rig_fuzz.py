@@ -110,7 +110,7 @@ def test_decode_message_on_any_payload_raises_only_protocol_error(mtype, payload
     except P.ProtocolError as exc:
         assert exc.code in (P.ErrorCode.UNKNOWN_TYPE, P.ErrorCode.BAD_MESSAGE, P.ErrorCode.BAD_PLAN)
         return
-    assert msg.TYPE == mtype
+    assert mtype == msg.TYPE
     assert P.decode_message(P.Frame(mtype, 0, msg.encode())).encode() == msg.encode()
 
 
@@ -181,7 +181,7 @@ def _hit(target: str, data: bytes) -> bytes:
         while time.monotonic() < end:
             try:
                 chunk = s.recv(1 << 16)
-            except (socket.timeout, ConnectionResetError):
+            except (TimeoutError, ConnectionResetError):
                 break
             if not chunk:
                 break
@@ -204,7 +204,7 @@ attack_st = st.one_of(
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(attack=attack_st)
 def test_live_emulator_answers_garbage_with_well_formed_frames(live, attack):
-    cfg, emu = live
+    _cfg, emu = live
     answer = _hit(emu.target, attack)
     # whatever the emulator says is well-formed protocol v1: a HELLO, ERRORs, DONEs, echoes
     msgs = [P.decode_message(f) for f in P.FrameDecoder().feed(answer)]

@@ -84,7 +84,7 @@ def test_linear_twin_fo_tracks_perfectly_at_the_nominal_delay():
     cfg = _linear_cfg(tracking={"start_s": 1.0, "horizon_s": 6.0})
     plan = tracking_plan(cfg, build_controller(cfg, "fo"), 1.0, 1, 1)
     y, u, _, _ = _run(cfg, plan)
-    rms, emax, _ = _metrics(plan, y, u)
+    _rms, emax, _ = _metrics(plan, y, u)
     assert emax < 5e-3  # mm: the feedforward alone carries the move
 
 
@@ -123,7 +123,7 @@ def test_disturbance_signal_band_and_peak(cfg, ctrls):
 def test_end_stops_hold_under_a_saturating_disturbance():
     cfg = load_config(overrides={"rig": {"y_min_m": -1.0, "y_max_m": 1.0}})  # watchdog out of the way
     plan = disturbance_plan(cfg, build_controller(cfg, "fo"), 1.0, 1, 2, amplitude_V=4.0, check_saturation=False)
-    y, u, x1, end = _run(cfg, plan)
+    _y, u, x1, end = _run(cfg, plan)
     assert end.status == "complete"
     assert x1.min() == cfg.rig.x1_min_m and x1.max() == cfg.rig.x1_max_m  # both stops reached, never passed
     assert u.min() >= cfg.rig.u_min_V and u.max() <= cfg.rig.u_max_V
@@ -133,7 +133,7 @@ def test_command_is_clipped_to_the_input_range():
     cfg = load_config(overrides={"rig": {"y_min_m": -1.0, "y_max_m": 1.0}})
     n = 2000
     plan = open_loop_plan(cfg, np.linspace(-5.0, 15.0, n), (0.01, 0.0, 0.01, 0.0), "identify-eigen")
-    y, u, x1, end = _run(cfg, plan)
+    _y, u, _x1, _end = _run(cfg, plan)
     assert u.min() == cfg.rig.u_min_V and u.max() == cfg.rig.u_max_V
     inside = (plan.u_ff_V > 0) & (plan.u_ff_V < 10)
     assert u[inside] == pytest.approx(plan.u_ff_V[inside])
@@ -143,7 +143,7 @@ def test_end_stop_and_watchdog_in_open_loop(cfg):
     # full voltage open loop: the active mass runs into its upper stop, the load swings past the watchdog
     n = int(3.0 / cfg.rig.Ts_s)
     plan = open_loop_plan(cfg, np.full(n, cfg.rig.u_max_V), (0.01, 0.0, 0.01, 0.0), "identify-eigen")
-    y, u, x1, end = _run(cfg, plan)
+    y, _u, x1, end = _run(cfg, plan)
     assert x1.max() <= cfg.rig.x1_max_m + 1e-15
     assert np.isclose(x1.max(), cfg.rig.x1_max_m)
     assert end.status == "aborted" and "watchdog" in end.reason

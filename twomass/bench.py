@@ -12,14 +12,15 @@
 from __future__ import annotations
 
 import ctypes
+import functools
 import resource
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -30,10 +31,10 @@ from .drivers.sim import SimDriver, SimSession, twin_from_config
 from .engine import execute
 from .experiments import tracking_plan
 
-__all__ = ["run_bench", "kernel_ns_per_step", "c_reference_ns_per_step", "C_KERNEL"]
+__all__ = ["C_KERNEL", "c_reference_ns_per_step", "kernel_ns_per_step", "run_bench"]
 
 
-def _best(fn: Callable[[], None], repeat: int) -> float:
+def _best(fn: Callable[[], object], repeat: int) -> float:
     best = np.inf
     for _ in range(repeat):
         t0 = time.perf_counter()
@@ -122,7 +123,7 @@ def _compile_c(workdir: Path) -> ctypes.CDLL | None:
     src = workdir / "kernel.c"
     lib = workdir / "kernel.so"
     src.write_text(C_KERNEL)
-    res = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(lib), str(src), "-lm"], capture_output=True, text=True)
+    res = subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(lib), str(src), "-lm"], capture_output=True, text=True, check=False)
     if res.returncode != 0:
         return None
     return ctypes.CDLL(str(lib))
@@ -140,7 +141,7 @@ def c_reference_ns_per_step(cfg: Config, plan, repeat: int = 5) -> tuple[float |
             return a.ctypes.data_as(dp)
 
         best = np.inf
-        y_ref = None
+        y_ref = np.zeros(0)
         for _ in range(repeat):
             s = _session(cfg, plan)
             p = plan
@@ -251,10 +252,10 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
             say("1000 runs")
             out["fill_1000_runs_s"] = _many_runs(root / "many", 1000)
             big = open_archive(root / "many")
-            out["list_1000_s"] = _best(lambda: big.runs(), 3)
+            out["list_1000_s"] = _best(big.runs, 3)
             t0 = time.perf_counter()
             r = subprocess.run([sys.executable, "-m", "twomass", "archive", "list", "--archive", str(big.root), "--json"],
-                               capture_output=True)
+                               capture_output=True, check=False)
             out["list_1000_cli_s"] = time.perf_counter() - t0 if r.returncode == 0 else None
             t0 = time.perf_counter()
             build_report(cfg, big, root / "many-report", any_config=True)
@@ -270,6 +271,10 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
     return out
 
 
+def _say_rig(say: Callable[[str], None], rig: str, message: str) -> None:
+    say(f"rig {rig}: {message}")
+
+
 def calibration_bench(rigs: Sequence[str] | None = None, progress: Callable[[str], None] | None = None,
                       grid_mm: Sequence[float] | None = None) -> dict:
     """The calibration workflow (:func:`twomass.prediction.predict_rig`) on the emulated test rigs.
@@ -283,12 +288,15 @@ def calibration_bench(rigs: Sequence[str] | None = None, progress: Callable[[str
     unknown = [n for n in names if n not in RIGS]
     if unknown:
         raise InputError(f"unknown rig '{unknown[0]}' (choose from {', '.join(RIGS)})")
-    say = progress or (lambda _m: None)
+    def say(message: str) -> None:
+        if progress is not None:
+            progress(message)
+
     out: dict = {"rigs": {}}
     with tempfile.TemporaryDirectory(prefix="twomass-calibration-") as td:
         for name in names:
             try:
-                res = predict_rig(RIGS[name], Path(td) / name, grid_mm=grid_mm, say=lambda m, n=name: say(f"rig {n}: {m}"))
+                res = predict_rig(RIGS[name], Path(td) / name, grid_mm=grid_mm, say=functools.partial(_say_rig, say, name))
             except TwomassError as exc:  # a refused stage is a result of the benchmark, not its end
                 res = {"truth": RIGS[name], "error": str(exc), "ok": False}
             out["rigs"][name] = res

@@ -7,8 +7,8 @@ archive, and for the campaign evaluates and reports.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 
 from .archive import Archive, resolve_path
 from .archive import open as open_archive
@@ -21,7 +21,16 @@ from .errors import InputError
 from .experiments import PROTOCOLS, campaign_plans
 from .experiments.protocols import check_repetitions
 
-__all__ = ["fill_missing", "prepare_protocol", "prepare_campaign", "execute_plans", "run_protocol", "run_campaign", "controller_documents", "expand_controllers"]
+__all__ = [
+    "controller_documents",
+    "execute_plans",
+    "expand_controllers",
+    "fill_missing",
+    "prepare_campaign",
+    "prepare_protocol",
+    "run_campaign",
+    "run_protocol",
+]
 
 
 def expand_controllers(names: Iterable[str]) -> list[str]:

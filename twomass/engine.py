@@ -8,11 +8,13 @@ also when it is aborted or fails; Ctrl-C stops the driver safely first.
 
 from __future__ import annotations
 
+import contextlib
 import json
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_all_start_methods, get_context
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -25,7 +27,7 @@ from .evaluate.metrics import run_metrics
 from .experiments.plan import ExperimentPlan
 from .status import RunStatus
 
-__all__ = ["RunSummary", "RunFailure", "RunResult", "execute", "run_plans", "run_meta", "completed_keys"]
+__all__ = ["RunFailure", "RunResult", "RunSummary", "completed_keys", "execute", "run_meta", "run_plans"]
 
 
 @dataclass(frozen=True)
@@ -160,17 +162,15 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
 
 
 def _safe_stop(driver: Stoppable) -> None:
-    try:
+    with contextlib.suppress(Exception):  # the run is being archived as aborted anyway
         driver.stop(success=False)
-    except Exception:  # the run is being archived as aborted anyway
-        pass
 
 
 def completed_keys(archive: Archive, cfg: Config, driver_name: str) -> dict[str, str]:
     """``plan_key -> run_id`` of the complete runs made with this configuration and driver."""
     df = archive.runs(status=RunStatus.COMPLETE, driver=driver_name)
     df = df[df["config_digest"] == cfg.digest()]
-    return dict(zip(df["plan_key"], df["run_id"]))
+    return dict(zip(df["plan_key"], df["run_id"], strict=False))
 
 
 def _summary_from_archive(archive: Archive, plan: ExperimentPlan, run_id: str) -> RunSummary:
@@ -205,6 +205,7 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
     docs = controller_docs or {}
     done = completed_keys(archive, cfg, driver_name) if resume else {}
     results: list[RunResult | None] = [None] * len(plans)
+    res: RunResult
     todo = []
     for i, plan in enumerate(plans):
         if plan.key in done:
@@ -230,7 +231,6 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
     else:
         driver = make_driver(driver_name, cfg, **driver_opts)
         for i in todo:
-            res: RunResult
             try:
                 res = execute(plans[i], driver, archive, cfg, docs.get(plans[i].controller_name))
             except RunAborted as exc:

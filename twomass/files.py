@@ -9,11 +9,12 @@ file or the new one, never half of one.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 __all__ = ["FILE_MODE", "atomic_write", "atomic_write_bytes", "fsync_dir", "sha256_file"]
 
@@ -77,10 +78,8 @@ def atomic_write(path: str | Path, write: Callable[[Path], None], *, mode: int =
         os.chmod(tmp_path, mode)
         os.replace(tmp_path, path)
     except BaseException:
-        try:
+        with contextlib.suppress(OSError):
             os.unlink(tmp_path)
-        except OSError:
-            pass
         raise
     fsync_dir(path.parent)
     return path
@@ -88,7 +87,10 @@ def atomic_write(path: str | Path, write: Callable[[Path], None], *, mode: int =
 
 def atomic_write_bytes(path: str | Path, data: bytes, *, mode: int = FILE_MODE, tmp: str | Path | None = None) -> Path:
     """Create ``path`` holding ``data``, whole or not at all (see :func:`atomic_write`)."""
-    return atomic_write(path, lambda p: p.write_bytes(data), mode=mode, tmp=tmp)
+    def write(p: Path) -> None:
+        p.write_bytes(data)
+
+    return atomic_write(path, write, mode=mode, tmp=tmp)
 
 
 def sha256_file(path: str | Path) -> str:

@@ -10,12 +10,12 @@ from __future__ import annotations
 import control as ct
 
 __all__ = [
-    "PRINTED_TAU_N_S",
-    "printed_g_yu",
-    "printed_c_fo",
-    "printed_c_inf",
     "PAPER_ANALYSIS",
     "PAPER_TABLE2",
+    "PRINTED_TAU_N_S",
+    "printed_c_fo",
+    "printed_c_inf",
+    "printed_g_yu",
 ]
 
 PRINTED_TAU_N_S = 0.3844

@@ -21,8 +21,9 @@ prints the worst cell of each.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -36,7 +37,7 @@ from .evaluate.evaluation import evaluate_archive, metrics_table
 from .experiments import PROTOCOLS
 from .identify.calibrate import identify_all
 
-__all__ = ["RIGS", "TOLERANCES", "METRICS", "compare_archives", "predict_rig", "truth_error"]
+__all__ = ["METRICS", "RIGS", "TOLERANCES", "compare_archives", "predict_rig", "truth_error"]
 
 RIGS: dict[str, dict[str, Any]] = {
     "A": {"sim": {"plant": {"eta": 110.0}}},
@@ -59,7 +60,8 @@ def _cell_means(arch: Archive, cfg: Config) -> dict[tuple[str, str, float], dict
     m = m[m["protocol"].isin(PROTOCOLS) & (m["config_digest"] == cfg.digest())]
     out = {}
     for (proto, ctrl, f), g in m.groupby(["protocol", "controller", "delay_factor"]):
-        out[(str(proto), str(ctrl), float(f))] = {"n": int(len(g)), **{k: float(g[k].mean()) for k in METRICS}}
+        key = (str(proto), str(ctrl), float(f))  # type: ignore[arg-type]  # groupby keys: the three columns' values
+        out[key] = {"n": len(g), **{k: float(g[k].mean()) for k in METRICS}}
     return out
 
 

@@ -12,14 +12,15 @@ import dataclasses
 import math
 import tomllib
 import typing
+from collections.abc import Iterable, Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from ..errors import ConfigError
 from .schema import TWIN_FROM_MODEL, Config, PlantParams, run_lengths_s
 
-__all__ = ["load_config", "default_config", "check_delays"]
+__all__ = ["check_delays", "default_config", "load_config"]
 
 
 def _nominal_delay_or_none(plant: PlantParams) -> float | None:
@@ -135,7 +136,7 @@ def _build(cls: type, data: Mapping[str, Any], path: str) -> Any:
         partial = f.metadata.get("partial")
         if partial is not None:
             kwargs[f.name] = _build_partial(partial, value, where)
-        elif dataclasses.is_dataclass(hint):
+        elif isinstance(hint, type) and dataclasses.is_dataclass(hint):
             kwargs[f.name] = _build(hint, value, where + ".")
         else:
             value = _coerce(value, hint, where)
@@ -156,12 +157,12 @@ def _build_partial(cls: type, data: Mapping[str, Any], path: str) -> Mapping[str
         where = f"{path}.{key}"
         if key not in names:
             raise ConfigError(f"config: unknown key '{where}'")
-        value = _coerce(value, hints[key], where)
+        coerced = _coerce(value, hints[key], where)
         for check in names[key].metadata.get("checks", ()):
-            problem = check(value)
+            problem = check(coerced)
             if problem:
-                raise ConfigError(f"config: '{where}' {problem}, got {_show(value)}")
-        out[key] = value
+                raise ConfigError(f"config: '{where}' {problem}, got {_show(coerced)}")
+        out[key] = coerced
     return dict(sorted(out.items()))
 
 
@@ -187,8 +188,8 @@ def load_config(paths: Iterable[str | Path] = (), overrides: Mapping[str, Any] |
     """
     data = _defaults()
     sources = []
-    for p in paths:
-        p = Path(p)
+    for given in paths:
+        p = Path(given)
         data = _merge(data, _read_toml(p))
         sources.append(str(p))
     if overrides:

@@ -13,30 +13,31 @@ import dataclasses
 import hashlib
 import json
 import math
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 from ..errors import ConfigError
 from .toml import dumps_toml
 
 __all__ = [
-    "Config",
-    "PlantParams",
-    "RigParams",
-    "ActuatorParams",
-    "FODesignParams",
-    "HinfDesignParams",
-    "DesignParams",
-    "ProtocolParams",
-    "TrackingParams",
-    "DisturbanceParams",
-    "SimParams",
-    "IdentifyParams",
-    "LinkParams",
-    "TWIN_FROM_MODEL",
-    "MAX_SEED",
     "MAX_REPETITIONS",
     "MAX_RUN_SAMPLES",
+    "MAX_SEED",
+    "TWIN_FROM_MODEL",
+    "ActuatorParams",
+    "Config",
+    "DesignParams",
+    "DisturbanceParams",
+    "FODesignParams",
+    "HinfDesignParams",
+    "IdentifyParams",
+    "LinkParams",
+    "PlantParams",
+    "ProtocolParams",
+    "RigParams",
+    "SimParams",
+    "TrackingParams",
 ]
 
 # Request limits: sanity bounds that keep one command from exhausting memory or
@@ -226,8 +227,8 @@ class ProtocolParams:
     delay_factors: tuple[float, ...] = _f(_nonempty, _all_positive, doc="tau / tau_n [-]")
     repetitions: int = _f(_in_range(1, MAX_REPETITIONS), doc="repetitions per delay [-]")
     seed: int = _f(_in_range(0, MAX_SEED), doc="base seed [-]")
-    tracking: TrackingParams
-    disturbance: DisturbanceParams
+    tracking: TrackingParams = _f(doc="the set-point change (paper Sec. 5.1)")
+    disturbance: DisturbanceParams = _f(doc="the input disturbance (paper Sec. 5.2)")
 
     def __post_init__(self) -> None:
         if self.seed + self.repetitions > MAX_SEED:  # repetition i uses seed + i

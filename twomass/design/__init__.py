@@ -24,7 +24,6 @@ from .stage import (
 
 __all__ = [
     "CONTROLLERS",
-    "check_controller",
     "Controller",
     "ControllerAnalysis",
     "DiscreteController",
@@ -36,6 +35,7 @@ __all__ = [
     "analyze_controller",
     "analyze_printed",
     "build_controller",
+    "check_controller",
     "delay_margins",
     "design_fo",
     "design_hinf",

@@ -89,5 +89,5 @@ def analyze(printed_channel: ct.TransferFunction, loop_sign: float, G_yu, tau_s:
     margins = delay_margins(C_fb * G_yu, tau_s)
     syd = syd_peak(C_fb, G_yu, tau_s)
     zeros, poles, gain = zpk_of(printed_channel)
-    n = int(len(poles)) if order is None else int(order)
+    n = len(poles) if order is None else int(order)
     return ControllerAnalysis(order=n, margins=margins, syd=syd, zeros=zeros, poles=poles, gain=gain)

@@ -59,7 +59,7 @@ class DiscreteController:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "DiscreteController":
+    def from_dict(cls, d: dict) -> DiscreteController:
         return cls(
             name=str(d["name"]),
             Ts_s=float(d["Ts_s"]),

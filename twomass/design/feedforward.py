@@ -21,16 +21,16 @@ from ..config import PlantParams
 from ..errors import DesignError
 from ..model import state_matrices
 
-__all__ = ["relative_degree", "state_fitting_reference", "flatness_feedforward", "inverse_plant_response"]
+__all__ = ["flatness_feedforward", "inverse_plant_response", "relative_degree", "state_fitting_reference"]
 
 
 def relative_degree(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> int:
     """Smallest ``rho`` with ``C A^(rho-1) B != 0``."""
     n = A.shape[0]
     Ak = np.eye(n)
-    scale = np.linalg.norm(C) * np.linalg.norm(B)
+    scale = float(np.linalg.norm(C) * np.linalg.norm(B))
     for rho in range(1, n + 1):
-        if abs((C @ Ak @ B).item()) > 1e-12 * scale * max(1.0, np.linalg.norm(Ak)):
+        if abs((C @ Ak @ B).item()) > 1e-12 * scale * max(1.0, float(np.linalg.norm(Ak))):
             return rho
         Ak = Ak @ A
     raise DesignError("the output does not depend on the input (infinite relative degree)")

@@ -22,7 +22,7 @@ import numpy as np
 from ..config import Config
 from ..model import low_damped_pole, nominal_delay, pade_nmp_zero
 
-__all__ = ["oustaloup_corners", "oustaloup", "partial_compensator_inverse", "notch_filter", "pi_lead", "FODesign", "design_fo"]
+__all__ = ["FODesign", "design_fo", "notch_filter", "oustaloup", "oustaloup_corners", "partial_compensator_inverse", "pi_lead"]
 
 
 def oustaloup_corners(alpha: float, w_low_rad_s: float, w_high_rad_s: float, N: int) -> tuple[np.ndarray, np.ndarray]:

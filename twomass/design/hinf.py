@@ -25,7 +25,7 @@ from ..config import Config, HinfDesignParams
 from ..errors import DesignError
 from ..model import nominal_delay, pade, plant_ss
 
-__all__ = ["weights", "generalized_plant", "substitute_integrator", "HinfDesign", "design_hinf"]
+__all__ = ["HinfDesign", "design_hinf", "generalized_plant", "substitute_integrator", "weights"]
 
 
 def weights(h: HinfDesignParams) -> tuple[ct.TransferFunction, ct.TransferFunction]:

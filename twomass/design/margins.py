@@ -8,15 +8,15 @@ Brent's method.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from scipy.optimize import brentq
 
 from ..errors import DesignError
 
-__all__ = ["Margins", "delay_margins", "frequency_response", "default_grid"]
+__all__ = ["Margins", "default_grid", "delay_margins", "frequency_response"]
 
 
 def default_grid(w_min_rad_s: float = 1e-3, w_max_rad_s: float = 1e3, n: int = 60000) -> np.ndarray:
@@ -96,7 +96,7 @@ def delay_margins(L0, tau_s: float, w_rad_s: np.ndarray | None = None) -> Margin
 
     pms = [np.degrees(phase(wc)) + 180.0 for wc in wcs]
     pms = [((pm + 180.0) % 360.0) - 180.0 for pm in pms]  # wrap to [-180, 180)
-    delay_margin = min(np.radians(pm % 360.0) / wc for pm, wc in zip(pms, wcs))
+    delay_margin = min(np.radians(pm % 360.0) / wc for pm, wc in zip(pms, wcs, strict=False))
 
     # phase crossovers: arg L passes through -180 deg (mod 360); on the unwrapped phase
     ph = np.unwrap(np.angle(Lw))

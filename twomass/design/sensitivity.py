@@ -18,7 +18,7 @@ from scipy.optimize import minimize_scalar
 
 from .margins import default_grid, frequency_response
 
-__all__ = ["syd_response", "syd_peak", "SydPeak", "disturbance_responses"]
+__all__ = ["SydPeak", "disturbance_responses", "syd_peak", "syd_response"]
 
 
 def syd_response(C_fb, G_yu, tau_s: float, w_rad_s: np.ndarray) -> np.ndarray:

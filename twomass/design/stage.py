@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -25,7 +25,7 @@ from .export import write_controller_files
 from .fo import design_fo
 from .hinf import design_hinf
 
-__all__ = ["CONTROLLERS", "check_controller", "build_controller", "analyze_controller", "analyze_printed", "plant_summary", "design_stage"]
+__all__ = ["CONTROLLERS", "analyze_controller", "analyze_printed", "build_controller", "check_controller", "design_stage", "plant_summary"]
 
 CONTROLLERS = ("fo", "hinf")
 

@@ -18,13 +18,13 @@ from .base import (
 
 __all__ = [
     "DRIVERS",
-    "Driver",
     "Describable",
+    "Driver",
     "Loadable",
-    "Runnable",
-    "Stoppable",
     "RunEnd",
+    "Runnable",
     "SampleBatch",
+    "Stoppable",
     "check_driver",
     "make_driver",
     "preflight",
@@ -50,7 +50,7 @@ def preflight(name: str, cfg: Config, target: str | None = None) -> dict | None:
         Unknown driver, missing target, or a target that does not answer protocol v1.
     """
     check_driver(name, target)
-    if name == "rig":
+    if name == "rig" and target:  # check_driver refused rig without a target
         from .rig.client import ping
 
         return ping(target, cfg, count=1)

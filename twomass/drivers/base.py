@@ -8,15 +8,16 @@ into its safe state.  :class:`Driver` is exactly what the engine calls.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any, Iterator, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..experiments.plan import ExperimentPlan
 from ..status import RunStatus
 
-__all__ = ["SampleBatch", "RunEnd", "Loadable", "Runnable", "Stoppable", "Describable", "Driver"]
+__all__ = ["Describable", "Driver", "Loadable", "RunEnd", "Runnable", "SampleBatch", "Stoppable"]
 
 
 

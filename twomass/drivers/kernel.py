@@ -32,13 +32,13 @@ def _cache_dir() -> None:
         except OSError:
             continue
         if os.access(d, os.W_OK):
-            numba.config.CACHE_DIR = str(d)
+            numba.config.CACHE_DIR = str(d)  # type: ignore[attr-defined]  # set at run time, not declared
             return
 
 
 _cache_dir()
 
-__all__ = ["step_block", "STATUS_RUNNING", "STATUS_WATCHDOG", "PARAM_NAMES", "pack_params"]
+__all__ = ["PARAM_NAMES", "STATUS_RUNNING", "STATUS_WATCHDOG", "pack_params", "step_block"]
 
 STATUS_RUNNING = 0
 STATUS_WATCHDOG = 1

@@ -13,8 +13,8 @@ from the model the controllers were designed on):
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
 import scipy.linalg as sla
@@ -26,7 +26,7 @@ from ..status import RunStatus
 from .base import RunEnd, SampleBatch
 from .kernel import STATUS_WATCHDOG, pack_params, step_block
 
-__all__ = ["Twin", "twin_from_config", "SimSession", "SimDriver", "zoh"]
+__all__ = ["SimDriver", "SimSession", "Twin", "twin_from_config", "zoh"]
 
 
 def zoh(A: np.ndarray, B: np.ndarray, Ts_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -123,7 +123,8 @@ class SimSession:
         self.k = kn
         if status == STATUS_WATCHDOG:
             self.status = RunStatus.ABORTED
-            self.reason = f"stroke watchdog: y = {self.y[kn - 1] * 1e3:.3f} mm outside [{p.limits.y_min_m * 1e3:g}, {p.limits.y_max_m * 1e3:g}] mm at t = {(kn - 1) * p.Ts_s:.4f} s"
+            self.reason = (f"stroke watchdog: y = {self.y[kn - 1] * 1e3:.3f} mm outside "
+                           f"[{p.limits.y_min_m * 1e3:g}, {p.limits.y_max_m * 1e3:g}] mm at t = {(kn - 1) * p.Ts_s:.4f} s")
         elif kn >= p.n_samples:
             self.status = RunStatus.COMPLETE
         return k0, kn

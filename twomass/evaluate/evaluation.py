@@ -8,9 +8,10 @@ Runs whose files do not match the index are reported and skipped.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
-from typing import Iterable
+from datetime import UTC, datetime
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -21,7 +22,7 @@ from ..files import sha256_file
 from ..status import RunStatus
 from .metrics import METRICS_VERSION, run_metrics
 
-__all__ = ["Evaluation", "evaluate_archive", "METRICS_TABLE", "metrics_table"]
+__all__ = ["METRICS_TABLE", "Evaluation", "evaluate_archive", "metrics_table"]
 
 METRICS_TABLE = "metrics"
 
@@ -74,6 +75,7 @@ def evaluate_archive(archive: Archive, run_ids: Iterable[str] | None = None, for
             raise InputError(f"no run {unknown[0]} in {archive.root}")
         idx = idx[idx["run_id"].isin(wanted)]
     ev = Evaluation()
+    r: Any  # an index row (pandas' itertuples)
     complete = idx[idx["status"] == RunStatus.COMPLETE]
     for r in idx[idx["status"] != RunStatus.COMPLETE].itertuples(index=False):
         ev.skipped.append({"run_id": r.run_id, "problem": f"status {r.status}: {r.reason}"})
@@ -104,7 +106,7 @@ def evaluate_archive(archive: Archive, run_ids: Iterable[str] | None = None, for
                      "config_digest": r.config_digest, "e_rms_mm": m.e_rms_mm, "e_max_mm": m.e_max_mm,
                      "u_max_V": m.u_max_V, "n": m.n, "eval_start_s": r.eval_start_s, "eval_stop_s": r.eval_stop_s,
                      "metrics_version": METRICS_VERSION, "sha256": r.sha256, "mcap_bytes": size,
-                     "evaluated_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+                     "evaluated_utc": datetime.now(UTC).isoformat(timespec="seconds")})
         ev.evaluated.append(r.run_id)
     if rows:
         archive.upsert_table(METRICS_TABLE, pd.DataFrame(rows), key="run_id")

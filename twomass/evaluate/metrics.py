@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["RunMetrics", "run_metrics", "METRICS", "METRICS_VERSION"]
+__all__ = ["METRICS", "METRICS_VERSION", "RunMetrics", "run_metrics"]
 
 METRICS = ("e_rms_mm", "e_max_mm", "u_max_V")
 METRICS_VERSION = 1

@@ -128,8 +128,8 @@ def _mark(cells: list[Cell]) -> None:
         present = [c for c in group if c.mean is not None]
         if len(present) < 2:
             continue
-        best = min(present, key=lambda c: c.mean)
-        worst = max(present, key=lambda c: c.mean)
+        best = min(present, key=lambda c: float(c.mean or 0.0))  # present: every mean is a number
+        worst = max(present, key=lambda c: float(c.mean or 0.0))
         if best is not worst:
             best.mark = "best"
             worst.mark = "worst"

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
-from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -18,17 +18,17 @@ from .signals import bandlimited_noise, transition
 
 __all__ = [
     "PROTOCOLS",
-    "limits_from",
-    "tracking_plan",
-    "disturbance_plan",
-    "setpoint_plan",
-    "open_loop_plan",
-    "predict_disturbance_peaks",
-    "max_disturbance_amplitude",
     "campaign_plans",
     "check_delay_factor",
     "check_repetitions",
     "check_seeds",
+    "disturbance_plan",
+    "limits_from",
+    "max_disturbance_amplitude",
+    "open_loop_plan",
+    "predict_disturbance_peaks",
+    "setpoint_plan",
+    "tracking_plan",
 ]
 
 PROTOCOLS = ("tracking", "disturbance")
@@ -274,7 +274,7 @@ def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols
         raise InputError("no controller given")
     plans = []
     for protocol in protocols:
-        for name, ctrl in controllers.items():
+        for ctrl in controllers.values():
             disc = ctrl.discretize(cfg.rig.Ts_s)
             for f in factors:
                 for i in range(1, reps + 1):

@@ -6,7 +6,7 @@ from math import factorial
 
 import numpy as np
 
-__all__ = ["transition_coefficients", "transition", "bandlimited_noise", "square_wave"]
+__all__ = ["bandlimited_noise", "square_wave", "transition", "transition_coefficients"]
 
 
 def transition_coefficients(order: int = 7) -> np.ndarray:

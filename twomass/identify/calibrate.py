@@ -24,9 +24,10 @@ the rig (the twin is the model when ``[sim]`` says nothing else).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from .. import model
 from ..archive import Archive

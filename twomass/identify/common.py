@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -39,18 +40,18 @@ from ..status import RunStatus
 __all__ = [
     "IdentificationError",
     "Record",
-    "model_twin",
-    "simulate",
-    "nrmse_pct",
-    "jitter_mean",
-    "open_driver",
     "check_driver",
-    "run_and_fetch",
     "controller_for",
-    "with_model",
     "identification_loop_plan",
-    "write_identified",
+    "jitter_mean",
+    "model_twin",
+    "nrmse_pct",
+    "open_driver",
+    "run_and_fetch",
+    "simulate",
     "utc_stamp",
+    "with_model",
+    "write_identified",
 ]
 
 
@@ -83,7 +84,7 @@ class Record:
 
 def utc_stamp() -> str:
     """Current UTC time, ISO 8601 to the second."""
-    return datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+    return datetime.now(UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
 # --------------------------------------------------------------------------- the model-side twin

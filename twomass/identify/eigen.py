@@ -42,9 +42,10 @@ them to ``[plant]`` of the identified-parameters file.  ``omega0`` and
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from numpy.polynomial import polynomial as P
@@ -66,7 +67,7 @@ from .common import (
 )
 from .greybox import FITTED, HELD, PlantFit, fit_plant, plant_from_pole
 
-__all__ = ["eigen_plan", "OscillationFit", "fit_free_oscillation", "EigenResult", "identify_eigen"]
+__all__ = ["EigenResult", "OscillationFit", "eigen_plan", "fit_free_oscillation", "identify_eigen"]
 
 
 def eigen_plan(cfg: Config, repetition: int = 1) -> ExperimentPlan:
@@ -192,6 +193,7 @@ def fit_free_oscillation(t_s: np.ndarray, y_m: np.ndarray, omega_guess_rad_s: fl
         r = least_squares(projected, [s0, w_init], bounds=([-1.0, 0.2 * w_init], [50.0, 5.0 * w_init]), x_scale=[0.5, 1.0])
         if best is None or r.cost < best.cost:
             best = r
+    assert best is not None  # three starts ran
     sigma, wd = best.x
     X = _basis(t, sigma, wd)
     lin, *_ = np.linalg.lstsq(X, y, rcond=None)

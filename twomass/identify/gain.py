@@ -39,9 +39,10 @@ above ``[identify] fit_max_rel_std`` or an NRMSE above ``fit_max_nrmse_pct``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize_scalar
@@ -68,8 +69,16 @@ from .common import (
     write_identified,
 )
 
-__all__ = ["K_M_BOUNDS", "gain_plan", "GainFit", "fit_km", "GainResult", "identify_gain", "low_frequency_gain",
-           "equivalent_k_m"]
+__all__ = [
+    "K_M_BOUNDS",
+    "GainFit",
+    "GainResult",
+    "equivalent_k_m",
+    "fit_km",
+    "gain_plan",
+    "identify_gain",
+    "low_frequency_gain",
+]
 
 K_M_BOUNDS = (0.2, 5.0)
 
@@ -161,7 +170,7 @@ def fit_km(cfg: Config, plan: ExperimentPlan, y_meas_m: np.ndarray, fit_start_s:
     grid = np.geomspace(bounds[0], bounds[1], 25)
     J = np.array([cost(k) for k in grid])
     if not np.isfinite(J).any():
-        raise IdentificationError("no k_m in [%g, %g] keeps the simulated loop inside the limits" % bounds)
+        raise IdentificationError("no k_m in [{:g}, {:g}] keeps the simulated loop inside the limits".format(*bounds))
     i = int(np.nanargmin(np.where(np.isfinite(J), J, np.nan)))
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
     res = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-5})
@@ -183,7 +192,7 @@ def fit_km(cfg: Config, plan: ExperimentPlan, y_meas_m: np.ndarray, fit_start_s:
         raise IdentificationError(f"the model with k_m = {km:.4g} does not reproduce the step (NRMSE {nrmse:.3g} % > "
                                   f"identify.fit_max_nrmse_pct = {idp.fit_max_nrmse_pct:g} %)")
     return GainFit(k_m=km, k_m_std=std, nrmse_y_pct=nrmse, residual_rms_m=float(np.sqrt(np.mean(r**2))),
-                   y_sim_m=ys, scan=[(float(k), float(j)) for k, j in zip(grid, J)])
+                   y_sim_m=ys, scan=[(float(k), float(j)) for k, j in zip(grid, J, strict=False)])
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,7 @@ from ..config import Config, PlantParams
 from ..experiments.plan import ExperimentPlan
 from .common import IdentificationError, model_twin, nrmse_pct, simulate
 
-__all__ = ["FITTED", "HELD", "PlantFit", "plant_from_pole", "fit_plant"]
+__all__ = ["FITTED", "HELD", "PlantFit", "fit_plant", "plant_from_pole"]
 
 FITTED = ("k", "eta")
 """``[plant]`` keys the free oscillation identifies."""

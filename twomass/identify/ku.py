@@ -47,9 +47,10 @@ do not reach into the lowest and the highest ``ku_span_fraction`` of the stroke.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 from scipy import stats
@@ -74,8 +75,20 @@ from .common import (
 )
 from .steady import SettleCriterion, SteadyState, find_steady_state
 
-__all__ = ["SIDES", "parse_grid", "grid_points", "settle_criterion", "ku_plans", "steady_point", "UssFit", "fit_uss",
-           "KuResult", "identify_ku", "check_fit_support", "N_USS_COEFFS"]
+__all__ = [
+    "N_USS_COEFFS",
+    "SIDES",
+    "KuResult",
+    "UssFit",
+    "check_fit_support",
+    "fit_uss",
+    "grid_points",
+    "identify_ku",
+    "ku_plans",
+    "parse_grid",
+    "settle_criterion",
+    "steady_point",
+]
 
 SIDES = ("low", "high")
 N_USS_COEFFS = 3  # u_ss(x1) = c0 + c1 x1 + c2 x1^2
@@ -141,7 +154,7 @@ def _side_x0(cfg: Config, side: str) -> tuple[float, float, float, float]:
     return (x, 0.0, x, 0.0)
 
 
-def ku_plans(cfg: Config, ctrl: Controller, points_m: Sequence[float]) -> list[ExperimentPlan]:
+def ku_plans(cfg: Config, ctrl: Controller, points_m: Sequence[float] | np.ndarray) -> list[ExperimentPlan]:
     """One closed-loop plan per grid point and side (low side first), see the module docstring."""
     idp = cfg.identify
     T = idp.ku_transition_s
@@ -186,15 +199,15 @@ class UssFit:
         ``n - 3``.
     """
 
-    coeffs: tuple[float, float, float]
-    std: tuple[float, float, float]
+    coeffs: tuple[float, ...]
+    std: tuple[float, ...]
     ci95: tuple[tuple[float, float], ...]
     residuals_V: np.ndarray
     residual_rms_V: float
     dof: int
 
 
-def fit_uss(x1_m: Sequence[float], u_V: Sequence[float], scale_m: float = 0.02) -> UssFit:
+def fit_uss(x1_m: Sequence[float] | np.ndarray, u_V: Sequence[float] | np.ndarray, scale_m: float = 0.02) -> UssFit:
     """Ordinary least squares of the 2nd-order polynomial through ``(x1_i, u_ss,i)``.
 
     Parameters
@@ -223,12 +236,12 @@ def fit_uss(x1_m: Sequence[float], u_V: Sequence[float], scale_m: float = 0.02) 
     else:
         std = np.full(3, np.nan)
         tq = np.nan
-    ci = tuple((float(c - tq * s), float(c + tq * s)) for c, s in zip(coeffs, std))
+    ci = tuple((float(c - tq * s), float(c + tq * s)) for c, s in zip(coeffs, std, strict=False))
     return UssFit(coeffs=tuple(float(c) for c in coeffs), std=tuple(float(s) for s in std), ci95=ci,
                   residuals_V=res, residual_rms_V=float(np.sqrt(np.mean(res**2))), dof=dof)
 
 
-def check_fit_support(cfg: Config, x1_m: Sequence[float], fit: UssFit | None = None) -> None:
+def check_fit_support(cfg: Config, x1_m: Sequence[float] | np.ndarray, fit: UssFit | None = None) -> None:
     """Refuse a ``u_ss`` fit that the settled points cannot carry (see the module docstring).
 
     Raises
@@ -261,7 +274,7 @@ class KuResult:
     ku_inv_mean: float
     points: list[dict[str, Any]]
     unsettled: list[dict[str, Any]]
-    grid_mm: tuple[float, float, float]
+    grid_mm: tuple[float, ...]
     driver: str
     controller: str
     criterion: dict[str, Any]
@@ -371,7 +384,8 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
     plans = ku_plans(cfg, ctrl, pts)
     records = run_and_fetch(cfg, plans, {controller: ctrl}, archive, driver, target, workers, on_run)
     crit = settle_criterion(cfg)
-    points, unsettled = [], []
+    points: list[dict[str, Any]] = []
+    unsettled: list[dict[str, Any]] = []
     for rec in records:
         ss = steady_point(rec, crit)
         row = {
@@ -395,7 +409,7 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
     check_fit_support(cfg, x1)
     fit = fit_uss(x1, [p["u_ss_V"] for p in points], scale_m=cfg.rig.x1_max_m - cfg.rig.x1_min_m)
     check_fit_support(cfg, x1, fit)
-    for p, r in zip(points, fit.residuals_V):
+    for p, r in zip(points, fit.residuals_V, strict=False):
         p["residual_V"] = float(r)
     lo, hi = cfg.rig.x1_min_m, cfg.rig.x1_max_m
     xs = np.linspace(lo, hi, 401)

@@ -40,7 +40,7 @@ from .common import (
     simulate,
 )
 
-__all__ = ["plan_from_run", "ValidationResult", "validate_run", "validation_plan", "VALIDATION_PROTOCOL"]
+__all__ = ["VALIDATION_PROTOCOL", "ValidationResult", "plan_from_run", "validate_run", "validation_plan"]
 
 VALIDATION_PROTOCOL = "identify-validate"
 
@@ -71,7 +71,7 @@ def _controller(att: dict[str, bytes], run_id: str) -> DiscreteController | None
         return None
     try:
         doc = json.loads(blob)
-        return DiscreteController.from_dict(doc["discrete"] if "discrete" in doc else doc)
+        return DiscreteController.from_dict(doc.get("discrete", doc))
     except (ValueError, KeyError, TypeError) as exc:
         raise ArchiveError(f"run {run_id}: controller.json is not a discrete controller ({exc})") from None
 

@@ -10,8 +10,8 @@ mean of ``k_u^-1`` over the stroke and by ``k_m^-1``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 from numpy.polynomial import polynomial as P
@@ -19,7 +19,7 @@ from numpy.polynomial import polynomial as P
 from ..config.schema import Config, PlantParams
 from .plant import gravity_feedforward
 
-__all__ = ["u_ss", "k_u", "mean_inverse_gain", "Precompensation", "precompensation"]
+__all__ = ["Precompensation", "k_u", "mean_inverse_gain", "precompensation", "u_ss"]
 
 
 def u_ss(coeffs: Sequence[float], x1_m: np.ndarray | float) -> np.ndarray | float:

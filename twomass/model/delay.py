@@ -5,7 +5,7 @@ from __future__ import annotations
 import control as ct
 import numpy as np
 
-__all__ = ["pade", "pade_nmp_zero", "delay_frequency_response"]
+__all__ = ["delay_frequency_response", "pade", "pade_nmp_zero"]
 
 
 def pade(tau_s: float, order: int) -> ct.TransferFunction:

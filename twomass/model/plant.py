@@ -17,14 +17,14 @@ from ..config.schema import PlantParams
 
 __all__ = [
     "StateMatrices",
-    "state_matrices",
-    "plant_ss",
     "g_yu",
-    "low_damped_pole",
-    "omega0",
-    "zeta0",
-    "nominal_delay",
     "gravity_feedforward",
+    "low_damped_pole",
+    "nominal_delay",
+    "omega0",
+    "plant_ss",
+    "state_matrices",
+    "zeta0",
 ]
 
 

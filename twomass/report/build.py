@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -489,7 +490,8 @@ def _index_html(rep: Report, cfg: Config, cells: Sequence[Cell], compare_paper: 
     for n in rep.notes:
         parts.append(f"<p><i>Note:</i> {esc(n)}</p>")
     if rep.problems:
-        parts.append("<p><b>Runs skipped as damaged:</b></p><ul>" + "".join(f"<li><code>{esc(p['run_id'])}</code>: {esc(p['problem'])}</li>" for p in rep.problems) + "</ul>")
+        items = "".join(f"<li><code>{esc(p['run_id'])}</code>: {esc(p['problem'])}</li>" for p in rep.problems)
+        parts.append(f"<p><b>Runs skipped as damaged:</b></p><ul>{items}</ul>")
     if rep.compare_problems:
         parts.append("<p><b>Runs of the compare archive skipped as damaged:</b></p><ul>"
                      + "".join(f"<li><code>{esc(p['run_id'])}</code>: {esc(p['problem'])}</li>" for p in rep.compare_problems) + "</ul>")
@@ -517,6 +519,7 @@ def _provenance_html(title: str, sel: pd.DataFrame) -> str:
     esc = html.escape
     parts = [(f"<h2>{esc(title)}</h2><table class='runs'><tr><th>run id</th><th>experiment</th>"
              "<th>controller</th><th>delay</th><th>rep</th><th>driver</th><th>e_RMS [mm]</th><th>|e_max| [mm]</th><th>|u_max| [V]</th></tr>")]
+    r: Any  # an index row (pandas' itertuples)
     for r in sel.sort_values(["protocol", "controller", "delay_factor", "repetition"]).itertuples(index=False):
         parts.append(f"<tr><td><code>{esc(r.run_id)}</code></td><td>{esc(r.protocol)}</td><td>{esc(r.controller)}</td>"
                      f"<td>{r.delay_factor:g}</td><td>{r.repetition}</td><td>{esc(r.driver)}</td><td>{r.e_rms_mm:.4f}</td>"

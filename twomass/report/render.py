@@ -150,7 +150,7 @@ def to_markdown(cells: Sequence[Cell], compare_paper: bool = False, compare: str
                 v += f" (paper {c.paper:.3f})"
             v = {"best": f"🟩 **{v}**", "worst": f"🟧 **{v}**"}.get(c.mark or "", v)
             vals.append(v + (_vs(c) if compare is not None else ""))
-        lines.append("| " + " | ".join([EXP_LABELS[exp][1], CTRL_LABELS[ctrl][1], label.replace("|", "\\|"), unit] + vals) + " |")
+        lines.append("| " + " | ".join([EXP_LABELS[exp][1], CTRL_LABELS[ctrl][1], label.replace("|", "\\|"), unit, *vals]) + " |")
     lines.append("")
     lines.append("🟩 best and 🟧 worst of the six cells of each experiment and metric (smaller is better).")
     if compare is not None:
@@ -205,7 +205,7 @@ def to_latex(cells: Sequence[Cell], compare_paper: bool = False, compare: str | 
             if compare is not None:
                 v += _tex_vs(c)
             vals.append(v)
-        out.append("\t\t" + " & ".join([c0, c1, LATEX_METRICS[metric], unit] + vals) + "\\\\")
+        out.append("\t\t" + " & ".join([c0, c1, LATEX_METRICS[metric], unit, *vals]) + "\\\\")
         last_of_ctrl = i + 1 == len(rows) or rows[i + 1][:2] != (exp, ctrl)
         last_of_exp = i + 1 == len(rows) or rows[i + 1][0] != exp
         if last_of_exp and i + 1 < len(rows):
