@@ -1,0 +1,120 @@
+"""The import graph: no cycles, every module importable on its own, and data flowing one way.
+
+The pipeline is parameters -> model -> design -> experiment plan -> driver ->
+run record -> archive -> metrics -> report; no stage imports a later one (not
+even lazily, inside a function).
+"""
+
+from __future__ import annotations
+
+import ast
+import graphlib
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import twomass
+
+ROOT = Path(twomass.__file__).parent
+
+# stage -> the stages it must never import (the ones after it in the pipeline, and the CLI)
+LATER = ("design", "experiments", "drivers", "archive", "evaluate", "report", "cli")
+FORBIDDEN = {
+    "config": LATER,
+    "model": LATER,
+    "design": LATER[1:],
+    "experiments": LATER[2:],
+    "drivers": LATER[3:],
+    "archive": LATER[4:],
+    "evaluate": LATER[5:],
+    "report": LATER[6:],
+}
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for path in sorted(ROOT.rglob("*.py")):
+        rel = path.relative_to(ROOT.parent).with_suffix("")
+        parts = list(rel.parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        if parts[-1] != "__main__":  # running it is its job
+            out[".".join(parts)] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _imports(name: str, path: Path, top_level_only: bool) -> set[str]:
+    """The twomass modules that ``name`` imports (resolving relative imports and imported submodules)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    found: set[str] = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            targets = [mod] + [f"{mod}.{a.name}" for a in node.names]
+        else:
+            continue
+        # a module's own packages are initialised before it, whatever it imports: no edge to them
+        found.update(t for t in targets if t in MODULES and t != name and not name.startswith(t + "."))
+    return found
+
+
+def test_the_module_level_import_graph_has_no_cycle():
+    graph = {name: _imports(name, path, top_level_only=True) for name, path in MODULES.items()}
+    assert len(graph) > 60
+    try:
+        order = list(graphlib.TopologicalSorter(graph).static_order())
+    except graphlib.CycleError as exc:
+        pytest.fail(f"import cycle: {' -> '.join(exc.args[1])}")
+    assert order.index("twomass.config.schema") < order.index("twomass.model.plant")
+
+
+def test_no_stage_imports_a_later_one_even_lazily():
+    bad = []
+    for name, path in MODULES.items():
+        parts = name.split(".")
+        stage = parts[1] if len(parts) > 1 else ""
+        for target in _imports(name, path, top_level_only=False):
+            tparts = target.split(".")
+            if len(tparts) > 1 and tparts[1] in FORBIDDEN.get(stage, ()):
+                bad.append(f"{name} imports {target}")
+    assert not bad, "\n".join(bad)
+
+
+def test_the_model_depends_on_the_schema_only():
+    for name, path in MODULES.items():
+        if name.startswith("twomass.model"):
+            config = {t for t in _imports(name, path, top_level_only=False) if t.startswith("twomass.config")}
+            assert config <= {"twomass.config.schema"}, (name, config)
+
+
+@pytest.mark.slow  # ~8 s: every module re-executed; the static graph test above runs by default
+def test_every_module_imports_on_its_own():
+    """Each module in a fresh interpreter (module state of twomass cleared), so import order hides nothing."""
+    script = (
+        "import importlib, sys\n"
+        "bad = []\n"
+        f"for name in {sorted(MODULES)!r}:\n"
+        "    for m in [m for m in sys.modules if m == 'twomass' or m.startswith('twomass.')]:\n"
+        "        del sys.modules[m]\n"
+        "    try:\n"
+        "        importlib.import_module(name)\n"
+        "    except Exception as exc:\n"
+        "        bad.append(f'{name}: {type(exc).__name__}: {exc}')\n"
+        "print('\\n'.join(bad))\n"
+        "sys.exit(1 if bad else 0)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=False)
+    assert res.returncode == 0, res.stdout + res.stderr
