@@ -3,6 +3,18 @@
 >>> import twomass.archive
 >>> a = twomass.archive.open("twomass-archive")      # doctest: +SKIP
 >>> a.runs(protocol="tracking", controller="fo")      # doctest: +SKIP
+
+Modules, by job:
+
+* :mod:`~twomass.archive.layout`: the layout on disk (and its rules), the
+  schemas, the marker, the parquet helpers;
+* :mod:`~twomass.archive.lock`: the lock between processes and the writer-liveness test;
+* :mod:`~twomass.archive.store`: :class:`Archive` -- opening or creating, the index, runs, tables;
+* :mod:`~twomass.archive.writer`: :class:`RunWriter`, writing one run;
+* :mod:`~twomass.archive.integrity`: ``verify`` (its list of checks) and ``gc``;
+* :mod:`~twomass.archive.mcapio`: one run as one MCAP file;
+* :mod:`~twomass.archive.exchange`: importing measurements, exporting runs;
+* :mod:`~twomass.archive.ids`: run ids and names.
 """
 
 from __future__ import annotations
@@ -11,42 +23,53 @@ import os
 from pathlib import Path
 
 from .ids import check_run_id, new_run_id
-from .store import (
-    FORMAT_VERSION,
-    INDEX_SCHEMA,
-    SAMPLE_COLUMNS,
-    Archive,
-    RunWriter,
-    VerifyReport,
-    open_archive,
-)
+from .integrity import VerifyReport
+from .layout import FORMAT_VERSION, INDEX_SCHEMA, SAMPLE_COLUMNS
+from .store import Archive, open_archive
+from .writer import RunWriter
 
 __all__ = [
-    "Archive",
-    "RunWriter",
-    "VerifyReport",
+    "DEFAULT_ARCHIVE",
     "FORMAT_VERSION",
     "INDEX_SCHEMA",
     "SAMPLE_COLUMNS",
+    "Archive",
+    "RunWriter",
+    "VerifyReport",
     "check_run_id",
     "new_run_id",
     "open",
     "open_archive",
     "resolve_path",
-    "DEFAULT_ARCHIVE",
 ]
 
 DEFAULT_ARCHIVE = "twomass-archive"
 
 
 def resolve_path(path: str | Path | None) -> Path:
-    """``--archive DIR``, else ``$TWOMASS_ARCHIVE``, else ``./twomass-archive``."""
+    """``--archive DIR``, else ``$TWOMASS_ARCHIVE``, else ``./twomass-archive``.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        The ``--archive`` option.
+
+    Returns
+    -------
+    Path
+    """
     if path:
         return Path(path)
     env = os.environ.get("TWOMASS_ARCHIVE")
     return Path(env) if env else Path(DEFAULT_ARCHIVE)
 
 
-def open(path: str | Path | None = None, create: bool = False) -> Archive:  # noqa: A001 - the API the users asked for
-    """Open the archive at ``path`` (see :func:`resolve_path`)."""
+def open(path: str | Path | None = None, create: bool = False) -> Archive:
+    """Open the archive at ``path`` (see :func:`resolve_path`); with ``create``, create it if needed.
+
+    Raises
+    ------
+    ArchiveError
+        See :class:`Archive`.
+    """
     return open_archive(resolve_path(path), create=create)

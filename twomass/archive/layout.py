@@ -1,0 +1,317 @@
+"""The archive on disk: a directory of immutable runs, readable without twomass.
+
+Layout::
+
+    <root>/twomass-archive.json                 marker and format version
+    <root>/runs/<run_id>.mcap                   one MCAP file per run (immutable)
+    <root>/runs/.<run_id>.mcap.partial          a run being written (flock-ed by its writer)
+    <root>/samples/protocol=<p>/controller=<c>/<run_id>.parquet   samples, hive-partitioned
+    <root>/index/runs.parquet                   the run index, one row per finished run
+    <root>/index/<table>.parquet                further tables (metrics)
+    <root>/.lock                                serialises index updates between processes
+
+A run is *finished* once its index row exists; the row is written last, after
+the MCAP and the samples have been flushed and renamed into place.  Aborted
+and failed runs are finished too, with their status, reason and partial
+samples.  A leftover of a killed write is what a writer leaves before its run
+is complete: the temporary ``.partial`` files, and samples or a damaged MCAP
+without an index row.  ``verify`` lists leftovers, ``gc`` removes them (never
+touching a run whose writer is still alive).  A *complete* MCAP without an
+index row (a writer killed between its rename and the index row) is listed as
+an orphan too -- the run never finished -- but ``gc`` keeps it: it holds
+complete data.  A new archive starts with an empty index, so a missing or
+unreadable index is always damage: ``verify`` reports it, ``gc`` and writers
+refuse to work on it.
+
+Every parquet file is written with page checksums; ``verify`` reads each one
+completely with checksum verification (files written without checksums are
+still read, just without that check).
+
+This module holds the names and formats of that layout (:class:`Layout`, the
+schemas, the marker) and the parquet helpers every other module of the archive
+reads and writes with.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .. import __version__
+from ..files import atomic_write, atomic_write_bytes
+from .ids import check_name
+
+__all__ = [
+    "FORMAT_VERSION",
+    "INDEX_REL",
+    "INDEX_SCHEMA",
+    "LOCK",
+    "MARKER",
+    "PARQUET_ERRORS",
+    "SAMPLES_FILE_SCHEMA",
+    "SAMPLE_COLUMNS",
+    "TEMPORARY_KINDS",
+    "VERIFY_HINT",
+    "Layout",
+    "mcap_rel",
+    "partial_path",
+    "read_parquet",
+    "reason",
+    "samples_rel",
+    "samples_table",
+    "utc_now",
+    "write_marker",
+    "write_parquet",
+]
+
+FORMAT_VERSION = 1
+"""The archive format this version of twomass reads and writes (the marker's ``format``)."""
+MARKER = "twomass-archive.json"
+"""The marker file at the root: it makes a directory an archive and names its format."""
+LOCK = ".lock"
+"""The lock file at the root, flock-ed while the index or a table is updated."""
+RUNS, SAMPLES, INDEX = "runs", "samples", "index"
+INDEX_REL = f"{INDEX}/runs.parquet"
+"""The run index, relative to the root."""
+VERIFY_HINT = "run `twomass archive verify`"
+"""What error messages about damaged files suggest."""
+
+INDEX_SCHEMA = pa.schema([
+    ("run_id", pa.string()),
+    ("protocol", pa.string()),
+    ("controller", pa.string()),
+    ("delay_factor", pa.float64()),
+    ("tau_s", pa.float64()),
+    ("repetition", pa.int64()),
+    ("seed", pa.int64()),
+    ("driver", pa.string()),
+    ("status", pa.string()),
+    ("reason", pa.string()),
+    ("samples", pa.int64()),
+    ("Ts_s", pa.float64()),
+    ("eval_start_s", pa.float64()),
+    ("eval_stop_s", pa.float64()),
+    ("mcap", pa.string()),
+    ("samples_file", pa.string()),
+    ("sha256", pa.string()),
+    ("started_utc", pa.string()),
+    ("finished_utc", pa.string()),
+    ("config_digest", pa.string()),
+    ("plan_key", pa.string()),
+    ("software_version", pa.string()),
+    ("host", pa.string()),
+])
+
+SAMPLE_COLUMNS = ("k", "t_s", "r_m", "y_m", "u_V", "u_ff_V", "d_V", "x1_m")
+SAMPLES_FILE_SCHEMA = pa.schema([("run_id", pa.dictionary(pa.int32(), pa.string())), ("k", pa.int64())]
+                                + [(c, pa.float64()) for c in SAMPLE_COLUMNS[1:]])
+"""Schema of a samples parquet file: the run id (dictionary-encoded) and :data:`SAMPLE_COLUMNS`."""
+
+TEMPORARY_KINDS = ("partial", "samples_partial")
+"""The kinds of :meth:`Layout.run_files` that are temporary files of a writer."""
+
+PARQUET_ERRORS = (OSError, pa.ArrowException, ValueError, TypeError, KeyError)
+"""What reading a missing, truncated or corrupt parquet file raises."""
+
+
+# ---------------------------------------------------------------------------- names
+def partial_path(path: Path) -> Path:
+    """The temporary file ``path`` is written to before its rename: ``.<name>.partial`` next to it."""
+    return path.with_name(f".{path.name}.partial")
+
+
+def mcap_rel(run_id: str) -> str:
+    """A run's MCAP file, relative to the root (the index's ``mcap`` column)."""
+    return f"{RUNS}/{run_id}.mcap"
+
+
+def samples_rel(protocol: str, controller: str, run_id: str) -> str:
+    """A run's samples file, relative to the root (the index's ``samples_file`` column)."""
+    return f"{SAMPLES}/protocol={protocol}/controller={controller}/{run_id}.parquet"
+
+
+class Layout:
+    """The paths of an archive rooted at ``root`` (nothing is read or created).
+
+    Parameters
+    ----------
+    root : Path
+        The archive's directory.
+    """
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+
+    @property
+    def runs_dir(self) -> Path:
+        """``runs/``: the MCAP files."""
+        return self.root / RUNS
+
+    @property
+    def samples_dir(self) -> Path:
+        """``samples/``: the samples parquet files, hive-partitioned by protocol and controller."""
+        return self.root / SAMPLES
+
+    @property
+    def index_dir(self) -> Path:
+        """``index/``: the run index and further tables."""
+        return self.root / INDEX
+
+    @property
+    def index_path(self) -> Path:
+        """``index/runs.parquet``: the run index."""
+        return self.root / INDEX_REL
+
+    @property
+    def marker_path(self) -> Path:
+        """The marker file."""
+        return self.root / MARKER
+
+    @property
+    def lock_path(self) -> Path:
+        """The lock file."""
+        return self.root / LOCK
+
+    def table_path(self, name: str) -> Path:
+        """The file of the further table ``name`` (checked to be a plain name).
+
+        Raises
+        ------
+        InputError
+            If ``name`` is not a valid table name.
+        """
+        check_name("table", name)
+        return self.index_dir / f"{name}.parquet"
+
+    def run_file(self, run_id: str) -> Path:
+        """A run's final MCAP file."""
+        return self.root / mcap_rel(run_id)
+
+    def samples_file(self, protocol: str, controller: str, run_id: str) -> Path:
+        """A run's samples parquet file."""
+        return self.root / samples_rel(protocol, controller, run_id)
+
+    def managed(self) -> list[tuple[Path, str]]:
+        """The paths the archive owns, each with what it is."""
+        return [(self.runs_dir, f"run files ({RUNS}/)"), (self.samples_dir, f"samples ({SAMPLES}/)"),
+                (self.index_dir, f"index tables ({INDEX}/)"), (self.marker_path, f"marker file ({MARKER})"),
+                (partial_path(self.marker_path), f"marker file ({MARKER})"), (self.lock_path, f"lock file ({LOCK})")]
+
+    def final_mcaps(self) -> list[Path]:
+        """The final (renamed) MCAP files in ``runs/``, sorted."""
+        if not self.runs_dir.is_dir():
+            return []
+        return sorted(p for p in self.runs_dir.iterdir() if p.name.endswith(".mcap") and not p.name.startswith("."))
+
+    def run_files(self) -> dict[str, dict[str, Path]]:
+        """Every file on disk that belongs to some run id, by kind.
+
+        Returns
+        -------
+        dict
+            ``run_id -> {kind: path}`` with the kinds ``mcap``, ``partial`` (the
+            MCAP being written), ``samples`` and ``samples_partial``.
+        """
+        found: dict[str, dict[str, Path]] = {}
+        if self.runs_dir.is_dir():
+            for p in self.runs_dir.iterdir():
+                name = p.name
+                if name.endswith(".mcap.partial") and name.startswith("."):
+                    found.setdefault(name[1:-len(".mcap.partial")], {})["partial"] = p
+                elif name.endswith(".mcap"):
+                    found.setdefault(name[:-len(".mcap")], {})["mcap"] = p
+        if self.samples_dir.is_dir():
+            for p in self.samples_dir.glob("*/*/*"):
+                name = p.name
+                if name.endswith(".parquet.partial") and name.startswith("."):
+                    found.setdefault(name[1:-len(".parquet.partial")], {})["samples_partial"] = p
+                elif name.endswith(".parquet"):
+                    found.setdefault(name[:-len(".parquet")], {})["samples"] = p
+        return found
+
+
+# ---------------------------------------------------------------------------- formats
+def utc_now() -> str:
+    """The current UTC time as ISO 8601 to the microsecond: the archive's timestamps."""
+    return datetime.now(UTC).isoformat(timespec="microseconds")
+
+
+def reason(exc: BaseException) -> str:
+    """The first line of an exception's message (or its type when it has none)."""
+    text = str(getattr(exc, "strerror", None) or exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def write_marker(layout: Layout) -> None:
+    """Write the marker file (format version, creation time, software), whole or not at all."""
+    doc = {"format": FORMAT_VERSION, "created_utc": utc_now(), "software": f"twomass {__version__}"}
+    atomic_write_bytes(layout.marker_path, json.dumps(doc).encode(), tmp=partial_path(layout.marker_path))
+
+
+def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """Read a parquet file completely, verifying page checksums where the file has them.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    columns : list of str, optional
+        Only these columns.
+
+    Returns
+    -------
+    pyarrow.Table
+
+    Raises
+    ------
+    OSError, pyarrow.ArrowException, ValueError
+        When the file is missing, truncated, corrupt or fails a checksum.
+    """
+    # ParquetFile, not pq.read_table: that would import pyarrow.dataset and pandas
+    with pq.ParquetFile(path, page_checksum_verification=True) as f:
+        return f.read(columns=columns)
+
+
+def write_parquet(table: pa.Table, path: Path) -> None:
+    """Write ``table`` to ``path`` (zstd, page checksums), whole or not at all.
+
+    The content goes to ``.<name>.partial`` first (see :func:`partial_path`), so
+    that ``gc`` recognises the remains of a killed write.
+
+    Parameters
+    ----------
+    table : pyarrow.Table
+        The content.
+    path : Path
+        The file to create or replace.
+    """
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            pq.write_table(table, f, compression="zstd", write_page_checksum=True)
+
+    atomic_write(path, write, tmp=partial_path(path))
+
+
+def samples_table(run_id: str, cols: Mapping[str, np.ndarray]) -> pa.Table:
+    """A run's samples as the table of its samples file (:data:`SAMPLES_FILE_SCHEMA`).
+
+    Parameters
+    ----------
+    run_id : str
+        The run.
+    cols : mapping
+        Every column of :data:`SAMPLE_COLUMNS`, all of one length.
+
+    Returns
+    -------
+    pyarrow.Table
+    """
+    n = len(cols["k"])
+    run_col = pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, dtype=np.int32)), pa.array([run_id]))
+    return pa.Table.from_arrays([run_col] + [pa.array(cols[c]) for c in SAMPLE_COLUMNS], schema=SAMPLES_FILE_SCHEMA)

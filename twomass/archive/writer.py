@@ -1,0 +1,203 @@
+"""Writing one run: its MCAP streamed to a locked temporary file, then its samples, then its index row.
+
+The order is the archive's commit protocol (see :mod:`twomass.archive.layout`):
+the MCAP is written to ``runs/.<run_id>.mcap.partial`` under the writer's
+lock, the samples parquet is written whole, the MCAP is renamed into place,
+and the index row -- the commit -- comes last.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+from collections.abc import Mapping
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, Self
+
+import numpy as np
+
+from .. import __version__
+from ..errors import ArchiveError, InputError
+from ..files import fsync_dir, sha256_file
+from ..status import RunStatus
+from .ids import check_name, check_run_id, new_run_id
+from .layout import SAMPLE_COLUMNS, mcap_rel, partial_path, samples_rel, samples_table, utc_now, write_parquet
+from .lock import create_held
+
+if TYPE_CHECKING:
+    from .store import Archive
+
+__all__ = ["RunWriter"]
+
+
+class RunWriter:
+    """Writes one run: MCAP streamed to a locked temporary file, samples, then the index row.
+
+    Use as a context manager; leaving it with an exception finishes the run as
+    ``failed`` (or ``aborted`` for KeyboardInterrupt) with its partial samples.
+
+    Parameters
+    ----------
+    archive : Archive
+        The archive the run goes to.
+    meta : mapping
+        The run's metadata; needs ``protocol``, ``controller``, ``delay_factor``
+        and ``repetition``, may name the ``run_id``.
+    attachments : mapping
+        ``name -> (media type, content)`` stored in the MCAP.
+
+    Raises
+    ------
+    InputError
+        If the metadata lacks a required key or names an invalid protocol, controller or run id.
+    ArchiveError
+        If the run is already being written or the archive is read-only.
+    """
+
+    def __init__(self, archive: Archive, meta: Mapping[str, Any], attachments: Mapping[str, tuple[str, bytes]]) -> None:
+        self.archive = archive
+        self.meta = dict(meta)
+        for key in ("protocol", "controller", "delay_factor", "repetition"):
+            if key not in self.meta:
+                raise InputError(f"run metadata lacks '{key}'")
+        check_name("protocol", self.meta["protocol"])
+        check_name("controller", self.meta["controller"])
+        self.run_id: str = self.meta.get("run_id") or new_run_id(self.meta["protocol"], self.meta["controller"],
+                                                                 float(self.meta["delay_factor"]), int(self.meta["repetition"]))
+        check_run_id(self.run_id)
+        self.meta["run_id"] = self.run_id
+        self.meta.setdefault("started_utc", utc_now())
+        self.meta.setdefault("software_version", __version__)
+        self.meta.setdefault("host", socket.gethostname())
+        self._final = archive.run_file(self.run_id)
+        self._partial = partial_path(self._final)
+        try:
+            fd = create_held(self._partial)  # held until the index row exists: tells gc the writer is alive
+        except FileExistsError:
+            raise ArchiveError(f"run {self.run_id} is already being written") from None
+        except OSError as exc:
+            raise ArchiveError(f"archive directory {archive.root} is read-only ({exc.strerror})") from None
+        from .mcapio import McapRunWriter
+
+        self._file = os.fdopen(fd, "w+b")
+        self._mcap = McapRunWriter(self._file)
+        for name, (media_type, data) in attachments.items():
+            self._mcap.add_attachment(name, media_type, data)
+        self._cols: dict[str, list[np.ndarray]] = {c: [] for c in SAMPLE_COLUMNS}
+        self.count = 0
+        self.finished: dict[str, Any] | None = None
+
+    def append(self, cols: Mapping[str, np.ndarray]) -> None:
+        """Append samples.
+
+        Parameters
+        ----------
+        cols : mapping
+            ``k`` and the sample fields, arrays of one length (``x1_m`` and any
+            other missing field are NaN).
+
+        Raises
+        ------
+        ArchiveError
+            If the run is finished.
+        """
+        if self.finished is not None:
+            raise ArchiveError(f"run {self.run_id} is finished")
+        k = np.asarray(cols["k"], dtype=np.int64)
+        n = k.size
+        data = {c: np.asarray(cols.get(c, np.full(n, np.nan)), dtype=np.float64) for c in SAMPLE_COLUMNS[1:]}
+        self._mcap.write_samples(k, data)
+        self._cols["k"].append(k)
+        for c, v in data.items():
+            self._cols[c].append(v)
+        self.count += n
+
+    def finish(self, status: str, reason: str = "", extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Close the run and commit it: MCAP, samples, then its index row.
+
+        Parameters
+        ----------
+        status : str
+            ``complete``, ``aborted`` or ``failed``.
+        reason : str
+            Why it was aborted or failed.
+        extra : mapping, optional
+            Further metadata for the MCAP's metadata record (and the index row's optional fields).
+
+        Returns
+        -------
+        dict
+            The run's index row (the same on every further call).
+        """
+        if self.finished is not None:
+            return self.finished
+        a = self.archive
+        meta = {**self.meta, **(extra or {}), "status": status, "reason": reason, "samples": self.count,
+                "finished_utc": utc_now()}
+        self._mcap.finish(meta)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        sha = sha256_file(self._partial)
+        # samples as parquet, partitioned by protocol and controller
+        samples_file = samples_rel(meta["protocol"], meta["controller"], self.run_id)
+        spath = a.root / samples_file
+        spath.parent.mkdir(parents=True, exist_ok=True)
+        cols = {c: (np.concatenate(v) if v else np.zeros(0, dtype=np.int64 if c == "k" else np.float64)) for c, v in self._cols.items()}
+        n = cols["k"].size
+        write_parquet(samples_table(self.run_id, cols), spath)
+        # the writer holds its lock on this file, so it renames it itself rather than through files.atomic_write
+        os.replace(self._partial, self._final)
+        fsync_dir(a.runs_dir)
+        row = {
+            "run_id": self.run_id,
+            "protocol": meta["protocol"],
+            "controller": meta["controller"],
+            "delay_factor": float(meta["delay_factor"]),
+            "tau_s": float(meta.get("tau_s", float("nan"))),
+            "repetition": int(meta["repetition"]),
+            "seed": int(meta.get("seed", -1)),
+            "driver": str(meta.get("driver", "")),
+            "status": status,
+            "reason": reason,
+            "samples": int(n),
+            "Ts_s": float(meta.get("Ts_s", float("nan"))),
+            "eval_start_s": float(meta.get("eval_start_s", float("nan"))),
+            "eval_stop_s": float(meta.get("eval_stop_s", float("nan"))),
+            "mcap": mcap_rel(self.run_id),
+            "samples_file": samples_file,
+            "sha256": sha,
+            "started_utc": str(meta["started_utc"]),
+            "finished_utc": str(meta["finished_utc"]),
+            "config_digest": str(meta.get("config_digest", "")),
+            "plan_key": str(meta.get("plan_key", "")),
+            "software_version": str(meta["software_version"]),
+            "host": str(meta["host"]),
+        }
+        try:
+            a._append_index(row)
+        finally:
+            self._file.close()  # releases the writer lock
+        self.finished = row
+        return row
+
+    def discard(self) -> None:
+        """Drop an unfinished run entirely (nothing reaches the index)."""
+        if self.finished is None:
+            self._file.close()
+            with contextlib.suppress(FileNotFoundError):
+                self._partial.unlink()
+
+    def __enter__(self) -> Self:
+        """The writer itself."""
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        """Finish the run: ``complete``, ``aborted`` on KeyboardInterrupt, ``failed`` on any other exception."""
+        if self.finished is None:
+            if exc_type is None:
+                self.finish(RunStatus.COMPLETE)
+            elif issubclass(exc_type, KeyboardInterrupt):
+                self.finish(RunStatus.ABORTED, "interrupted (Ctrl-C)")
+            else:
+                self.finish(RunStatus.FAILED, f"{exc_type.__name__}: {exc}")
