@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import re
 import secrets
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 from ..errors import InputError
 
-__all__ = ["new_run_id", "check_run_id", "check_name", "RUN_ID_RE"]
+__all__ = ["RUN_ID_RE", "check_name", "check_run_id", "new_run_id"]
 
 RUN_ID_RE = re.compile(r"^[0-9]{8}T[0-9]{12}Z(?:-[a-z0-9][a-z0-9.]*)+$")
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9-]*$")
@@ -23,7 +23,7 @@ def check_name(kind: str, value: str) -> str:
 
 def new_run_id(protocol: str, controller: str, delay_factor: float, repetition: int, now: datetime | None = None) -> str:
     """``<UTC time to the microsecond>Z-<protocol>-<controller>-d<delay>-r<rep>-<random>``."""
-    now = now or datetime.now(timezone.utc)
+    now = now or datetime.now(UTC)
     stamp = now.strftime("%Y%m%dT%H%M%S%f") + "Z"
     rid = f"{stamp}-{check_name('protocol', protocol)}-{check_name('controller', controller)}-d{delay_factor:.3f}-r{int(repetition)}-{secrets.token_hex(3)}"
     return check_run_id(rid)

@@ -18,30 +18,31 @@ from __future__ import annotations
 import json
 import struct
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Mapping
+from typing import IO, Any, BinaryIO
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import zstandard
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.reader import McapReader, make_reader
 from mcap.records import Chunk, MessageIndex
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 __all__ = [
-    "SAMPLE_TOPIC",
     "SAMPLE_FIELDS",
     "SAMPLE_SCHEMA",
-    "McapRunWriter",
-    "read_metadata",
-    "read_attachments",
-    "read_samples",
-    "check_file",
+    "SAMPLE_TOPIC",
     "FileCheck",
+    "McapRunWriter",
+    "check_file",
+    "read_attachments",
+    "read_metadata",
+    "read_samples",
 ]
 
 SAMPLE_TOPIC = "/samples"
@@ -111,7 +112,7 @@ class _BulkWriter(Writer):
         limit = getattr(self, "_Writer__chunk_size", None)
         finalize = getattr(self, "_Writer__finalize_chunk", None)
         if cb is None or stats is None or limit is None or finalize is None or not hasattr(cb, "record_writer"):
-            for ts, seq, data in zip(log_times, sequences, datas):
+            for ts, seq, data in zip(log_times, sequences, datas, strict=True):
                 self.add_message(channel_id=channel_id, log_time=ts, data=data, publish_time=ts, sequence=seq)
             return
         pack = _MESSAGE_HEADER.pack
@@ -184,8 +185,9 @@ class McapRunWriter:
         self._w.finish()
 
 
-def _open_reader(path: Path):
-    f = open(path, "rb")
+def _open_reader(path: Path) -> tuple[BinaryIO, McapReader]:
+    """The open file and its MCAP reader (CRCs validated); the caller closes the file."""
+    f = open(path, "rb")  # noqa: SIM115  # handed to the caller, who closes it
     try:
         return f, make_reader(f, validate_crcs=True)
     except BaseException:
@@ -251,8 +253,8 @@ def check_file(path: Path, deep: bool = False) -> FileCheck:
                         return FileCheck(False, "chunk CRC mismatch", messages, None)
                 elif isinstance(rec, MessageIndex):
                     messages += len(rec.records)
-        f, reader = _open_reader(path)
-        with f:
+        fs, reader = _open_reader(path)
+        with fs:
             summary = reader.get_summary()
         if summary is None or not any(sc.name == _SCHEMA_NAME and sc.encoding == "jsonschema" for sc in summary.schemas.values()):
             return FileCheck(False, "sample schema missing", messages, None)
@@ -262,10 +264,10 @@ def check_file(path: Path, deep: bool = False) -> FileCheck:
             return FileCheck(False, f"message index counts {messages}, statistics {summary.statistics.message_count}", messages, None)
         meta = read_metadata(path)
         if deep:
-            f, reader = _open_reader(path)
+            fd, reader = _open_reader(path)
             required = set(SAMPLE_SCHEMA["required"])
             n = 0
-            with f:
+            with fd:
                 for sch, _, msg in reader.iter_messages(topics=[SAMPLE_TOPIC]):
                     if sch is None or sch.name != _SCHEMA_NAME:
                         return FileCheck(False, "message without the sample schema", n, meta)
