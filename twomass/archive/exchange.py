@@ -18,8 +18,8 @@ from .store import SAMPLE_COLUMNS, Archive
 if TYPE_CHECKING:
     from ..config import RigParams
 
-__all__ = ["export_run", "import_measurement", "read_measurement", "check_eval_window", "EXPORT_FORMATS", "COLUMN_ALIASES",
-           "MIN_IMPORT_SAMPLES"]
+__all__ = ["COLUMN_ALIASES", "EXPORT_FORMATS", "EXPORT_METADATA_KEYS", "MIN_IMPORT_SAMPLES", "check_eval_window", "export_metadata",
+           "export_run", "import_measurement", "metadata_sidecar", "read_measurement"]
 
 EXPORT_FORMATS = ("csv", "parquet", "mat")
 MIN_IMPORT_SAMPLES = 10   # fewer samples (in the record and in its evaluation window) give no meaningful metrics
@@ -38,11 +38,52 @@ COLUMN_ALIASES = {
 REQUIRED = ("t_s", "r_m", "y_m", "u_V")
 
 
-def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None) -> Path:
-    """Write one run's samples as ``csv``, ``parquet`` or ``mat``; returns the file written."""
-    if fmt not in EXPORT_FORMATS:
-        raise InputError(f"unknown export format '{fmt}' (choose from {', '.join(EXPORT_FORMATS)})")
-    out = Path(out) if out is not None else Path(f"{run_id}.{fmt}")
+EXPORT_METADATA_KEYS = ("run_id", "protocol", "controller", "delay_factor", "tau_s", "repetition", "seed", "driver", "status",
+                        "samples", "Ts_s", "eval_start_s", "eval_stop_s", "config_digest", "plan_key", "started_utc",
+                        "finished_utc", "software_version")
+"""Index columns an exported parquet file carries as flat schema-metadata keys (all of them are in its ``twomass`` key too)."""
+
+
+def _plain(v: Any) -> Any:
+    """Strict JSON: numpy scalars become Python, NaN and infinities None (in nested dicts and lists too)."""
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    return v
+
+
+def export_metadata(archive: Archive, run_id: str) -> dict[str, Any]:
+    """What an export carries besides the samples.
+
+    Parameters
+    ----------
+    archive : Archive
+        The run's archive.
+    run_id : str
+        The run.
+
+    Returns
+    -------
+    dict
+        ``{"format": "twomass-export/1", "run": <the run's index row>, "metadata": <the metadata in its MCAP file>}``;
+        strict JSON (NaN becomes null).
+    """
+    return {"format": "twomass-export/1", "run": _plain(archive.row(run_id).to_dict()), "metadata": _plain(archive.metadata(run_id))}
+
+
+def metadata_sidecar(out: Path) -> Path:
+    """The metadata file written beside a CSV export: ``<out>.meta.json``."""
+    out = Path(out)
+    return out.with_name(out.name + ".meta.json")
+
+
+def _check_export_path(archive: Archive, out: Path) -> None:
+    """Refuse an export path inside the archive's managed areas, under a missing directory or on a directory."""
     archive.check_output_path(out)
     if not out.parent.exists():
         raise InputError(f"output directory {out.parent} does not exist")
@@ -50,24 +91,88 @@ def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None)
         raise InputError(f"cannot write {out}: {out.parent} is not a directory")
     if out.is_dir():
         raise InputError(f"cannot write {out}: it is a directory")
+
+
+def _write_parquet(df: pd.DataFrame, doc: dict[str, Any], path: Path) -> None:
+    """Samples as zstd-compressed parquet, the run's metadata in the schema metadata."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    run = doc["run"]
+    flat = {k: (run[k] if isinstance(run.get(k), str) else json.dumps(run.get(k))) for k in EXPORT_METADATA_KEYS}
+    meta = {**(table.schema.metadata or {}), **{k.encode(): v.encode() for k, v in flat.items()},
+            b"twomass": json.dumps(doc, allow_nan=False).encode()}
+    pq.write_table(table.replace_schema_metadata(meta), path, compression="zstd")
+
+
+def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None) -> Path:
+    """Write one run's samples as ``csv``, ``parquet`` or ``mat``, with its metadata.
+
+    Parameters
+    ----------
+    archive : Archive
+        The run's archive.
+    run_id : str
+        The run.
+    fmt : str
+        ``csv``: one column per sample signal (SI units in the names), floats in
+        their shortest exact form (``float(text) == value`` for every value;
+        ``read_measurement``/``archive import`` read it back unchanged); the
+        metadata (:func:`export_metadata`) goes into :func:`metadata_sidecar`,
+        ``<out>.meta.json``, so the CSV stays plain for every CSV reader.
+        ``parquet``: zstd-compressed; the schema metadata holds the index
+        columns :data:`EXPORT_METADATA_KEYS` as flat keys (strings as they are,
+        other values as JSON) and the whole :func:`export_metadata` document as
+        JSON under ``twomass``.
+        ``mat``: one variable per column, ``run_id``, ``run_json`` (the index
+        row) and ``metadata_json``.
+    out : Path, optional
+        The file (default ``<run_id>.<fmt>`` in the working directory).
+
+    Returns
+    -------
+    Path
+        The file written (whole or not at all, mode 0644; the CSV's sidecar likewise).
+
+    Raises
+    ------
+    InputError
+        On an unknown format, a path inside the archive's managed areas, or a path that cannot be written.
+    """
+    import secrets
+
+    from ..files import atomic_write, atomic_write_bytes
+
+    if fmt not in EXPORT_FORMATS:
+        raise InputError(f"unknown export format '{fmt}' (choose from {', '.join(EXPORT_FORMATS)})")
+    out = Path(out) if out is not None else Path(f"{run_id}.{fmt}")
+    _check_export_path(archive, out)
+    if fmt == "csv":
+        _check_export_path(archive, metadata_sidecar(out))
     df = archive.samples(run_id)
+    doc = export_metadata(archive, run_id)
+    # the temporary file keeps the last suffix: pandas infers a compression (x.csv.gz) from it
+    tmp = out.with_name(f".{out.name}.{secrets.token_hex(4)}.tmp{out.suffix}")
     try:
         if fmt == "csv":
-            df.to_csv(out, index=False, float_format="%.17g")
+            # no float_format: pandas writes each float's repr, the shortest text that reads back as the same double
+            atomic_write(out, lambda p: df.to_csv(p, index=False), tmp=tmp)
+            atomic_write_bytes(metadata_sidecar(out), (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode())
         elif fmt == "parquet":
-            df.to_parquet(out, index=False)
+            atomic_write(out, lambda p: _write_parquet(df, doc, p), tmp=tmp)
         else:
             import scipy.io
 
-            meta = archive.metadata(run_id)
-            scipy.io.savemat(out, {**{c: df[c].to_numpy() for c in df.columns},
-                                   "run_id": run_id, "metadata_json": json.dumps(meta)})
+            mat = {**{c: df[c].to_numpy() for c in df.columns}, "run_id": run_id,
+                   "run_json": json.dumps(doc["run"], allow_nan=False), "metadata_json": json.dumps(doc["metadata"], allow_nan=False)}
+            atomic_write(out, lambda p: scipy.io.savemat(p, mat, appendmat=False), tmp=tmp)
     except OSError as exc:
         raise InputError(f"cannot write {out}: {exc.strerror or str(exc).strip() or type(exc).__name__}") from None
     return out
 
 
-def _plausible_ranges(rig: "RigParams") -> dict[str, tuple[float, float]]:
+def _plausible_ranges(rig: RigParams) -> dict[str, tuple[float, float]]:
     """Per column, the values a measurement of this rig can hold: its limits widened by their span."""
     def widen(lo: float, hi: float) -> tuple[float, float]:
         return lo - (hi - lo), hi + (hi - lo)
@@ -77,7 +182,7 @@ def _plausible_ranges(rig: "RigParams") -> dict[str, tuple[float, float]]:
     return {"r_m": y, "y_m": y, "x1_m": widen(rig.x1_min_m, rig.x1_max_m), "u_V": u, "u_ff_V": u, "d_V": u}
 
 
-def read_measurement(path: Path, rig: "RigParams | None" = None) -> pd.DataFrame:
+def read_measurement(path: Path, rig: RigParams | None = None) -> pd.DataFrame:
     """Read and check a CSV or ``.mat`` file with named columns, as the archive's sample columns.
 
     Parameters
@@ -127,7 +232,7 @@ def read_measurement(path: Path, rig: "RigParams | None" = None) -> pd.DataFrame
         raise
     except Exception as exc:  # pandas/scipy parse errors
         raise InputError(f"{path.name}: cannot read: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}") from None
-    renamed = {}
+    renamed: dict[Any, str] = {}
     for c in df.columns:
         key = COLUMN_ALIASES.get(str(c).strip().lower())
         if key is not None and key not in renamed.values():
@@ -229,7 +334,7 @@ def _check_repetition(repetition: Any) -> int:
 
 
 def check_import(path: Path, protocol: str, controller: str, delay_factor: float, repetition: int | None = None,
-                 eval_window_s: tuple[float | None, float | None] | None = None, rig: "RigParams | None" = None,
+                 eval_window_s: tuple[float | None, float | None] | None = None, rig: RigParams | None = None,
                  extra: dict[str, Any] | None = None) -> tuple[pd.DataFrame, tuple[float, float]]:
     """Check everything about an import that does not need the archive, before anything is written.
 
@@ -274,7 +379,7 @@ def check_import(path: Path, protocol: str, controller: str, delay_factor: float
 def import_measurement(archive: Archive, path: Path, protocol: str, controller: str, delay_factor: float,
                        repetition: int | None = None, eval_window_s: tuple[float | None, float | None] | None = None,
                        tau_n_s: float | None = None, extra: dict[str, Any] | None = None,
-                       rig: "RigParams | None" = None) -> dict[str, Any]:
+                       rig: RigParams | None = None) -> dict[str, Any]:
     """Store a measurement recorded elsewhere as a complete run of driver ``import``.
 
     Everything is checked (see :func:`check_import`) before anything is written.

@@ -3,56 +3,104 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Any
 
 import typer
 
-from .common import console, emit_json, fmt
+from .common import Command, console, emit_json, fmt, say, stdout_is_terminal
+
+if TYPE_CHECKING:
+    from ..archive import Archive
 
 app = typer.Typer(no_args_is_help=True)
 
-ARCHIVE_OPT = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
+ARCHIVE_OPT = typer.Option(None, "--archive", metavar="DIR", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
+JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON.")
+LIST_COLUMNS = ("run_id", "protocol", "controller", "delay", "rep", "seed", "driver", "status", "samples")
 
 
-def _open(path: Optional[Path], create: bool = False):
+def _open(path: Path | None, create: bool = False) -> Archive:
+    """The archive at ``path`` (default ``$TWOMASS_ARCHIVE`` or ``./twomass-archive``)."""
     from ..archive import open as open_archive
 
     return open_archive(path, create=create)
 
 
-@app.command("list")
+def _list_cells(r: dict[str, Any]) -> list[str]:
+    """One run's cells in the order of :data:`LIST_COLUMNS`."""
+    return [str(r["run_id"]), str(r["protocol"]), str(r["controller"]), f"{r['delay_factor']:g}", str(r["repetition"]),
+            str(r["seed"]), str(r["driver"]), str(r["status"]), str(r["samples"])]
+
+
+def list_lines(rows: list[dict[str, Any]], terminal: bool, width: int) -> list[str]:
+    """The text of ``archive list``: run ids are never shortened.
+
+    Parameters
+    ----------
+    rows : list of dict
+        The runs (keys as in ``archive list --json``).
+    terminal : bool
+        Off a terminal: a header line and one tab-separated line per run, for
+        ``cut``, ``awk`` and spreadsheets.  On a terminal: aligned columns; when
+        they do not fit in ``width``, each run id gets a line of its own with the
+        other columns aligned below it.
+    width : int
+        The terminal's width in columns.
+
+    Returns
+    -------
+    list of str
+        The lines to print.
+    """
+    cells = [_list_cells(r) for r in rows]
+    if not terminal:
+        return ["\t".join(LIST_COLUMNS)] + ["\t".join(c) for c in cells]
+    widths = [max(len(x) for x in col) for col in zip(LIST_COLUMNS, *cells, strict=True)]
+
+    def aligned(values: list[str] | tuple[str, ...], w: list[int]) -> str:
+        return "  ".join(v.ljust(n) for v, n in zip(values, w, strict=True)).rstrip()
+
+    if sum(widths) + 2 * (len(widths) - 1) <= width:
+        return [aligned(LIST_COLUMNS, widths)] + [aligned(c, widths) for c in cells]
+    out = [LIST_COLUMNS[0], "  " + aligned(LIST_COLUMNS[1:], widths[1:])]
+    for c in cells:
+        out += [c[0], "  " + aligned(c[1:], widths[1:])]
+    return out
+
+
+@app.command("list", cls=Command)
 def list_runs(
-    protocol: Optional[str] = typer.Option(None, "--protocol"),
-    controller: Optional[str] = typer.Option(None, "--controller"),
-    delay: Optional[float] = typer.Option(None, "--delay", help="Delay factor tau/tau_n."),
-    status: Optional[str] = typer.Option(None, "--status", help="complete, aborted or failed."),
-    driver: Optional[str] = typer.Option(None, "--driver"),
-    archive: Optional[Path] = ARCHIVE_OPT,
-    as_json: bool = typer.Option(False, "--json"),
+    protocol: str | None = typer.Option(None, "--protocol", metavar="NAME", help="Only runs of this protocol (tracking, disturbance, identify-...)."),
+    controller: str | None = typer.Option(None, "--controller", metavar="NAME", help="Only runs of this controller (fo or hinf)."),
+    delay: float | None = typer.Option(None, "--delay", metavar="FACTOR", help="Only runs at this delay factor tau/tau_n."),
+    status: str | None = typer.Option(None, "--status", metavar="STATUS", help="Only runs that ended so: complete, aborted or failed."),
+    driver: str | None = typer.Option(None, "--driver", metavar="NAME", help="Only runs of this driver: sim, rig or import."),
+    archive: Path | None = ARCHIVE_OPT,
+    as_json: bool = typer.Option(False, "--json", help="Print the runs as JSON."),
 ) -> None:
-    """List archived runs (finished ones: complete, aborted, failed)."""
+    """List archived runs (finished ones: complete, aborted, failed).
+
+    On a terminal: aligned columns.  Piped or redirected: a header line, then one
+    tab-separated line per run (full run ids; --json for programs)."""
     a = _open(archive)
     t = a.runs_table(protocol=protocol, controller=controller, delay_factor=delay, status=status, driver=driver)
     keys = ("run_id", "protocol", "controller", "delay_factor", "repetition", "seed", "driver", "status", "samples", "mcap")
-    rows = [dict(zip(keys, vals)) for vals in zip(*(t.column(k).to_pylist() for k in keys))]
+    rows = [dict(zip(keys, vals, strict=True)) for vals in zip(*(t.column(k).to_pylist() for k in keys), strict=True)]
     for r in rows:
         r["mcap"] = str(a.root / r["mcap"])
     if as_json:
         emit_json({"runs": rows})
         return
-    from rich.table import Table
-
-    t = Table(title=f"{len(rows)} runs in {a.root}", title_justify="left")
-    for col in ("run_id", "protocol", "controller", "delay", "rep", "seed", "driver", "status", "samples"):
-        t.add_column(col)
-    for r in rows:
-        t.add_row(r["run_id"], r["protocol"], r["controller"], f"{r['delay_factor']:g}", str(r["repetition"]),
-                  str(r["seed"]), r["driver"], r["status"], str(r["samples"]))
-    console().print(t)
+    terminal = stdout_is_terminal()
+    if terminal:
+        say(f"{len(rows)} runs in {a.root}")
+    for line in list_lines(rows, terminal, console().width):
+        say(line)
 
 
-@app.command("show")
-def show(run_id: str = typer.Argument(...), archive: Optional[Path] = ARCHIVE_OPT, as_json: bool = typer.Option(False, "--json")) -> None:
+@app.command("show", cls=Command)
+def show(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (see twomass archive list)."),
+         archive: Path | None = ARCHIVE_OPT, as_json: bool = JSON_OPT) -> None:
     """Show one run: its index row and the metadata recorded in its MCAP file."""
     from ..archive import check_run_id
 
@@ -60,80 +108,85 @@ def show(run_id: str = typer.Argument(...), archive: Optional[Path] = ARCHIVE_OP
     a = _open(archive)
     row = {k: (v.item() if hasattr(v, "item") else v) for k, v in a.row(run_id).to_dict().items()}
     meta = a.metadata(run_id)
-    doc = {"run": row, "metadata": meta, "attachments": sorted(a.attachments(run_id))}
+    attachments = sorted(a.attachments(run_id))
     if as_json:
-        emit_json(doc)
+        emit_json({"run": row, "metadata": meta, "attachments": attachments})
         return
-    con = console()
     for k, v in row.items():
-        con.print(f"{k:>18}: {fmt(v)}")
-    con.print(f"{'attachments':>18}: {', '.join(doc['attachments'])}")
+        say(f"{k:>18}: {fmt(v)}")
+    say(f"{'attachments':>18}: {', '.join(attachments)}")
     plan = meta.get("plan", {})
-    con.print(f"{'plan':>18}: {plan.get('n_samples')} samples at Ts = {plan.get('Ts_s')} s, "
-              f"delay {plan.get('delay_samples')} samples, eval [{plan.get('eval_start_s')}, {plan.get('eval_stop_s')}] s")
+    say(f"{'plan':>18}: {plan.get('n_samples')} samples at Ts = {plan.get('Ts_s')} s, "
+        f"delay {plan.get('delay_samples')} samples, eval [{plan.get('eval_start_s')}, {plan.get('eval_stop_s')}] s")
 
 
-@app.command("verify")
-def verify(archive: Optional[Path] = ARCHIVE_OPT, deep: bool = typer.Option(False, "--deep", help="Also decode every message."),
-           as_json: bool = typer.Option(False, "--json")) -> None:
+@app.command("verify", cls=Command)
+def verify(archive: Path | None = ARCHIVE_OPT, deep: bool = typer.Option(False, "--deep", help="Also decode every message."),
+           as_json: bool = JSON_OPT) -> None:
     """Read every run file (CRC, schema, counts, sha256); list damaged files, orphans and leftovers. Exit 1 on problems."""
     rep = _open(archive).verify(deep=deep)
     if as_json:
         emit_json(rep.to_dict())
     else:
-        con = console()
-        con.print(f"checked {rep.checked} runs: {'ok' if rep.ok else f'{len(rep.problems)} problem(s)'}")
+        say(f"checked {rep.checked} runs: {'ok' if rep.ok else f'{len(rep.problems)} problem(s)'}")
         for p in rep.problems:
-            con.print(f"  problem  {p.get('run_id') or p.get('file')}: {p['problem']}")
+            say(f"  problem  {p.get('run_id') or p.get('file')}: {p['problem']}")
         for p in rep.leftovers:
-            con.print(f"  leftover {p['file']}: {p['problem']} (twomass archive gc removes it)")
+            say(f"  leftover {p['file']}: {p['problem']} (twomass archive gc removes it)")
     if not rep.ok:
         raise typer.Exit(1)
 
 
-@app.command("gc")
-def gc(archive: Optional[Path] = ARCHIVE_OPT, dry_run: bool = typer.Option(False, "--dry-run"), as_json: bool = typer.Option(False, "--json")) -> None:
+@app.command("gc", cls=Command)
+def gc(archive: Path | None = ARCHIVE_OPT, dry_run: bool = typer.Option(False, "--dry-run", help="Only list what would be removed."),
+       as_json: bool = JSON_OPT) -> None:
     """Remove the leftovers of killed writes (never a finished run, never a run still being written)."""
     removed = _open(archive).gc(dry_run=dry_run)
     if as_json:
         emit_json({"removed": removed, "dry_run": dry_run})
         return
-    con = console()
     for p in removed:
-        con.print(f"{'would remove' if dry_run else 'removed'} {p}")
-    con.print(f"{len(removed)} file(s)")
+        say(f"{'would remove' if dry_run else 'removed'} {p}")
+    say(f"{len(removed)} file(s)")
 
 
-@app.command("export")
-def export(run_id: str = typer.Argument(...), fmt_: str = typer.Option(..., "--format", help="csv, parquet or mat."),
-           out: Optional[Path] = typer.Option(None, "--out", help="Output file (default <run_id>.<format>)."),
-           archive: Optional[Path] = ARCHIVE_OPT, as_json: bool = typer.Option(False, "--json")) -> None:
-    """Export one run's samples."""
+@app.command("export", cls=Command)
+def export(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (see twomass archive list)."),
+           fmt_: str = typer.Option(..., "--format", metavar="FORMAT", help="csv, parquet or mat."),
+           out: Path | None = typer.Option(None, "--out", metavar="FILE", help="Output file (default <run_id>.<format>)."),
+           archive: Path | None = ARCHIVE_OPT, as_json: bool = JSON_OPT) -> None:
+    """Export one run's samples with its metadata.
+
+    csv: exact shortest floats, metadata in FILE.meta.json beside it; parquet: zstd, metadata in the schema;
+    mat: one variable per column, run_json and metadata_json."""
     from ..archive import check_run_id
-    from ..archive.exchange import export_run
+    from ..archive.exchange import export_run, metadata_sidecar
 
     check_run_id(run_id)
     path = export_run(_open(archive), run_id, fmt_, out)
+    files = [path, metadata_sidecar(path)] if fmt_ == "csv" else [path]
     if as_json:
-        emit_json({"file": str(path)})
+        emit_json({"file": str(path), "files": [str(f) for f in files]})
     else:
-        console().print(f"wrote {path}")
+        say(f"wrote {path}" + (f" and {files[1]}" if len(files) > 1 else ""))
 
 
-@app.command("import")
-def import_(file: Path = typer.Argument(..., help="CSV or .mat with named columns t, r, y, u [, u_ff, d, x1] in s, m, V."),
-            protocol: str = typer.Option(..., "--protocol"), controller: str = typer.Option(..., "--controller"),
-            delay: float = typer.Option(..., "--delay", help="Delay factor tau/tau_n of the measurement."),
-            repetition: Optional[int] = typer.Option(None, "--rep"),
-            eval_start: Optional[float] = typer.Option(None, "--eval-start", help="Evaluation window start [s] (default: the protocol's)."),
-            eval_stop: Optional[float] = typer.Option(None, "--eval-stop", help="Evaluation window end [s]."),
-            archive: Optional[Path] = ARCHIVE_OPT, as_json: bool = typer.Option(False, "--json")) -> None:
+@app.command("import", cls=Command)
+def import_(file: Path = typer.Argument(..., metavar="FILE", help="CSV or .mat with named columns t, r, y, u [, u_ff, d, x1] in s, m, V."),
+            protocol: str = typer.Option(..., "--protocol", metavar="NAME", help="The experiment measured: tracking or disturbance."),
+            controller: str = typer.Option(..., "--controller", metavar="NAME", help="The controller that ran it: fo or hinf."),
+            delay: float = typer.Option(..., "--delay", metavar="FACTOR", help="Delay factor tau/tau_n of the measurement."),
+            repetition: int | None = typer.Option(None, "--rep", metavar="N", help="Repetition number (default: the next free one)."),
+            eval_start: float | None = typer.Option(None, "--eval-start", metavar="SECONDS", help="Evaluation window start [s] (default: the protocol's)."),
+            eval_stop: float | None = typer.Option(None, "--eval-stop", metavar="SECONDS", help="Evaluation window end [s]."),
+            archive: Path | None = ARCHIVE_OPT, as_json: bool = JSON_OPT) -> None:
     """Bring in a measurement recorded elsewhere as a run of driver 'import'."""
     from .. import model
     from ..archive.exchange import check_import, import_measurement
     from .common import config
 
     cfg = config()
+    window: tuple[float | None, float | None]
     if eval_start is None and eval_stop is None:
         p = cfg.protocol.tracking if protocol == "tracking" else cfg.protocol.disturbance
         window = (p.start_s, p.start_s + p.horizon_s)
@@ -145,4 +198,4 @@ def import_(file: Path = typer.Argument(..., help="CSV or .mat with named column
     if as_json:
         emit_json({"run_id": row["run_id"], "samples": row["samples"], "status": row["status"]})
     else:
-        console().print(f"imported {file} as {row['run_id']} ({row['samples']} samples)")
+        say(f"imported {file} as {row['run_id']} ({row['samples']} samples)")

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import typer
 
-from .common import config, console, emit_json, err_console
+from .common import Command, config, emit_json, err_console, say
 
 LABELS = [
     ("kernel_ns_per_step", "stepping kernel (numba)", "ns/step"),
@@ -29,12 +31,14 @@ LABELS = [
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("bench")
+    """Add ``bench`` to ``app``."""
+
+    @app.command("bench", cls=Command)
     def bench(quick: bool = typer.Option(False, "--quick", help="Skip the campaign and the 1000-run archive."),
               calibration: bool = typer.Option(False, "--calibration", help="Instead: the calibration workflow on the "
                                                "emulated test rigs A-D; print the worst Table-2 cell per rig."),
-              rig: list[str] = typer.Option([], "--rig", help="With --calibration: only these rigs (A, B, C, D)."),
-              as_json: bool = typer.Option(False, "--json")) -> None:
+              rig: list[str] = typer.Option([], "--rig", metavar="NAME", help="With --calibration: only these rigs (A, B, C, D)."),
+              as_json: bool = typer.Option(False, "--json", help="Print the result as JSON.")) -> None:
         """Measure the kernel, one run, the campaign, the archive and peak memory (or, with --calibration,
         how well the calibrated twin predicts each emulated rig)."""
         from ..bench import run_bench
@@ -47,14 +51,14 @@ def register(app: typer.Typer) -> None:
         if as_json:
             emit_json(res)
             return
-        con = console()
         for key, label, unit in LABELS:
             if key in res and res[key] is not None:
                 v = res[key]
-                con.print(f"{label:<58} {v:>12.4g} {unit}")
+                say(f"{label:<58} {v:>12.4g} {unit}")
 
 
-def _calibration(rigs: list[str], as_json: bool, err) -> None:
+def _calibration(rigs: list[str], as_json: bool, err: Any) -> None:
+    """``bench --calibration``: per emulated rig, the worst cell of Table 2; progress through ``err``."""
     from ..bench import calibration_bench
     from ..prediction import TOLERANCES
 
@@ -62,19 +66,17 @@ def _calibration(rigs: list[str], as_json: bool, err) -> None:
     if as_json:
         emit_json(res)
         return
-    con = console()
     tol = ", ".join(f"{k} {v:.0%}" for k, v in TOLERANCES.items())
-    con.print(f"calibrated twin vs emulated rig, worst cell of Table 2 per metric (tolerances: {tol})", highlight=False)
+    say(f"calibrated twin vs emulated rig, worst cell of Table 2 per metric (tolerances: {tol})")
     for name, r in res["rigs"].items():
         if "error" in r:
-            con.print(f"rig {name} {r['truth']}: refused: {r['error']}", highlight=False)
+            say(f"rig {name} {r['truth']}: refused: {r['error']}")
             continue
         e = r["truth_error"]
-        con.print(f"rig {name} {r['truth']}: k {e['k']:+.3%}, eta {e['eta']:+.3%}, k_m {e['k_m']:+.3%}, "
-                  f"u_ss max {e['u_ss_max']:.3%}; validation NRMSE y {r['validate']['nrmse_y_pct']:.3f} %", highlight=False)
+        say(f"rig {name} {r['truth']}: k {e['k']:+.3%}, eta {e['eta']:+.3%}, k_m {e['k_m']:+.3%}, "
+            f"u_ss max {e['u_ss_max']:.3%}; validation NRMSE y {r['validate']['nrmse_y_pct']:.3f} %")
         for metric, c in r["worst"].items():
             rel = "missing" if c["rel_diff"] is None else f"{c['rel_diff']:+.2%}"
-            con.print(f"   worst {metric:<9} {c['protocol']:<11} {c['controller']:<4} {c['delay_factor']:g} tau_n: "
-                      f"rig {c['measured']!s:.6} twin {c['predicted']!s:.6} ({rel}) {'ok' if c['ok'] else 'OUT'}",
-                      highlight=False)
-        con.print(f"   {'all cells within tolerance' if r['ok'] else 'NOT all cells within tolerance'}", highlight=False)
+            say(f"   worst {metric:<9} {c['protocol']:<11} {c['controller']:<4} {c['delay_factor']:g} tau_n: "
+                f"rig {c['measured']!s:.6} twin {c['predicted']!s:.6} ({rel}) {'ok' if c['ok'] else 'OUT'}")
+        say(f"   {'all cells within tolerance' if r['ok'] else 'NOT all cells within tolerance'}")

@@ -4,20 +4,80 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any
 
 import typer
+from typer.core import TyperCommand
 
 from ..config import Config, load_config
 
-__all__ = ["state", "config", "emit_json", "jsonable", "console", "err_console", "progress"]
+if TYPE_CHECKING:
+    from rich.console import Console
+    from rich.progress import Progress
+    from typer import _click as click
+
+__all__ = [
+    "config",
+    "console",
+    "emit_json",
+    "err_console",
+    "exit_with",
+    "fmt",
+    "jsonable",
+    "progress",
+    "result_line",
+    "say",
+    "split_list",
+    "state",
+    "stdout_is_terminal",
+]
+
+
+class Command(TyperCommand):
+    """A command whose help reads as usual on Unix: ``twomass run [OPTIONS] PROTOCOL``.
+
+    Arguments show their metavar alone (typer would add ``{...}`` in the usage line
+    and the Python type beside it); options keep typer's rendering, with the
+    metavars every option declares (``FILE``, ``DIR``, ``HOST:PORT`` ...).
+    """
+
+    def collect_usage_pieces(self, ctx: click.Context) -> list[str]:
+        """``[OPTIONS]``, then each argument as ``NAME`` (required) or ``[NAME]``."""
+        pieces = [self.options_metavar] if self.options_metavar else []
+        for param in self.get_params(ctx):
+            if param.param_type_name == "argument":
+                name = param.metavar or (param.name or "").upper()
+                pieces.append(name if param.required else f"[{name}]")
+        return pieces
+
+    def format_options(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        """The Arguments and Options sections; an argument is listed by its metavar only."""
+        args: list[tuple[str, str]] = []
+        opts: list[tuple[str, str]] = []
+        for param in self.get_params(ctx):
+            record = param.get_help_record(ctx)
+            if record is None:
+                continue
+            if param.param_type_name == "argument":
+                args.append((param.metavar or record[0], record[1]))
+            else:
+                opts.append(record)
+        for title, records in (("Arguments", args), ("Options", opts)):
+            if records:
+                with formatter.section(title):
+                    formatter.write_dl(records)
 
 
 class _State:
-    config_paths: list[Path] = []
-    _cfg: Config | None = None
+    """What the root options of this invocation set (the ``--config`` files; the configuration, once loaded)."""
+
+    def __init__(self) -> None:
+        self.config_paths: list[Path] = []
+        self._cfg: Config | None = None
 
 
 state = _State()
@@ -32,19 +92,16 @@ def config() -> Config:
 
 def jsonable(obj: Any) -> Any:
     """Make ``obj`` strict JSON: NaN/inf become null, numpy scalars and arrays become Python."""
-    try:
-        import numpy as np
-    except ImportError:  # pragma: no cover
-        np = None
+    import numpy as np
+
     if isinstance(obj, dict):
         return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [jsonable(v) for v in obj]
-    if np is not None:
-        if isinstance(obj, np.ndarray):
-            return jsonable(obj.tolist())
-        if isinstance(obj, np.generic):
-            obj = obj.item()
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, Path):
@@ -58,25 +115,70 @@ def emit_json(obj: Any) -> None:
     sys.stdout.flush()
 
 
-def console():
+def _width(con: Console, default: int) -> int | None:
+    """The width to give a console: its terminal's, else ``$COLUMNS``, else ``default``."""
+    return None if con.is_terminal or os.environ.get("COLUMNS", "").strip().isdigit() else default
+
+
+def console() -> Console:
+    """The rich console on stdout, for tables.
+
+    No markup (brackets such as ``[rad/s]`` are text) and no automatic highlighting
+    (digits inside run ids stay uncoloured).  Off a terminal it is ``$COLUMNS`` wide,
+    else 120 columns.
+    """
     from rich.console import Console
 
-    con = Console()
-    return con if con.is_terminal else Console(width=120)
+    con = Console(highlight=False, markup=False)
+    width = _width(con, 120)
+    return con if width is None else Console(highlight=False, markup=False, width=width)
 
 
-def err_console():
+def err_console() -> Console:
+    """The rich console on stderr, for progress and diagnostics (no markup, no highlighting)."""
     from rich.console import Console
 
-    con = Console(stderr=True)
-    return con if con.is_terminal else Console(stderr=True, width=200)
+    con = Console(stderr=True, highlight=False, markup=False)
+    width = _width(con, 200)
+    return con if width is None else Console(stderr=True, highlight=False, markup=False, width=width)
 
 
-def progress(enabled: bool = True):
+def stdout_is_terminal() -> bool:
+    """Whether stdout is a terminal, as rich decides it (``TTY_COMPATIBLE`` and ``FORCE_COLOR`` count)."""
+    return console().is_terminal
+
+
+def say(line: str = "", *, err: bool = False) -> None:
+    """Print one plain line on stdout (or stderr): no markup, no colours, no wrapping.
+
+    Parameters
+    ----------
+    line : str
+        The text; a terminal narrower than it wraps it, nothing else does.
+    err : bool
+        Print on stderr (diagnostics) instead of stdout (results).
+    """
+    stream = sys.stderr if err else sys.stdout
+    stream.write(line + "\n")
+    stream.flush()
+
+
+def progress(enabled: bool = True) -> Progress:
     """A transient rich progress bar on stderr; off when disabled or when stderr is not a terminal.
 
     Transient: it leaves nothing behind, so an error stays one line (off a
-    terminal rich would still print an empty line when it stops).
+    terminal rich would still print an empty line when it stops).  stdout is not
+    redirected into it: results printed with :func:`result_line` go to stdout.
+
+    Parameters
+    ----------
+    enabled : bool
+        False (e.g. with ``--json``) never shows the bar.
+
+    Returns
+    -------
+    rich.progress.Progress
+        To be used as a context manager.
     """
     from rich.progress import (
         BarColumn,
@@ -87,11 +189,37 @@ def progress(enabled: bool = True):
     )
 
     con = err_console()
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=con, disable=not (enabled and con.is_terminal), transient=True)
+    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=con, disable=not (enabled and con.is_terminal), transient=True, redirect_stdout=False)
+
+
+def result_line(bar: Progress, line: str) -> None:
+    """Print one result line on stdout while ``bar`` may be showing on stderr.
+
+    A live bar is taken down, the line written to stdout and the bar drawn again
+    below it, so on a terminal the results scroll above the bar and neither is
+    garbled; off a terminal (the bar is disabled) this is a plain ``print``.
+
+    Parameters
+    ----------
+    bar : rich.progress.Progress
+        The running progress bar of :func:`progress`.
+    line : str
+        The result, one line of plain text.
+    """
+    live = bar.live
+    if live.is_started:
+        live.stop()
+        try:
+            say(line)
+        finally:
+            live.start(refresh=True)
+    else:
+        say(line)
 
 
 def fmt(v: Any, digits: int = 4) -> str:
+    """A value for a table cell: floats to ``digits`` significant digits, None and non-finite as ``-``."""
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
     if isinstance(v, float):
@@ -108,4 +236,5 @@ def split_list(values: Iterable[str] | None) -> list[str]:
 
 
 def exit_with(code: int) -> None:
+    """End the command with exit code ``code``."""
     raise typer.Exit(code)

@@ -3,29 +3,32 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any
 
 import typer
 
-from .common import config, console, emit_json, fmt
+from .common import Command, config, console, emit_json, fmt, say
 
 ROWS = [
     ("order", "order", "{:d}"),
-    ("crossover_rad_s", "ωc [rad/s]", "{:.3f}"),
-    ("phase_margin_deg", "phase margin [deg]", "{:.2f}"),
-    ("gain_margin", "gain margin", "{:.3f}"),
-    ("delay_margin_s", "delay margin [s]", "{:.4f}"),
+    ("crossover_rad_s", "crossover ωc [rad/s]", "{:.3f}"),
+    ("phase_margin_deg", "phase margin PM [°]", "{:.2f}"),
+    ("gain_margin", "gain margin GM [-]", "{:.3f}"),
+    ("delay_margin_s", "delay margin DM [s]", "{:.4f}"),
     ("syd_hinf_norm", "‖S_yd‖∞ [m/V]", "{:.4f}"),
-    ("syd_peak_rad_s", "S_yd peak at [rad/s]", "{:.3f}"),
+    ("syd_peak_rad_s", "‖S_yd‖∞ at ω [rad/s]", "{:.3f}"),
 ]
+"""(key in the design result, row header with its unit, format) of the terminal table."""
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("design")
+    """Add ``design`` to ``app``."""
+
+    @app.command("design", cls=Command)
     def design(
-        controller: str = typer.Option("all", "--controller", help="fo, hinf or all."),
-        out: Path = typer.Option(Path("twomass-design"), "--out", help="Directory for the controller files (JSON and .mat)."),
-        plots: Optional[Path] = typer.Option(None, "--plots", help="Write the design figures (PNG and PDF) here."),
+        controller: str = typer.Option("all", "--controller", metavar="NAME", help="fo, hinf or all."),
+        out: Path = typer.Option(Path("twomass-design"), "--out", metavar="DIR", help="Directory for the controller files (JSON and .mat)."),
+        plots: Path | None = typer.Option(None, "--plots", metavar="DIR", help="Write the design figures (PNG and PDF) here."),
         as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
     ) -> None:
         """Design C_FO and C_inf, analyse them with the exact delay, save them."""
@@ -56,26 +59,30 @@ def register(app: typer.Typer) -> None:
         _print(result)
 
 
-def _print(result: dict) -> None:
+def _cell(d: dict[str, Any], key: str, form: str) -> str:
+    """One value of the table, ``-`` where there is none."""
+    v = d.get(key)
+    return "-" if v is None else (form.format(v) if isinstance(v, (int, float)) else fmt(v))
+
+
+def _print(result: dict[str, Any]) -> None:
+    """The plant, then per controller a table of paper / printed / designed values with their units."""
     from rich.table import Table
 
     con = console()
     p = result["plant"]
-    con.print(f"plant: ω0 = {p['omega0_rad_s']:.4f} rad/s, ζ0 = {p['zeta0']:.4f}, τn = {p['tau_n_s']:.4f} s, "
-              f"u_d = {p['u_d_V']:.3f} V, Padé-1 zero {p['pade1_zero_rad_s']:.3f} rad/s")
+    say(f"plant: ω0 = {p['omega0_rad_s']:.4f} rad/s, ζ0 = {p['zeta0']:.4f}, τn = {p['tau_n_s']:.4f} s, "
+        f"u_d = {p['u_d_V']:.3f} V, Padé-1 zero {p['pade1_zero_rad_s']:.3f} rad/s")
     for name, c in result["controllers"].items():
         t = Table(title=f"{c['label']}  ({name})", title_justify="left")
-        t.add_column("")
+        t.add_column("quantity [unit]")
         t.add_column("paper", justify="right")
         t.add_column("printed controller", justify="right")
         t.add_column("designed here", justify="right")
-        for key, label, f in ROWS:
-            def show(d: dict) -> str:
-                v = d.get(key)
-                return "-" if v is None else (f.format(v) if isinstance(v, (int, float)) else fmt(v))
-            t.add_row(label, show(c["paper"]), show(c["printed"]), show(c))
+        for key, label, form in ROWS:
+            t.add_row(label, _cell(c["paper"], key, form), _cell(c["printed"], key, form), _cell(c, key, form))
         con.print(t)
         if c.get("file"):
-            con.print(f"  saved {c['file']} and {c['mat_file']}")
+            say(f"  saved {c['file']} and {c['mat_file']}")
     for f in result.get("figures", []):
-        con.print(f"  figure {f}")
+        say(f"  figure {f}")

@@ -3,46 +3,42 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any
 
 import typer
 
-from .common import config, console, emit_json, err_console, fmt
+from .common import Command, config, console, emit_json, fmt, say
 from .common import progress as _progress
 
 app = typer.Typer(no_args_is_help=True)
 
 DEFAULT_OUT = Path("twomass-identified.toml")
 
-DRIVER_OPT = typer.Option("sim", "--driver", help="sim (the twin of [sim], [sim.plant]) or rig.")
-TARGET_OPT = typer.Option(None, "--target", help="HOST:PORT of the real-time target (driver rig).")
-ARCHIVE_OPT = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
+DRIVER_OPT = typer.Option("sim", "--driver", metavar="NAME", help="sim (the twin of [sim], [sim.plant]) or rig.")
+TARGET_OPT = typer.Option(None, "--target", metavar="HOST:PORT", help="The real-time target (driver rig).")
+ARCHIVE_OPT = typer.Option(None, "--archive", metavar="DIR", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
 JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON.")
-PLOTS_OPT = typer.Option(None, "--plots", help="Write the figure (PNG and PDF) into this directory.")
-GRID_OPT = typer.Option(None, "--grid", help="ku reference grid START:STOP:STEP in mm (default [identify] ku_grid_mm).")
-WORKERS_OPT = typer.Option(1, "--workers", help="Parallel processes for the ku runs (driver sim).")
-CONTROLLER_OPT = typer.Option("fo", "--controller", help="Controller with integral action: fo or hinf.")
+PLOTS_OPT = typer.Option(None, "--plots", metavar="DIR", help="Write the figure (PNG and PDF) into this directory.")
+GRID_OPT = typer.Option(None, "--grid", metavar="START:STOP:STEP", help="ku reference grid in mm (default [identify] ku_grid_mm).")
+WORKERS_OPT = typer.Option(1, "--workers", metavar="N", help="Parallel processes for the ku runs (driver sim).")
+CONTROLLER_OPT = typer.Option("fo", "--controller", metavar="NAME", help="Controller with integral action: fo or hinf.")
 
 
-def _out(con, text: str) -> None:
-    """Print plain text (no rich markup: brackets in numbers and units stay as they are)."""
-    con.print(text, markup=False, highlight=False)
-
-
-def _check_driver(driver: str, target: Optional[str]) -> None:
+def _check_driver(driver: str, target: str | None) -> None:
+    """Refuse an unknown driver, or rig without --target, before anything runs."""
     from ..identify.common import check_driver
 
     check_driver(driver, target)
 
 
-@app.command("ku")
+@app.command("ku", cls=Command)
 def ku(
-    grid: Optional[str] = GRID_OPT,
+    grid: str | None = GRID_OPT,
     driver: str = DRIVER_OPT,
-    target: Optional[str] = TARGET_OPT,
-    archive: Optional[Path] = ARCHIVE_OPT,
-    out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML to write ([actuator] u_ss_coeffs; other keys kept)."),
-    plots: Optional[Path] = PLOTS_OPT,
+    target: str | None = TARGET_OPT,
+    archive: Path | None = ARCHIVE_OPT,
+    out: Path = typer.Option(DEFAULT_OUT, "--out", metavar="FILE", help="Identified-parameters TOML to write ([actuator] u_ss_coeffs; other keys kept)."),
+    plots: Path | None = PLOTS_OPT,
     controller: str = CONTROLLER_OPT,
     workers: int = WORKERS_OPT,
     as_json: bool = JSON_OPT,
@@ -66,11 +62,12 @@ def ku(
     else:
         _print_ku(d)
     if d["unsettled"]:
-        err_console().print(f"warning: {len(d['unsettled'])} run(s) did not settle within identify.settle_max_s and "
-                            f"were left out of the fit: " + ", ".join(p["run_id"] for p in d["unsettled"]))
+        say(f"warning: {len(d['unsettled'])} run(s) did not settle within identify.settle_max_s and "
+            f"were left out of the fit: " + ", ".join(p["run_id"] for p in d["unsettled"]), err=True)
 
 
-def _print_ku(d: dict) -> None:
+def _print_ku(d: dict[str, Any]) -> None:
+    """The steady states (table), the fit and the files of ``identify ku``."""
     from rich.table import Table
 
     con = console()
@@ -82,32 +79,32 @@ def _print_ku(d: dict) -> None:
                   f"{p['residual_V'] * 1e3:.3f}", f"{p['t_settle_s']:.2f}")
     con.print(t)
     c, ci = d["u_ss_coeffs"], d["u_ss_ci95"]
-    _out(con, "u_ss(x1) = c0 + c1 x1 + c2 x1²  (x1 in m, V):")
+    say("u_ss(x1) = c0 + c1 x1 + c2 x1²  (x1 in m, V):")
     for i in range(3):
-        _out(con, f"  c{i} = {c[i]:.6g}   95 % CI [{fmt(ci[i][0], 6)}, {fmt(ci[i][1], 6)}]")
-    _out(con, f"residual RMS {d['residual_rms_V'] * 1e3:.3f} mV over {len(d['points'])} points; "
+        say(f"  c{i} = {c[i]:.6g}   95 % CI [{fmt(ci[i][0], 6)}, {fmt(ci[i][1], 6)}]")
+    say(f"residual RMS {d['residual_rms_V'] * 1e3:.3f} mV over {len(d['points'])} points; "
               f"mean(k_u⁻¹) = {d['ku_inv_mean']:.5f}; pre-compensation u_bias = {d['precompensation']['u_bias_V']:.4f} V, "
               f"u_gain = {d['precompensation']['u_gain']:.5f}")
     if "twin_u_ss_coeffs" in d:
-        _out(con, f"twin's truth {d['twin_u_ss_coeffs']}: max relative error over the stroke {d['twin_max_rel_error'] * 100:.3f} %")
-    _files(con, d)
+        say(f"twin's truth {d['twin_u_ss_coeffs']}: max relative error over the stroke {d['twin_max_rel_error'] * 100:.3f} %")
+    _files(d)
 
 
-def _files(con, d: dict) -> None:
+def _files(d: dict[str, Any]) -> None:
     """The identified-parameters file and the figures a command wrote."""
     if d.get("out"):
-        _out(con, f"wrote {d['out']}  (use: twomass --config {d['out']} design|run ...)")
+        say(f"wrote {d['out']}  (use: twomass --config {d['out']} design|run ...)")
     for f in d.get("figures", []):
-        _out(con, f"figure {f}")
+        say(f"figure {f}")
 
 
-@app.command("eigen")
+@app.command("eigen", cls=Command)
 def eigen(
     driver: str = DRIVER_OPT,
-    target: Optional[str] = TARGET_OPT,
-    archive: Optional[Path] = ARCHIVE_OPT,
-    out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML to write ([plant] k, eta; other keys kept)."),
-    plots: Optional[Path] = PLOTS_OPT,
+    target: str | None = TARGET_OPT,
+    archive: Path | None = ARCHIVE_OPT,
+    out: Path = typer.Option(DEFAULT_OUT, "--out", metavar="FILE", help="Identified-parameters TOML to write ([plant] k, eta; other keys kept)."),
+    plots: Path | None = PLOTS_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Open-loop symmetric doublet at mid-stroke; fit omega0 and the damping, and calibrate k and eta (m, M held).
@@ -121,37 +118,37 @@ def eigen(
     if as_json:
         emit_json(d)
         return
-    con = console()
-    _out(con, f"run {d['run_id']} ({d['driver']}), fit over t = {d['window_s'][0]:.3f} .. {d['window_s'][1]:.3f} s")
-    _out(con, f"ω0 = Im(p) = {d['omega0_rad_s']:.4f} ± {d['omega0_std_rad_s']:.2g} rad/s   (model {d['model_omega0_rad_s']:.4f}, "
+    say(f"run {d['run_id']} ({d['driver']}), fit over t = {d['window_s'][0]:.3f} .. {d['window_s'][1]:.3f} s")
+    say(f"ω0 = Im(p) = {d['omega0_rad_s']:.4f} ± {d['omega0_std_rad_s']:.2g} rad/s   (model {d['model_omega0_rad_s']:.4f}, "
               f"{d['omega0_vs_model_pct']:+.2f} %)")
-    _out(con, f"ζ = {d['zeta']:.5f} ± {d['zeta_std']:.2g}   σ = {d['sigma_1_s']:.4f} 1/s   (model ζ0 {d['model_zeta']:.5f}, "
+    say(f"ζ = {d['zeta']:.5f} ± {d['zeta_std']:.2g}   σ = {d['sigma_1_s']:.4f} 1/s   (model ζ0 {d['model_zeta']:.5f}, "
               f"σ {d['model_sigma_1_s']:.4f}; {d['zeta_vs_model_pct']:+.1f} %)   |p| = {d['omega_n_rad_s']:.4f} rad/s")
     if "twin_omega0_rad_s" in d:
-        _out(con, f"twin's truth: ω0 = {d['twin_omega0_rad_s']:.4f} rad/s, ζ = {d['twin_zeta']:.5f}")
-    _out(con, f"fit: NRMSE {d['nrmse_pct']:.3f} % (fit {d['fit_pct']:.2f} %), residual RMS {d['residual_rms_m'] * 1e6:.2f} µm")
+        say(f"twin's truth: ω0 = {d['twin_omega0_rad_s']:.4f} rad/s, ζ = {d['twin_zeta']:.5f}")
+    say(f"fit: NRMSE {d['nrmse_pct']:.3f} % (fit {d['fit_pct']:.2f} %), residual RMS {d['residual_rms_m'] * 1e6:.2f} µm")
     if d.get("plant"):
-        _print_plant(con, d["plant"], d.get("twin_plant"))
-    _files(con, d)
+        _print_plant(d["plant"], d.get("twin_plant"))
+    _files(d)
 
 
-def _print_plant(con, p: dict, twin: dict | None) -> None:
-    _out(con, f"calibrated plant (output error over the record, NRMSE {p['nrmse_pct']:.3f} %): "
+def _print_plant(p: dict[str, Any], twin: dict[str, Any] | None) -> None:
+    """The calibrated plant of ``identify eigen``."""
+    say(f"calibrated plant (output error over the record, NRMSE {p['nrmse_pct']:.3f} %): "
               f"k = {p['k_N_m']:.4f} ± {p['k_std_N_m']:.2g} N/m, η = {p['eta_kg_s']:.4f} ± {p['eta_std_kg_s']:.2g} kg/s "
               f"-> ω0 = {p['omega0_rad_s']:.4f} rad/s, ζ = {p['zeta']:.5f}")
-    _out(con, "  held: " + ", ".join(f"{k} = {v:g}" for k, v in p["held"].items())
+    say("  held: " + ", ".join(f"{k} = {v:g}" for k, v in p["held"].items())
          + f"; open-loop k_m = {p['k_m_open_loop']:.4f} (cross-check; identify gain fits k_m)")
     if twin:
-        _out(con, f"  twin's truth: k = {twin['k']:g} N/m, η = {twin['eta']:g} kg/s")
+        say(f"  twin's truth: k = {twin['k']:g} N/m, η = {twin['eta']:g} kg/s")
 
 
-@app.command("gain")
+@app.command("gain", cls=Command)
 def gain(
     driver: str = DRIVER_OPT,
-    target: Optional[str] = TARGET_OPT,
-    archive: Optional[Path] = ARCHIVE_OPT,
-    out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML to write ([actuator] k_m; other keys kept)."),
-    plots: Optional[Path] = PLOTS_OPT,
+    target: str | None = TARGET_OPT,
+    archive: Path | None = ARCHIVE_OPT,
+    out: Path = typer.Option(DEFAULT_OUT, "--out", metavar="FILE", help="Identified-parameters TOML to write ([actuator] k_m; other keys kept)."),
+    plots: Path | None = PLOTS_OPT,
     controller: str = CONTROLLER_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
@@ -166,22 +163,21 @@ def gain(
     if as_json:
         emit_json(d)
         return
-    con = console()
-    _out(con, f"run {d['run_id']} ({d['driver']}, {d['controller']})")
-    _out(con, f"k_m = {d['k_m']:.5f} ± {d['k_m_std']:.2g}   (model {d['model_k_m']:g})   NRMSE(y) {d['nrmse_y_pct']:.3f} %")
+    say(f"run {d['run_id']} ({d['driver']}, {d['controller']})")
+    say(f"k_m = {d['k_m']:.5f} ± {d['k_m_std']:.2g}   (model {d['model_k_m']:g})   NRMSE(y) {d['nrmse_y_pct']:.3f} %")
     if "twin_k_m" in d:
-        _out(con, f"twin's truth: k_m = {d['twin_k_m']:g} (low-frequency equivalent on the model: {d['twin_k_m_equivalent']:.5f})")
-    _files(con, d)
+        say(f"twin's truth: k_m = {d['twin_k_m']:g} (low-frequency equivalent on the model: {d['twin_k_m_equivalent']:.5f})")
+    _files(d)
 
 
-@app.command("all")
+@app.command("all", cls=Command)
 def all_(
-    grid: Optional[str] = GRID_OPT,
+    grid: str | None = GRID_OPT,
     driver: str = DRIVER_OPT,
-    target: Optional[str] = TARGET_OPT,
-    archive: Optional[Path] = ARCHIVE_OPT,
-    out: Path = typer.Option(DEFAULT_OUT, "--out", help="Identified-parameters TOML: [actuator] u_ss_coeffs, k_m and [plant] k, eta."),
-    plots: Optional[Path] = PLOTS_OPT,
+    target: str | None = TARGET_OPT,
+    archive: Path | None = ARCHIVE_OPT,
+    out: Path = typer.Option(DEFAULT_OUT, "--out", metavar="FILE", help="Identified-parameters TOML: [actuator] u_ss_coeffs, k_m and [plant] k, eta."),
+    plots: Path | None = PLOTS_OPT,
     controller: str = CONTROLLER_OPT,
     workers: int = WORKERS_OPT,
     as_json: bool = JSON_OPT,
@@ -206,25 +202,24 @@ def all_(
     if as_json:
         emit_json(d)
         return
-    con = console()
     p = d["plant"]
     c = d["u_ss_coeffs"]
-    _out(con, f"identified on driver {d['driver']} ({len(d['runs'])} archived runs):")
-    _out(con, f"  u_ss(x1) = {c[0]:.6g} + {c[1]:.6g} x1 + {c[2]:.6g} x1²  V   ({len(d['stages']['ku']['points'])} steady states)")
-    _out(con, f"  k   = {p['k']:.5g} ± {d['std']['k']:.2g} N/m     η = {p['eta']:.5g} ± {d['std']['eta']:.2g} kg/s   (fitted)")
-    _out(con, f"  k_m = {d['k_m']:.5g} ± {d['std']['k_m']:.2g}   (closed-loop step; open-loop cross-check {d['k_m_open_loop']:.5g})")
-    _out(con, "  held: " + ", ".join(f"{k} = {v:g}" for k, v in d["held"].items()))
-    _out(con, f"  -> ω0 = {d['omega0_rad_s']:.5g} rad/s, ζ = {d['zeta']:.4g}, τn = {d['tau_n_s']:.5g} s")
+    say(f"identified on driver {d['driver']} ({len(d['runs'])} archived runs):")
+    say(f"  u_ss(x1) = {c[0]:.6g} + {c[1]:.6g} x1 + {c[2]:.6g} x1²  V   ({len(d['stages']['ku']['points'])} steady states)")
+    say(f"  k   = {p['k']:.5g} ± {d['std']['k']:.2g} N/m     η = {p['eta']:.5g} ± {d['std']['eta']:.2g} kg/s   (fitted)")
+    say(f"  k_m = {d['k_m']:.5g} ± {d['std']['k_m']:.2g}   (closed-loop step; open-loop cross-check {d['k_m_open_loop']:.5g})")
+    say("  held: " + ", ".join(f"{k} = {v:g}" for k, v in d["held"].items()))
+    say(f"  -> ω0 = {d['omega0_rad_s']:.5g} rad/s, ζ = {d['zeta']:.4g}, τn = {d['tau_n_s']:.5g} s")
     v = d["validate"]
-    _out(con, f"validation run {v['run_id']}: NRMSE y {v['nrmse_y_pct']:.3f} %, u {v['nrmse_u_pct']:.3f} %")
-    _files(con, d)
+    say(f"validation run {v['run_id']}: NRMSE y {v['nrmse_y_pct']:.3f} %, u {v['nrmse_u_pct']:.3f} %")
+    _files(d)
 
 
-@app.command("validate")
+@app.command("validate", cls=Command)
 def validate(
-    run_id: str = typer.Argument(..., help="An archived run."),
-    archive: Optional[Path] = ARCHIVE_OPT,
-    plots: Optional[Path] = PLOTS_OPT,
+    run_id: str = typer.Argument(..., metavar="RUN_ID", help="An archived run."),
+    archive: Path | None = ARCHIVE_OPT,
+    plots: Path | None = PLOTS_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Re-simulate an archived run on the model ([plant], [actuator] of --config); NRMSE of y and u, overlay figure."""
@@ -236,8 +231,7 @@ def validate(
     if as_json:
         emit_json(d)
         return
-    con = console()
-    _out(con, f"run {d['run_id']} ({d['protocol']}, {d['controller']}, {d['n_samples']} samples) against the model:")
-    _out(con, f"  y: NRMSE {d['nrmse_y_pct']:.3f} % (fit {d['fit_y_pct']:.2f} %), RMS error {d['rms_error_y_m'] * 1e3:.4f} mm")
-    _out(con, f"  u: NRMSE {d['nrmse_u_pct']:.3f} % (fit {d['fit_u_pct']:.2f} %), RMS error {d['rms_error_u_V']:.4f} V")
-    _files(con, d)
+    say(f"run {d['run_id']} ({d['protocol']}, {d['controller']}, {d['n_samples']} samples) against the model:")
+    say(f"  y: NRMSE {d['nrmse_y_pct']:.3f} % (fit {d['fit_y_pct']:.2f} %), RMS error {d['rms_error_y_m'] * 1e3:.4f} mm")
+    say(f"  u: NRMSE {d['nrmse_u_pct']:.3f} % (fit {d['fit_u_pct']:.2f} %), RMS error {d['rms_error_u_V']:.4f} V")
+    _files(d)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
@@ -19,7 +18,7 @@ from ..errors import TwomassError
 from .common import state
 
 app = typer.Typer(
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     rich_markup_mode=None,
@@ -29,6 +28,7 @@ app = typer.Typer(
 
 
 def _version(value: bool) -> None:
+    """``--version``: print it and exit."""
     if value:
         typer.echo(f"twomass {__version__}")
         raise typer.Exit(0)
@@ -36,14 +36,17 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    config: Optional[List[Path]] = typer.Option(None, "--config", "-c", help="TOML file overriding the defaults (repeatable; later files win)."),
+    config: list[Path] | None = typer.Option(None, "--config", "-c", metavar="FILE",
+                                             help="TOML file overriding the defaults (repeatable; later files win)."),
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
 ) -> None:
+    """The options every command shares."""
     state.config_paths = list(config or [])
     state._cfg = None
 
 
 def _register() -> None:
+    """Add every command and command group to ``app``."""
     from . import (
         archive_cmd,
         bench_cmd,

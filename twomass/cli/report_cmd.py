@@ -3,45 +3,52 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from .common import config, console, emit_json
+from .common import Command, config, console, emit_json, say
+
+if TYPE_CHECKING:
+    from ..report.build import Report
+
+ARCHIVE_HELP = "Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive)."
 
 
-def print_report(rep) -> None:
+def print_report(rep: Report) -> None:
+    """The comparison table (rich) and what the report did, on stdout."""
     from ..report.render import to_rich
 
-    con = console()
     compare = None if rep.compare_archive is None else str(rep.compare_archive)
-    con.print(to_rich(rep.cells, compare_paper=rep.compare_paper, compare=compare))
-    con.print(f"runs from driver source '{rep.source}', configuration {rep.config_digest}; "
+    console().print(to_rich(rep.cells, compare_paper=rep.compare_paper, compare=compare))
+    say(f"runs from driver source '{rep.source}', configuration {rep.config_digest}; "
               f"{len(rep.evaluation.evaluated)} run(s) evaluated now")
     if compare is not None:
         n = len(rep.compare_evaluation.evaluated) if rep.compare_evaluation is not None else 0
-        con.print(f"compared with {compare}: runs from driver source '{rep.compare_source}', {n} run(s) evaluated there now")
+        say(f"compared with {compare}: runs from driver source '{rep.compare_source}', {n} run(s) evaluated there now")
     if rep.missing:
-        con.print(f"{len(rep.missing)} cell group(s) missing; these commands would fill them:")
+        say(f"{len(rep.missing)} cell group(s) missing; these commands would fill them:")
         for c in rep.commands:
-            con.print(f"  {c}")
-    for n in rep.notes:
-        con.print(f"note: {n}")
+            say(f"  {c}")
+    for note in rep.notes:
+        say(f"note: {note}")
     for p in rep.problems:
-        con.print(f"skipped damaged run {p['run_id']}: {p['problem']}")
+        say(f"skipped damaged run {p['run_id']}: {p['problem']}")
     for p in rep.compare_problems:
-        con.print(f"skipped damaged run {p['run_id']} of the compare archive: {p['problem']}")
-    con.print(f"report written to {rep.out_dir} ({len(rep.files)} files; open {Path(rep.out_dir) / 'index.html'})")
+        say(f"skipped damaged run {p['run_id']} of the compare archive: {p['problem']}")
+    say(f"report written to {rep.out_dir} ({len(rep.files)} files; open {Path(rep.out_dir) / 'index.html'})")
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("evaluate")
+    """Add ``evaluate`` and ``report`` to ``app``."""
+
+    @app.command("evaluate", cls=Command)
     def evaluate(
-        run_ids: Annotated[list[str] | None, typer.Argument(help="Runs to evaluate (default with --all: every complete run).")] = None,
+        run_ids: Annotated[list[str] | None, typer.Argument(metavar="RUN_ID...", help="Runs to evaluate (default with --all: every complete run).")] = None,
         all_: Annotated[bool, typer.Option("--all", help="Evaluate every complete run that is missing or stale.")] = False,
         force: Annotated[bool, typer.Option("--force", help="Recompute even up-to-date metrics.")] = False,
-        archive: Annotated[Path | None, typer.Option("--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")] = None,
-        as_json: Annotated[bool, typer.Option("--json")] = False,
+        archive: Annotated[Path | None, typer.Option("--archive", metavar="DIR", help=ARCHIVE_HELP)] = None,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     ) -> None:
         """Compute e_RMS, |e_max| and |u_max| of archived runs into the archive's metrics table (idempotent)."""
         from ..archive import open as open_archive
@@ -54,26 +61,26 @@ def register(app: typer.Typer) -> None:
         if as_json:
             emit_json(ev.to_dict())
             return
-        con = console()
-        con.print(f"evaluated {len(ev.evaluated)}, up to date {len(ev.up_to_date)}, skipped {len(ev.skipped)}")
+        say(f"evaluated {len(ev.evaluated)}, up to date {len(ev.up_to_date)}, skipped {len(ev.skipped)}")
         for r in ev.rows.itertuples(index=False):
-            con.print(f"  {r.run_id}: e_RMS {r.e_rms_mm:.4f} mm  |e_max| {r.e_max_mm:.4f} mm  |u_max| {r.u_max_V:.4f} V")
+            say(f"  {r.run_id}: e_RMS {r.e_rms_mm:.4f} mm  |e_max| {r.e_max_mm:.4f} mm  |u_max| {r.u_max_V:.4f} V")
         for p in ev.skipped:
-            con.print(f"  skipped {p['run_id']}: {p['problem']}")
+            say(f"  skipped {p['run_id']}: {p['problem']}")
 
-    @app.command("report")
+    @app.command("report", cls=Command)
     def report(
-        archive: Annotated[Path | None, typer.Option("--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")] = None,
-        out: Annotated[Path | None, typer.Option("--out", help="Report directory (default <archive>/report).")] = None,
+        archive: Annotated[Path | None, typer.Option("--archive", metavar="DIR", help=ARCHIVE_HELP)] = None,
+        out: Annotated[Path | None, typer.Option("--out", metavar="DIR", help="Report directory (default <archive>/report).")] = None,
         compare_paper: Annotated[bool, typer.Option("--compare-paper", help="Put the paper's measured values beside each cell.")] = False,
         compare_archive: Annotated[Path | None, typer.Option(
             "--compare-archive", metavar="DIR",
             help="Put another archive's value of each cell beside it, with rel_diff = (this - other) / other, "
                  "and overlay its runs ('P.') in the time responses (its driver: auto; nothing is written into it).")] = None,
-        driver: Annotated[str, typer.Option("--driver", help="Runs of: auto (measured if any, else sim), sim, rig, import, measured, any.")] = "auto",
+        driver: Annotated[str, typer.Option("--driver", metavar="SOURCE",
+                                            help="Runs of: auto (measured if any, else sim), sim, rig, import, measured, any.")] = "auto",
         any_config: Annotated[bool, typer.Option("--any-config", help="Include runs made with other configurations.")] = False,
         run_missing: Annotated[bool, typer.Option("--run-missing", help="Run the experiments of missing cells first (driver sim).")] = False,
-        as_json: Annotated[bool, typer.Option("--json")] = False,
+        as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
     ) -> None:
         """Evaluate what is missing; write the comparison table (terminal, Markdown, LaTeX, CSV, JSON), the figures and index pages.
 

@@ -7,35 +7,35 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import List, Optional
+from types import FrameType
 
 import typer
 
-from .common import emit_json, fmt, state
+from .common import Command, emit_json, fmt, state
+from .common import say as _say
 
 app = typer.Typer(no_args_is_help=True)
 
 
-def _interrupt(signum, frame):  # SIGTERM ends `serve` like Ctrl-C
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    """SIGTERM ends ``serve`` like Ctrl-C."""
     raise KeyboardInterrupt
 
 
-def _say(line: str) -> None:
-    sys.stdout.write(line + "\n")
-    sys.stdout.flush()
-
-
-@app.command("serve")
+@app.command("serve", cls=Command)
 def serve(
-    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on (default loopback only)."),
-    port: int = typer.Option(7700, "--port", help="TCP port (0: any free port; the chosen one is printed)."),
+    host: str = typer.Option("127.0.0.1", "--host", metavar="HOST", help="Address to listen on (default loopback only)."),
+    port: int = typer.Option(7700, "--port", metavar="PORT", help="TCP port (0: any free port; the chosen one is printed)."),
     realtime: bool = typer.Option(False, "--realtime", help="Pace the samples at Ts and count deadline misses."),
-    config: Optional[List[Path]] = typer.Option(None, "--config", "-c", help="The target's TOML (its [sim] truth, [rig] limits, [link]); repeatable."),
-    fault: Optional[List[str]] = typer.Option(None, "--fault", help="Inject a fault once: drop-after=N, stall-after=N, corrupt-after=N, bad-version (repeatable)."),
-    block_ms: float = typer.Option(10.0, "--block-ms", help="Samples per SAMPLES frame, as a duration [ms]."),
-    rt_priority: int = typer.Option(10, "--rt-priority", help="With --realtime: SCHED_FIFO priority to ask for (needs privileges; 0: normal scheduling)."),
-    max_sessions: Optional[int] = typer.Option(None, "--max-sessions", help="Exit after serving this many connections."),
-    idle_exit: Optional[float] = typer.Option(None, "--idle-exit", help="Exit after this many seconds without a connection."),
+    config: list[Path] | None = typer.Option(None, "--config", "-c", metavar="FILE",
+                                             help="The target's TOML (its [sim] truth, [rig] limits, [link]); repeatable."),
+    fault: list[str] | None = typer.Option(None, "--fault", metavar="FAULT",
+                                           help="Inject a fault once: drop-after=N, stall-after=N, corrupt-after=N, bad-version (repeatable)."),
+    block_ms: float = typer.Option(10.0, "--block-ms", metavar="MS", help="Samples per SAMPLES frame, as a duration [ms]."),
+    rt_priority: int = typer.Option(10, "--rt-priority", metavar="N",
+                                    help="With --realtime: SCHED_FIFO priority to ask for (needs privileges; 0: normal scheduling)."),
+    max_sessions: int | None = typer.Option(None, "--max-sessions", metavar="N", help="Exit after serving this many connections."),
+    idle_exit: float | None = typer.Option(None, "--idle-exit", metavar="SECONDS", help="Exit after this many seconds without a connection."),
 ) -> None:
     """Run the target emulator: protocol v1 on HOST:PORT, plans run on the simulated rig.
 
@@ -80,10 +80,10 @@ def serve(
         emu.close()
 
 
-@app.command("ping")
+@app.command("ping", cls=Command)
 def ping(
-    target: str = typer.Option(..., "--target", help="HOST:PORT of the target."),
-    count: int = typer.Option(3, "--count", help="Heartbeat round trips to time."),
+    target: str = typer.Option(..., "--target", metavar="HOST:PORT", help="The target."),
+    count: int = typer.Option(3, "--count", metavar="N", help="Heartbeat round trips to time."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Check a target: protocol version, what it is, round-trip time."""

@@ -4,15 +4,26 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import List, Optional
+from typing import TYPE_CHECKING, Any
 
 import typer
 
-from ..engine import RunFailure, RunResult
-from .common import config, emit_json, fmt, progress, split_list
+from .common import Command, config, emit_json, fmt, progress, result_line, split_list
+
+if TYPE_CHECKING:  # the engine imports the control toolbox: only when a command runs
+    from ..archive import Archive
+    from ..config import Config
+    from ..engine import RunResult
+
+ARCHIVE_OPT = typer.Option(None, "--archive", metavar="DIR", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
+DRIVER_OPT = typer.Option("sim", "--driver", metavar="NAME", help="sim or rig.")
+TARGET_OPT = typer.Option(None, "--target", metavar="HOST:PORT", help="The real-time target (driver rig).")
 
 
 def _line(r: RunResult) -> str:
+    """The one result line of a finished (or failed) run."""
+    from ..engine import RunFailure
+
     if isinstance(r, RunFailure):
         return f"{r.plan_key}: {r.status}: {r.error}"
     tag = " (already archived)" if r.skipped else ""
@@ -20,7 +31,10 @@ def _line(r: RunResult) -> str:
             f"e_RMS {fmt(r.e_rms_mm)} mm  |e_max| {fmt(r.e_max_mm)} mm  |u_max| {fmt(r.u_max_V)} V  {r.status}{tag}")
 
 
-def _row(r: RunResult) -> dict:
+def _row(r: RunResult) -> dict[str, Any]:
+    """A run's entry in the ``--json`` document."""
+    from ..engine import RunFailure
+
     if isinstance(r, RunFailure):
         return r.to_dict()
     d = r.to_dict()
@@ -28,25 +42,29 @@ def _row(r: RunResult) -> dict:
                               "e_rms_mm", "e_max_mm", "u_max_V", "status")} | ({"skipped": True} if r.skipped else {})
 
 
-def _execute(cfg, plans, docs, arch, driver, target, workers, resume, as_json, title) -> list:
-    """Run the plans with a progress bar and one printed line per finished run."""
+def _execute(cfg: Config, plans: list, docs: dict[str, bytes], arch: Archive, driver: str, target: str | None,
+             workers: int, resume: bool, as_json: bool, title: str) -> list[RunResult]:
+    """Run the plans with a progress bar (stderr) and one result line per finished run (stdout)."""
     from ..campaign import execute_plans
 
-    results = []
+    results: list[RunResult] = []
     with progress(not as_json) as bar:
         task = bar.add_task(title, total=len(plans))
 
-        def done(r):
+        def done(r: RunResult) -> None:
             results.append(r)
             bar.advance(task)
             if not as_json:
-                bar.console.print(_line(r))
+                result_line(bar, _line(r))
 
         execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=resume, on_result=done)
     return results
 
 
-def _exit_if_failed(results: list, as_json: bool) -> None:
+def _exit_if_failed(results: list[RunResult], as_json: bool) -> None:
+    """Exit 1, with one line on stderr, if any run did not complete."""
+    from ..engine import RunFailure
+
     failed = [r for r in results if isinstance(r, RunFailure)]
     if failed:
         # one plain line (a rich console would wrap it)
@@ -54,28 +72,32 @@ def _exit_if_failed(results: list, as_json: bool) -> None:
         raise typer.Exit(1)
 
 
-def _archive(path):
+def _archive(path: Path | None) -> Archive:
+    """The archive at ``path`` (default ``$TWOMASS_ARCHIVE`` or ``./twomass-archive``), created if missing."""
     from ..archive import open as open_archive
 
     return open_archive(path, create=True)
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("run")
+    """Add ``run`` and ``campaign`` to ``app``."""
+
+    @app.command("run", cls=Command)
     def run(
-        protocol: str = typer.Argument(..., help="tracking or disturbance."),
-        controller: List[str] = typer.Option(["all"], "--controller", help="fo, hinf or all (repeatable)."),
-        delay: Optional[List[str]] = typer.Option(None, "--delay", help="Delay factors tau/tau_n (repeatable or comma-separated); default from the config."),
-        reps: Optional[int] = typer.Option(None, "--reps", help="Repetitions per delay; default from the config (3)."),
-        driver: str = typer.Option("sim", "--driver", help="sim or rig."),
-        target: Optional[str] = typer.Option(None, "--target", help="HOST:PORT of the real-time target (driver rig)."),
-        seed: Optional[int] = typer.Option(None, "--seed", help="Base seed; repetition i uses seed + i."),
-        amplitude: Optional[float] = typer.Option(None, "--amplitude", help="Disturbance peak [V] (disturbance protocol)."),
-        archive: Optional[Path] = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive)."),
-        workers: int = typer.Option(1, "--workers", help="Parallel processes (driver sim)."),
+        protocol: str = typer.Argument(..., metavar="PROTOCOL", help="tracking or disturbance."),
+        controller: list[str] = typer.Option(["all"], "--controller", metavar="NAME", help="fo, hinf or all (repeatable or comma-separated)."),
+        delay: list[str] | None = typer.Option(None, "--delay", metavar="FACTOR",
+                                               help="Delay factors tau/tau_n (repeatable or comma-separated); default from the config."),
+        reps: int | None = typer.Option(None, "--reps", metavar="N", help="Repetitions per delay; default from the config (3)."),
+        driver: str = DRIVER_OPT,
+        target: str | None = TARGET_OPT,
+        seed: int | None = typer.Option(None, "--seed", metavar="SEED", help="Base seed; repetition i uses seed + i."),
+        amplitude: float | None = typer.Option(None, "--amplitude", metavar="VOLTS", help="Disturbance peak [V] (disturbance protocol)."),
+        archive: Path | None = ARCHIVE_OPT,
+        workers: int = typer.Option(1, "--workers", metavar="N", help="Parallel processes (driver sim)."),
         as_json: bool = typer.Option(False, "--json", help="Print the runs as JSON."),
     ) -> None:
-        """Run one protocol's plans, archive every run, print one line per run."""
+        """Run one protocol's plans, archive every run, print one line per run (stdout; progress on stderr)."""
         from ..campaign import prepare_protocol
         from ..drivers import check_driver
         from ..errors import InputError
@@ -95,13 +117,13 @@ def register(app: typer.Typer) -> None:
             emit_json({"runs": [_row(r) for r in results]})
         _exit_if_failed(results, as_json)
 
-    @app.command("campaign")
+    @app.command("campaign", cls=Command)
     def campaign(
-        archive: Optional[Path] = typer.Option(None, "--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive)."),
-        out: Optional[Path] = typer.Option(None, "--out", help="Report directory (default <archive>/report)."),
-        driver: str = typer.Option("sim", "--driver", help="sim or rig."),
-        target: Optional[str] = typer.Option(None, "--target", help="HOST:PORT of the real-time target (driver rig)."),
-        workers: int = typer.Option(2, "--workers", help="Parallel processes (driver sim)."),
+        archive: Path | None = ARCHIVE_OPT,
+        out: Path | None = typer.Option(None, "--out", metavar="DIR", help="Report directory (default <archive>/report)."),
+        driver: str = DRIVER_OPT,
+        target: str | None = TARGET_OPT,
+        workers: int = typer.Option(2, "--workers", metavar="N", help="Parallel processes (driver sim)."),
         as_json: bool = typer.Option(False, "--json", help="Print runs and report as JSON."),
     ) -> None:
         """The whole paper: both controllers, both protocols, three delays, three repetitions; then evaluate and report.
@@ -129,7 +151,8 @@ def register(app: typer.Typer) -> None:
         _exit_if_failed(results, as_json)
 
 
-def _report_after_campaign(cfg, arch, out, as_json):
+def _report_after_campaign(cfg: Config, arch: Archive, out: Path | None, as_json: bool) -> dict[str, Any]:
+    """Evaluate and report after a campaign; prints the report unless ``as_json``; returns its document."""
     from ..report.build import build_report
     from .report_cmd import print_report
 

@@ -280,7 +280,9 @@ def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drive
         tp = cfg.protocol.tracking
         window = (max(0.0, tp.start_s - 0.5), tp.start_s + tp.transition_s + 4.0)
         files += time_responses(series, out, "setpoint_response", "Set-point responses (top: C∞, bottom: C_FO)" + note, "y", window)
-        files += time_responses(series, out, "setpoint_control", "Control signals of the set-point responses" + note, "u", window)
+        jitter_period_s = 2 * np.pi / cfg.rig.jitter_freq_rad_s if cfg.rig.jitter_amplitude_V > 0 else None
+        files += time_responses(series, out, "setpoint_control", "Control signals of the set-point responses" + note, "u", window,
+                                jitter_period_s=jitter_period_s)
         shown += [s["run_id"] for s in series]
     return files, sorted(set(shown))
 

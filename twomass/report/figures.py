@@ -6,6 +6,7 @@ from archived runs.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
@@ -27,6 +28,7 @@ __all__ = [
     "design_figures",
     "feedforward_magnitudes",
     "overlay",
+    "period_mean",
     "save",
     "sensitivity_magnitudes",
     "time_responses",
@@ -124,14 +126,116 @@ def design_figures(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path, 
             + sensitivity_magnitudes(cfg, ctrls, out_dir))
 
 
+def period_mean(t_s: np.ndarray, x: np.ndarray, period_s: float | None) -> np.ndarray:
+    """Centred moving mean of ``x`` over one period (the square-wave jitter's), for figures.
+
+    The samples are held over their sample time (as the target outputs them) and
+    the window is exactly ``period_s`` long, also when that is not a whole number
+    of samples (450 rad/s at 0.2 ms: 69.8 samples), so the jitter averages out
+    without a beat.
+
+    Parameters
+    ----------
+    t_s : numpy.ndarray
+        Uniform time axis [s].
+    x : numpy.ndarray
+        The signal (NaN where missing).
+    period_s : float or None
+        The averaging window; None, or shorter than two samples, returns ``x``.
+
+    Returns
+    -------
+    numpy.ndarray
+        Same length; where the window reaches past an end it is shifted inside
+        the record; NaN stays NaN.
+    """
+    x = np.asarray(x, dtype=float)
+    t = np.asarray(t_s, dtype=float)
+    if period_s is None or t.size < 2:
+        return x.copy()
+    n = period_s / float(np.median(np.diff(t)))  # window in samples, fractional
+    if not n >= 2 or x.size < n:
+        return x.copy()
+    ok = np.isfinite(x)
+    grid = np.arange(x.size + 1, dtype=float)
+    area = np.concatenate([[0.0], np.cumsum(np.where(ok, x, 0.0))])  # integral of the held signal, in samples
+    lo = np.clip(np.arange(x.size) + 0.5 - n / 2, 0.0, x.size - n)
+    out = (np.interp(lo + n, grid, area) - np.interp(lo, grid, area)) / n
+    out[~ok] = np.nan
+    return out
+
+
+def _row_key(s: Mapping) -> str:
+    """The group a series belongs to in the control-signal grid: its ``row``, else its label without the source prefix ('M. ')."""
+    return str(s.get("row") or re.sub(r"^[A-Z]\.\s+", "", str(s["label"])))
+
+
+def _control_signals(series: Sequence[dict], out_dir: Path, stem: str, title: str, window_s: tuple[float, float] | None,
+                     jitter_period_s: float | None) -> list[Path]:
+    """Control signals: one row per delay (series group), one column per panel; jitter-period means over the faint raw signal."""
+    panels = sorted({s.get("panel", 0) for s in series}) or [0]
+    rows = list(dict.fromkeys(_row_key(s) for s in series)) or [""]
+    fig, axes = plt.subplots(len(rows), len(panels), sharex=True, sharey=True, squeeze=False, layout="constrained",
+                             figsize=(4.2 * len(panels) + 1.0, 1.9 * len(rows) + 1.0))
+    for s in series:
+        i, j = rows.index(_row_key(s)), panels.index(s.get("panel", 0))
+        ax = axes[i, j]
+        t = np.asarray(s["t_s"], dtype=float)
+        u = np.asarray(s["u_V"], dtype=float)
+        mean = period_mean(t, u, jitter_period_s)
+        m = slice(None) if window_s is None else (t >= window_s[0]) & (t <= window_s[1])
+        style = s.get("style", "-")
+        if jitter_period_s is not None:
+            ax.plot(t[m], u[m], style, color=s.get("color"), lw=0.4, alpha=0.25)
+        ax.plot(t[m], mean[m], style, color=s.get("color"), lw=1.3, label=s["label"])
+        if i == 0 and "panel_title" in s:
+            ax.set_title(s["panel_title"], fontsize=9)
+    for i, key in enumerate(rows):
+        axes[i, 0].set_ylabel(f"{key}\nu [V]" if key else "u [V]", fontsize=8)
+        for ax in axes[i]:
+            ax.grid(True, alpha=0.3)
+            if len(ax.get_lines()) > (2 if jitter_period_s is not None else 1):
+                ax.legend(fontsize=7, loc="best")
+    for ax in axes[-1]:
+        ax.set_xlabel("time t [s]")
+    note = "" if jitter_period_s is None else f"\nbold: mean over one jitter period ({jitter_period_s * 1e3:.3g} ms); faint: as commanded"
+    fig.suptitle(title + note, fontsize=10)
+    return save(fig, out_dir, stem)
+
+
 def time_responses(series: Sequence[dict], out_dir: Path, stem: str, title: str, signal: str = "y",
-                   window_s: tuple[float, float] | None = None) -> list[Path]:
+                   window_s: tuple[float, float] | None = None, jitter_period_s: float | None = None) -> list[Path]:
     """Time responses from archived runs.
 
-    ``series``: dicts with ``t_s``, ``r_m``, ``y_m``, ``u_V``, ``label``, optional
-    ``style`` ('-' or '--'), ``color`` and ``panel`` (subplot index).
-    ``signal`` is ``"y"`` (positions in mm, reference dotted) or ``"u"`` (command in V).
+    Parameters
+    ----------
+    series : sequence of dict
+        ``t_s``, ``r_m``, ``y_m``, ``u_V``, ``label``, optional ``style`` ('-' or
+        '--'), ``color``, ``panel`` (subplot index), ``panel_title`` and, for
+        ``signal="u"``, ``row`` (default: the label without its 'M. ' prefix).
+    out_dir : Path
+        Where ``stem.png`` and ``stem.pdf`` go.
+    stem, title : str
+        File stem and figure title.
+    signal : str
+        ``"y"``: positions in mm, one panel per ``panel``, the reference dotted.
+        ``"u"``: the command in V, one row per ``row`` (the delay) and one
+        column per ``panel``, the moving mean over one jitter period bold over
+        the faint raw command (the square-wave jitter hides it otherwise).
+    window_s : (float, float), optional
+        Time span shown [s].
+    jitter_period_s : float, optional
+        ``2 pi / jitter_freq_rad_s`` of the runs' rig [s] (signal ``"u"`` only): the
+        control signal is drawn as its mean over one period, over the faint raw
+        signal; None (no jitter) draws it as commanded.
+
+    Returns
+    -------
+    list of Path
+        The PNG and the PDF.
     """
+    if signal == "u":
+        return _control_signals(series, out_dir, stem, title, window_s, jitter_period_s)
     panels = sorted({s.get("panel", 0) for s in series}) or [0]
     fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(6.4, 2.4 + 1.8 * len(panels)), squeeze=False, layout="constrained")
     axes = axes[:, 0]
@@ -140,15 +244,11 @@ def time_responses(series: Sequence[dict], out_dir: Path, stem: str, title: str,
         ax = axes[panels.index(s.get("panel", 0))]
         t = np.asarray(s["t_s"])
         m = slice(None) if window_s is None else (t >= window_s[0]) & (t <= window_s[1])
-        if signal == "y":
-            if s.get("panel", 0) not in drawn_ref and "r_m" in s:
-                ax.plot(t[m], np.asarray(s["r_m"])[m] * 1e3, "k:", lw=1.0, label="r")
-                drawn_ref.add(s.get("panel", 0))
-            ax.plot(t[m], np.asarray(s["y_m"])[m] * 1e3, s.get("style", "-"), color=s.get("color"), lw=1.0, label=s["label"])
-            ax.set_ylabel("position [mm]")
-        else:
-            ax.plot(t[m], np.asarray(s["u_V"])[m], s.get("style", "-"), color=s.get("color"), lw=0.8, label=s["label"])
-            ax.set_ylabel("u [V]")
+        if s.get("panel", 0) not in drawn_ref and "r_m" in s:
+            ax.plot(t[m], np.asarray(s["r_m"])[m] * 1e3, "k:", lw=1.0, label="r")
+            drawn_ref.add(s.get("panel", 0))
+        ax.plot(t[m], np.asarray(s["y_m"])[m] * 1e3, s.get("style", "-"), color=s.get("color"), lw=1.0, label=s["label"])
+        ax.set_ylabel("position [mm]")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7, loc="best")
         if "panel_title" in s:
