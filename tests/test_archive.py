@@ -89,7 +89,7 @@ def test_mcap_read_with_the_mcap_reader(tmp_path, short_cfg, short_ctrls):
         assert json.loads(meta["run"]["protocol"]) == "disturbance"
         assert json.loads(meta["run"]["seed"]) == 1
         n = 0
-        for sch, ch, msg in reader.iter_messages():
+        for _sch, _ch, msg in reader.iter_messages():
             if n in (0, 1234):
                 body = json.loads(msg.data)
                 assert msg.log_time == round(body["t_s"] * 1e9)
@@ -137,7 +137,7 @@ _SLOW_WRITER = textwrap.dedent("""
 
 def test_sigkill_mid_run_leaves_a_clean_archive(tmp_path, short_cfg, short_ctrls):
     root = tmp_path / "a"
-    a, _, good = _archive_one(root, short_cfg, short_ctrls["fo"])
+    _a, _, good = _archive_one(root, short_cfg, short_ctrls["fo"])
     proc = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, str(root)], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "writing"
     partials = list((root / "runs").glob(".*.partial"))
@@ -185,11 +185,10 @@ def test_two_concurrent_writers_lose_nothing(tmp_path):
 
 def test_aborted_run_keeps_status_reason_and_partial_samples(tmp_path):
     a = open_archive(tmp_path / "a", create=True)
-    with pytest.raises(RuntimeError):
-        with a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 0.9, "repetition": 1}) as w:
-            ks = np.arange(300)
-            w.append({"k": ks, "t_s": ks * 2e-4, "r_m": ks * 0.0, "y_m": ks * 0.0, "u_V": ks * 0.0, "u_ff_V": ks * 0.0, "d_V": ks * 0.0})
-            raise RuntimeError("link lost")
+    with pytest.raises(RuntimeError), a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 0.9, "repetition": 1}) as w:
+        ks = np.arange(300)
+        w.append({"k": ks, "t_s": ks * 2e-4, "r_m": ks * 0.0, "y_m": ks * 0.0, "u_V": ks * 0.0, "u_ff_V": ks * 0.0, "d_V": ks * 0.0})
+        raise RuntimeError("link lost")
     (row,) = a.runs().itertuples()
     assert row.status == "failed" and "link lost" in row.reason and row.samples == 300
     assert len(a.samples(row.run_id)) == 300
@@ -215,7 +214,7 @@ def test_damaged_mcap_is_reported_and_list_keeps_working(tmp_path, short_cfg, sh
     rep = a.verify()
     assert not rep.ok
     assert [p["run_id"] for p in rep.problems] == [s1.run_id]
-    code, out, err = cli("archive", "list", "--archive", root, "--json")
+    code, out, _err = cli("archive", "list", "--archive", root, "--json")
     assert code == 0
     assert {r["run_id"] for r in json.loads(out)["runs"]} == {s1.run_id, s2.run_id}
     code, out, _ = cli("archive", "verify", "--archive", root, "--json")
@@ -357,7 +356,7 @@ def test_bulk_message_path_writes_what_the_mcap_writer_writes(chunk_size):
             for a in range(0, len(datas), 1234):  # in uneven batches, as the engine streams them
                 w.add_messages(cid, times[a:a + 1234], seqs[a:a + 1234], datas[a:a + 1234])
         else:
-            for ts, q, d in zip(times, seqs, datas):
+            for ts, q, d in zip(times, seqs, datas, strict=False):
                 w.add_message(channel_id=cid, log_time=ts, data=d, publish_time=ts, sequence=q)
         w.finish()
         return buf.getvalue()

@@ -294,10 +294,10 @@ WINDOW = ["--eval-start", "0.5", "--eval-stop", "1.5"]
     ("u_kV", WINDOW, "plausible range"),
     ("d_nan", WINDOW, "non-finite"),
     ("two_rows", [], "at least 10 samples"),
-    (None, WINDOW + ["--rep", "99999999999999999999"], "repetition"),
-    (None, WINDOW + ["--rep", "0"], "repetition"),
-    (None, WINDOW + ["--rep", "-1"], "repetition"),
-    (None, WINDOW + ["--rep", str(MAX_REPETITIONS + 1)], "repetition"),
+    (None, [*WINDOW, "--rep", "99999999999999999999"], "repetition"),
+    (None, [*WINDOW, "--rep", "0"], "repetition"),
+    (None, [*WINDOW, "--rep", "-1"], "repetition"),
+    (None, [*WINDOW, "--rep", str(MAX_REPETITIONS + 1)], "repetition"),
     (None, ["--eval-start", "nan"], "finite"),
     (None, ["--eval-start", "-5"], "not inside the record"),
     (None, ["--eval-start", "2", "--eval-stop", "1"], "before its stop"),
@@ -352,7 +352,7 @@ def test_archive_path_that_is_a_file_says_so(tmp_path):
 def test_lock_that_is_a_directory_says_so(A):
     (A / ".lock").unlink(missing_ok=True)
     (A / ".lock").mkdir()
-    with pytest.raises(ArchiveError, match="lock file .* is a directory") as exc:
+    with pytest.raises(ArchiveError, match=r"lock file .* is a directory") as exc:
         open_archive(A).upsert_table("metrics", open_archive(A).read_table("metrics"))
     assert "read-only" not in str(exc.value)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,7 +33,7 @@ def test_design_json_shape_and_files(cli, tmp_path):
                     "syd_hinf_norm", "zeros", "poles", "gain", "file"):
             assert key in c, key
         assert c["order"] == 7
-        assert json.loads(open(c["file"]).read())["name"] == name
+        assert json.loads(Path(c["file"]).read_text())["name"] == name
         assert set(c["paper"]) >= {"crossover_rad_s", "phase_margin_deg", "gain_margin"}
         assert c["printed"]["crossover_rad_s"] == pytest.approx(c["paper"]["crossover_rad_s"], abs=0.01)
     figs = doc["figures"]
@@ -41,7 +42,7 @@ def test_design_json_shape_and_files(cli, tmp_path):
         if f.endswith(".png"):
             assert _not_blank(f), f
         else:
-            assert open(f, "rb").read(4) == b"%PDF"
+            assert Path(f).read_bytes()[:4] == b"%PDF"
 
 
 def test_design_single_controller_human_output(cli, tmp_path):
@@ -51,7 +52,7 @@ def test_design_single_controller_human_output(cli, tmp_path):
 
 
 def test_design_unknown_controller(cli, tmp_path):
-    code, out, err = cli("design", "--controller", "pid", "--out", tmp_path)
+    code, _out, err = cli("design", "--controller", "pid", "--out", tmp_path)
     assert code == 2
     assert_one_line_error(err)
 

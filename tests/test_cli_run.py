@@ -77,7 +77,7 @@ def test_run_seed_option(cli, small, tmp_path):
 ])
 def test_run_bad_input_one_line_exit_2(cli, small, tmp_path, args, words):
     args = [str(small) if a == "small.toml" else a for a in args]
-    code, out, err = cli("--config", small, *args, "--archive", tmp_path / "a")
+    code, _out, err = cli("--config", small, *args, "--archive", tmp_path / "a")
     assert code == 2, err
     assert_one_line_error(err)
     assert words in err
@@ -143,10 +143,10 @@ def test_report_and_campaign_refuse_to_write_into_the_archive(cli, small, tmp_pa
     assert code == 0, err
     before = {p: p.read_bytes() for p in a.rglob("*") if p.is_file() and p.name != ".lock"}
     for args in (["report", "--out", a / "index"], ["campaign", "--out", a / "runs" / "report"], ["report", "--out", a / "samples"]):
-        code, out, err = cli("--config", small, *args, "--archive", a)
+        code, _out, err = cli("--config", small, *args, "--archive", a)
         assert code == 2, err
         assert_one_line_error(err)
         assert "inside the archive" in err
     assert {p: p.read_bytes() for p in a.rglob("*") if p.is_file() and p.name != ".lock"} == before
-    code, out, err = cli("archive", "verify", "--archive", a)
+    code, _out, err = cli("archive", "verify", "--archive", a)
     assert code == 0, err

@@ -227,8 +227,8 @@ class ProtocolParams:
     delay_factors: tuple[float, ...] = _f(_nonempty, _all_positive, doc="tau / tau_n [-]")
     repetitions: int = _f(_in_range(1, MAX_REPETITIONS), doc="repetitions per delay [-]")
     seed: int = _f(_in_range(0, MAX_SEED), doc="base seed [-]")
-    tracking: TrackingParams = _f(doc="the set-point change (paper Sec. 5.1)")
-    disturbance: DisturbanceParams = _f(doc="the input disturbance (paper Sec. 5.2)")
+    tracking: TrackingParams = _f(doc="the set-point change (paper Sec. 5.1)")  # noqa: RUF009  # _f is field(metadata=...), no default
+    disturbance: DisturbanceParams = _f(doc="the input disturbance (paper Sec. 5.2)")  # noqa: RUF009
 
     def __post_init__(self) -> None:
         if self.seed + self.repetitions > MAX_SEED:  # repetition i uses seed + i

@@ -15,5 +15,16 @@ from .emulator import (
 )
 from .protocol import VERSION, ProtocolError
 
-__all__ = ["RigDriver", "ping", "measure_stream", "parse_target", "Emulator", "EmulatorHandle", "start_emulator",
-           "parse_fault", "DEFAULT_PORT", "VERSION", "ProtocolError"]
+__all__ = [
+           "DEFAULT_PORT",
+           "VERSION",
+           "Emulator",
+           "EmulatorHandle",
+           "ProtocolError",
+           "RigDriver",
+           "measure_stream",
+           "parse_fault",
+           "parse_target",
+           "ping",
+           "start_emulator",
+]
