@@ -15,6 +15,7 @@ import typer
 
 from .. import __version__
 from ..errors import TwomassError
+from . import common
 from .common import state
 
 app = typer.Typer(
@@ -43,6 +44,8 @@ def _root(
     """The options every command shares."""
     state.config_paths = list(config or [])
     state._cfg = None
+    if state.config_paths:  # a bad --config is refused before any command starts its work
+        common.config()
 
 
 def _register() -> None:

@@ -9,9 +9,12 @@ its own.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control as ct
 import numpy as np
+
+if TYPE_CHECKING:  # python-control takes ~2 s to import: only where a system is built
+    import control as ct
 
 from ..config.schema import PlantParams
 
@@ -57,12 +60,16 @@ def state_matrices(p: PlantParams) -> StateMatrices:
 
 def plant_ss(p: PlantParams) -> ct.StateSpace:
     """``G_yu`` as a state-space system, input ``u`` [V], output ``y`` [m]."""
+    import control as ct
+
     s = state_matrices(p)
     return ct.ss(s.A, s.B, s.C, 0.0, inputs=["u"], outputs=["y"], name="G_yu")
 
 
 def g_yu(p: PlantParams) -> ct.TransferFunction:
     """``G_yu(s) = C (sI - A)^-1 B`` [m/V] (paper eq. 2)."""
+    import control as ct
+
     G = ct.tf(plant_ss(p))
     num = np.real_if_close(G.num[0][0])
     den = np.real_if_close(G.den[0][0])
