@@ -14,6 +14,28 @@ from twomass.design import build_controller
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# Module fixtures that run campaigns or identification chains (10-25 s each on 2 cores): every
+# test that uses one is slow, whatever it does itself, so the default run stays under 90 s.
+# CI runs them all (-m "slow or not slow").
+SLOW_FIXTURES = frozenset({
+    "archives",          # test_report_compare: two small campaign archives
+    "report",            # test_report_compare: the report over them
+    "campaign_archive",  # test_report: a small campaign
+    "runs",              # test_cli_conventions: runs through the CLI
+    "exported",          # test_cli_conventions: exports of those runs
+    "designed",          # test_cli_conventions: design through the CLI
+    "calibrated",        # test_calibration: identify all on an emulated rig
+    "chain",             # test_identify: the ku -> eigen -> gain chain
+    "ku_cli",            # test_identify: identify ku through the CLI
+})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark ``slow`` every test that uses one of :data:`SLOW_FIXTURES`."""
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
 
 @pytest.fixture(scope="session")
 def cfg():

@@ -49,6 +49,7 @@ def _archive_one(root, cfg, ctrl, protocol="tracking", f=1.0, rep=1):
     return a, plan, s
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_round_trip(tmp_path, short_cfg, short_ctrls):
     a, plan, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["fo"])
     df = a.samples(s.run_id)
@@ -264,6 +265,7 @@ def _read_only_command(root: Path, args: list[str]) -> list[str] | None:
     return ["unshare", "-rm", "sh", "-c", script]
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_read_only_archive_one_line_exit_2(tmp_path):
     ro = tmp_path / "arch"
     open_archive(ro, create=True)

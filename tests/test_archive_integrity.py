@@ -78,6 +78,7 @@ def _flip_in_data(path: Path) -> None:
 # ---------------------------------------------------------------------------- 1. outputs never land in the archive
 @pytest.mark.parametrize("where", ["index/runs.parquet", "index/metrics.parquet", "index/new.parquet", "runs/RID.mcap",
                                    "runs/new.csv", "SAMPLES", "twomass-archive.json", ".lock", "index/../runs/x.csv"])
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_export_refuses_the_archives_own_files(A, where):
     rid = _run_ids(A)[0]
     if where == "SAMPLES":
@@ -111,6 +112,7 @@ def test_export_refuses_a_symlink_into_the_archive_and_allows_other_places(A, tm
 
 # ---------------------------------------------------------------------------- 2. a lost index is a problem, never garbage
 @pytest.mark.parametrize("how", ["rm-file", "rm-dir", "truncate", "empty"])
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_lost_or_damaged_index_fails_verify_and_gc_deletes_nothing(A, how):
     idx = A / "index" / "runs.parquet"
     if how == "rm-file":
@@ -159,6 +161,7 @@ def test_bit_flip_in_samples_parquet_is_found(A):
         a.samples(rid)
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_samples_that_differ_from_the_mcap_are_found_by_deep_verify(A):
     """A rewritten samples file with valid checksums passes the shallow check; --deep compares it with the MCAP."""
     a = open_archive(A)
@@ -198,6 +201,7 @@ def test_damaged_metrics_table_is_found(A, how):
         open_archive(A).read_table("metrics")
 
 
+@pytest.mark.slow  # measured >= 3 s on 2 cores; CI runs it
 def test_parquet_written_without_checksums_still_reads_and_verifies(A):
     """Archives written before page checksums stay readable."""
     a = open_archive(A)
@@ -219,6 +223,7 @@ def test_new_parquet_files_carry_page_checksums(A):
             pq.ParquetFile(f, page_checksum_verification=True).read()
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_index_edited_without_checksums_is_found_against_the_mcap_metadata(A):
     """An old-style index (no checksums) whose values changed: verify compares each row with its MCAP's metadata."""
     path = A / "index" / "runs.parquet"
@@ -232,6 +237,7 @@ def test_index_edited_without_checksums_is_found_against_the_mcap_metadata(A):
 
 # ---------------------------------------------------------------------------- 4. writing into a damaged archive
 @pytest.mark.parametrize("how", ["truncate", "empty", "rm-file"])
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_run_into_an_archive_with_a_damaged_index_refuses_before_simulating(A, tmp_path, how):
     idx = A / "index" / "runs.parquet"
     if how == "truncate":
@@ -322,6 +328,7 @@ def test_bad_imports_are_refused_before_anything_is_written(A, tmp_path, cli, ch
     assert not (tmp_path / "new-archive").exists()  # not even created
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_a_good_import_still_works(A, tmp_path, cli):
     csv = _good_csv(tmp_path / "m.csv")
     code, out, err = cli("archive", "import", csv, "--protocol", "tracking", "--controller", "fo", "--delay", "1",

@@ -104,6 +104,7 @@ def test_fit_plant_recovers_a_plant_from_a_simulated_record():
     assert abs(f.plant.k - 240.0) < 6 * f.k_std_N_m + 1e-9 and abs(f.plant.eta - 130.0) < 6 * f.eta_std_kg_s
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_fit_plant_refuses_what_it_cannot_explain():
     cfg = load_config()
     plan = eigen_plan(cfg)
@@ -146,6 +147,7 @@ def calibrated(tmp_path_factory):
     return {"root": root, "truth": truth, "out": out, "doc": json.loads(stdout)}
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_identify_all_recovers_the_rig(calibrated):
     d = calibrated["doc"]
     assert set(d) >= {"u_ss_coeffs", "k_m", "plant", "omega0_rad_s", "zeta", "validate", "out", "runs"}

@@ -18,6 +18,7 @@ def _not_blank(png) -> bool:
     return img.std() > 0.02
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_design_json_shape_and_files(cli, tmp_path):
     code, out, err = cli("design", "--out", tmp_path / "d", "--plots", tmp_path / "p", "--json")
     assert code == 0, err

@@ -86,6 +86,7 @@ def test_run_bad_input_one_line_exit_2(cli, small, tmp_path, args, words):
         assert open_archive(tmp_path / "a").runs().empty
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_bad_input_in_a_real_process(small, tmp_path):
     res = run_twomass("--config", small, "run", "tracking", "--delay", "-1", "--archive", tmp_path / "a")
     assert res.returncode == 2
@@ -124,6 +125,7 @@ def test_killed_campaign_resumes(small, tmp_path):
     assert len(doc["report"]["cells"]) == 36 and doc["report"]["missing"] == []
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_campaign_then_again_repeats_nothing(cli, small, tmp_path):
     code, out, err = cli("--config", small, "campaign", "--archive", tmp_path / "a", "--json")
     assert code == 0, err

@@ -115,6 +115,7 @@ def test_hinf_lands_near_the_paper(cfg, ctrls):
     assert an.syd.norm == pytest.approx(paper["syd_hinf_norm"], rel=0.10)
 
 
+@pytest.mark.slow  # measured >= 3 s on 2 cores; CI runs it
 def test_integrator_substitution_moves_one_pole_and_keeps_its_residue(cfg):
     d = design_hinf(cfg)
     K, Ki = d.K_full, d.K_integrator
@@ -130,6 +131,7 @@ def test_integrator_substitution_moves_one_pole_and_keeps_its_residue(cfg):
         assert b == pytest.approx(a, rel=3e-3)
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_hinf_design_is_not_fragile_to_the_regularisation(cfg):
     """The measurement-noise weight is a numerical device: a decade either way changes little."""
     from twomass.config import load_config
@@ -243,6 +245,7 @@ def test_no_gain_crossover_is_a_design_error_without_warnings(recwarn):
 
 
 @pytest.mark.parametrize("text", ["[plant]\nk = 1e300\n", "[plant]\nm = 1e-300\n", "[plant]\nk = 99999999999999999999999999\n"])
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_design_failure_is_one_line(tmp_path, text):
     from .conftest import assert_one_line_error, run_twomass
 

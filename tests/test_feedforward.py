@@ -57,6 +57,7 @@ def test_relative_degree_is_three(cfg):
     assert relative_degree(sm.A, sm.B, sm.C) == 3
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_feedforward_makes_the_model_follow_the_reference(cfg):
     """Drive the model (fine-grid ZOH in python-control) with u*: y follows r."""
     Ts = 2e-4

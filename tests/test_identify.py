@@ -191,6 +191,7 @@ def chain(request, tmp_path_factory):
             "gain": gain}
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_uss_recovered_within_2_percent_over_the_stroke(chain):
     ku = chain["ku"]
     assert _max_rel_error(ku.fit.coeffs, TRUE_USS) < 0.02
@@ -344,6 +345,7 @@ def ku_cli(tmp_path_factory):
     return {"root": root, "truth": truth, "doc": json.loads(out)}
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_ku_json(ku_cli):
     d = ku_cli["doc"]
     assert set(d) >= {"u_ss_coeffs", "ku_inv_mean", "points", "residual_rms_V", "u_ss_ci95", "run_ids", "out"}
@@ -485,6 +487,7 @@ def emulated_rig():
         yield cfg, emu.target
 
 
+@pytest.mark.slow  # measured >= 3 s on 2 cores; CI runs it
 def test_eigen_and_gain_through_the_rig_driver(emulated_rig, tmp_path):
     cfg, target = emulated_rig
     e = identify_eigen(cfg, driver="rig", target=target, archive=tmp_path)

@@ -55,6 +55,7 @@ def test_metrics_against_hand_computed_arrays():
     assert m.u_max_V == pytest.approx(3.0)  # |u_max| uses the absolute value
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_evaluate_is_idempotent_and_incremental(campaign_archive, tmp_path, small_cfg):
     a = _copy(campaign_archive, tmp_path)
     first = evaluate_archive(a)
@@ -174,6 +175,7 @@ def _not_blank(png) -> bool:
     return img.std() > 0.02
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_report_writes_every_file(campaign_archive, tmp_path, small_cfg, cli):
     a = _copy(campaign_archive, tmp_path)
     rep = build_report(small_cfg, a, tmp_path / "rep", compare_paper=True)
@@ -195,6 +197,7 @@ def test_report_writes_every_file(campaign_archive, tmp_path, small_cfg, cli):
     assert len(tab) == 36 and set(tab["mark"].dropna()) == {"best", "worst"}
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_report_json_shape(campaign_archive, tmp_path, cli):
     a = _copy(campaign_archive, tmp_path)
     f = tmp_path / "small.toml"
@@ -251,6 +254,7 @@ def test_evaluate_cli(campaign_archive, tmp_path, cli):
     assert code == 2 and err.startswith("error: no run")
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_report_draws_the_uss_fit_once_identified(tmp_path, small_cfg):
     from twomass.identify import identify_ku
 
@@ -263,6 +267,7 @@ def test_report_draws_the_uss_fit_once_identified(tmp_path, small_cfg):
     assert str(png) in rep.files and _not_blank(png)
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_run_missing_fills_exactly_the_missing_cells(campaign_archive, tmp_path, cli):
     a = _copy(campaign_archive, tmp_path)
     idx = a.index()
@@ -280,6 +285,7 @@ def test_run_missing_fills_exactly_the_missing_cells(campaign_archive, tmp_path,
     assert len(new) == 1 and after[after.run_id.isin(new)].iloc[0]["protocol"] == "disturbance"
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_measured_and_simulated_runs_are_overlaid(campaign_archive, tmp_path, small_cfg):
     """An imported measurement of an experiment is drawn as 'M.' beside the simulated 'S.' run."""
     from twomass.archive.exchange import export_run, import_measurement

@@ -72,6 +72,7 @@ def _expected(root, cfg, cell):
 
 
 # ------------------------------------------------------------------ the numbers
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_every_json_cell_has_the_compare_archive_beside_it(report, archives, small_cfg):
     _, doc, out, _ = report
     a, b = archives
@@ -220,6 +221,7 @@ def test_the_library_refuses_bad_compare_archives(archives, small_cfg, tmp_path)
 
 
 # ------------------------------------------------------------------ the command line
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_missing_compare_archive_is_one_line_and_exit_2(archives, tmp_path):
     a, _ = archives
     before = _digests(a, "index")
@@ -232,6 +234,7 @@ def test_cli_missing_compare_archive_is_one_line_and_exit_2(archives, tmp_path):
     assert _digests(a, "index") == before  # nothing archived was touched
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_refuses_a_non_archive_the_same_archive_and_an_output_inside_it(archives, tmp_path, cli):
     a, b = archives
     plain = tmp_path / "plain"

@@ -220,6 +220,7 @@ def test_unreachable_target_is_an_aborted_run(tmp_path, short_cfg, plan):
     assert arch.runs().iloc[-1]["status"] == "aborted"
 
 
+@pytest.mark.slow  # measured >= 3 s on 2 cores; CI runs it
 def test_cli_unreachable_target_one_line_exit_2_nothing_archived(tmp_path, cli):
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
@@ -323,6 +324,7 @@ def test_host_silence_applies_the_safe_output_and_aborts(short_cfg, plan):
         assert emu.emulator.output_V == 1.5
 
 
+@pytest.mark.slow  # measured >= 3 s on 2 cores; CI runs it
 def test_heartbeats_keep_a_paced_run_alive(short_cfg, plan):
     cfg = load_config(overrides={**SHORT, "link": {"silence_timeout_s": 0.5}})
     with start_emulator(cfg, realtime=True) as emu:
@@ -505,6 +507,7 @@ def _twomass(*args, timeout: float = 120) -> subprocess.CompletedProcess:
                           timeout=timeout, env=_env(), cwd=ROOT)
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_run_against_a_faulty_emulator_process(tmp_path):
     toml = _short_toml(tmp_path)
     with Serve("--fault", "drop-after=3000") as srv:
@@ -526,6 +529,7 @@ def test_cli_run_against_a_faulty_emulator_process(tmp_path):
     assert runs["samples"].iloc[0] == 3000 and "connection closed by the target" in runs["reason"].iloc[0]
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_ctrl_c_aborts_the_target_and_archives(tmp_path, short_cfg):
     toml = _short_toml(tmp_path)
     with start_emulator(short_cfg, realtime=True) as emu:

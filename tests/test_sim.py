@@ -210,6 +210,7 @@ def test_session_reports_progress_in_blocks(cfg, ctrls):
     assert not s.done
 
 
+@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_kernel_runs_from_a_read_only_install(tmp_path):
     """numba's cache falls back to a user directory when the package directory is not writable."""
     import os
