@@ -7,14 +7,13 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from .common import Command, console, emit_json, fmt, say, stdout_is_terminal
+from .common import ARCHIVE_OPT, Command, console, emit_json, fmt, say, stdout_is_terminal
 
 if TYPE_CHECKING:
     from ..archive import Archive
 
 app = typer.Typer(no_args_is_help=True)
 
-ARCHIVE_OPT = typer.Option(None, "--archive", metavar="DIR", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
 JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON.")
 LIST_COLUMNS = ("run_id", "protocol", "controller", "delay", "rep", "seed", "driver", "status", "samples")
 

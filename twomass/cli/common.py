@@ -37,6 +37,13 @@ __all__ = [
 ]
 
 
+ARCHIVE_HELP = "Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive)."
+ARCHIVE_OPT = typer.Option(None, "--archive", metavar="DIR", help=ARCHIVE_HELP)
+DRIVER_OPT = typer.Option("sim", "--driver", metavar="NAME", help="sim (the twin of [sim], [sim.plant]) or rig.")
+TARGET_OPT = typer.Option(None, "--target", metavar="HOST:PORT", help="The real-time target (driver rig).")
+"""The options several commands share, declared once."""
+
+
 class Command(TyperCommand):
     """A command whose help reads as usual on Unix: ``twomass run [OPTIONS] PROTOCOL``.
 

@@ -7,16 +7,13 @@ from typing import Any
 
 import typer
 
-from .common import Command, config, console, emit_json, fmt, say
+from .common import ARCHIVE_OPT, DRIVER_OPT, TARGET_OPT, Command, config, console, emit_json, fmt, say
 from .common import progress as _progress
 
 app = typer.Typer(no_args_is_help=True)
 
 DEFAULT_OUT = Path("twomass-identified.toml")
 
-DRIVER_OPT = typer.Option("sim", "--driver", metavar="NAME", help="sim (the twin of [sim], [sim.plant]) or rig.")
-TARGET_OPT = typer.Option(None, "--target", metavar="HOST:PORT", help="The real-time target (driver rig).")
-ARCHIVE_OPT = typer.Option(None, "--archive", metavar="DIR", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
 JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON.")
 PLOTS_OPT = typer.Option(None, "--plots", metavar="DIR", help="Write the figure (PNG and PDF) into this directory.")
 GRID_OPT = typer.Option(None, "--grid", metavar="START:STOP:STEP", help="ku reference grid in mm (default [identify] ku_grid_mm).")

@@ -7,12 +7,11 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from .common import Command, config, console, emit_json, say
+from .common import ARCHIVE_HELP, Command, config, console, emit_json, say
 
 if TYPE_CHECKING:
     from ..report.build import Report
 
-ARCHIVE_HELP = "Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive)."
 
 
 def print_report(rep: Report) -> None:

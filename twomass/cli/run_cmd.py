@@ -8,16 +8,13 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from .common import Command, config, emit_json, fmt, progress, result_line, split_list
+from .common import ARCHIVE_OPT, DRIVER_OPT, TARGET_OPT, Command, config, emit_json, fmt, progress, result_line, split_list
 
 if TYPE_CHECKING:  # the engine imports the control toolbox: only when a command runs
     from ..archive import Archive
     from ..config import Config
     from ..engine import RunResult
 
-ARCHIVE_OPT = typer.Option(None, "--archive", metavar="DIR", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")
-DRIVER_OPT = typer.Option("sim", "--driver", metavar="NAME", help="sim or rig.")
-TARGET_OPT = typer.Option(None, "--target", metavar="HOST:PORT", help="The real-time target (driver rig).")
 
 
 def _line(r: RunResult) -> str:
