@@ -14,6 +14,17 @@ from twomass.design import build_controller
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# A short protocol (one repetition, 3-4 s runs) for tests that run through the CLI.
+SMALL_TOML = """
+[protocol]
+repetitions = 1
+[protocol.tracking]
+horizon_s = 3.0
+[protocol.disturbance]
+start_s = 1.0
+horizon_s = 3.0
+"""
+
 # Module fixtures that run campaigns or identification chains (10-25 s each on 2 cores): every
 # test that uses one is slow, whatever it does itself, so the default run stays under 90 s.
 # CI runs them all (-m "slow or not slow").

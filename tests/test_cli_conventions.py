@@ -32,15 +32,7 @@ import pytest
 
 from twomass.archive import open_archive
 
-SMALL_TOML = """
-[protocol]
-repetitions = 1
-[protocol.tracking]
-horizon_s = 3.0
-[protocol.disturbance]
-start_s = 1.0
-horizon_s = 3.0
-"""
+from .conftest import SMALL_TOML
 
 GAIN_TOML = """
 [identify]

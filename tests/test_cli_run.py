@@ -12,17 +12,7 @@ import pytest
 
 from twomass.archive import open_archive
 
-from .conftest import assert_one_line_error, run_twomass
-
-SMALL_TOML = """
-[protocol]
-repetitions = 1
-[protocol.tracking]
-horizon_s = 3.0
-[protocol.disturbance]
-start_s = 1.0
-horizon_s = 3.0
-"""
+from .conftest import SMALL_TOML, assert_one_line_error, run_twomass
 
 
 @pytest.fixture()
