@@ -531,7 +531,10 @@ def test_cli_run_against_a_faulty_emulator_process(tmp_path):
 
 @pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_ctrl_c_aborts_the_target_and_archives(tmp_path, short_cfg):
-    toml = _short_toml(tmp_path)
+    # a 31 s run (155 000 samples), interrupted 0.4 s in: on a loaded machine the run must not end
+    # on its own before this process gets to send the signal
+    toml = tmp_path / "long.toml"
+    toml.write_text("[protocol.tracking]\nhorizon_s = 30.0\n[link]\nreply_timeout_s = 0.5\n")
     with start_emulator(short_cfg, realtime=True) as emu:
         proc = subprocess.Popen([sys.executable, "-m", "twomass", "--config", str(toml), "run", "tracking", "--controller", "fo",
                                  "--delay", "1", "--reps", "1", "--driver", "rig", "--target", emu.target,
@@ -542,6 +545,7 @@ def test_cli_ctrl_c_aborts_the_target_and_archives(tmp_path, short_cfg):
             while emu.emulator.live.get("k", 0) < 2000 and time.monotonic() < end and proc.poll() is None:
                 time.sleep(0.02)
             assert emu.emulator.live.get("k", 0) >= 2000, "the run never started"
+            assert proc.poll() is None, "the host ended before it was interrupted"
             proc.send_signal(signal.SIGINT)
             _out, err = proc.communicate(timeout=30)
         finally:
@@ -556,7 +560,7 @@ def test_cli_ctrl_c_aborts_the_target_and_archives(tmp_path, short_cfg):
         assert rec.cause == "host_abort" and "interrupted" in rec.reason and rec.safe_output
     runs = open_archive(tmp_path / "arch").runs()
     assert list(runs["status"]) == ["aborted"] and "interrupted" in runs["reason"].iloc[0]
-    assert 0 < runs["samples"].iloc[0] < 15000
+    assert 0 < runs["samples"].iloc[0] < 155_000
 
 
 def test_cli_ping(cli, emu):
