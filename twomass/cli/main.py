@@ -58,12 +58,14 @@ def _register() -> None:
         report_cmd,
         rig_cmd,
         run_cmd,
+        sweep_cmd,
     )
 
     design_cmd.register(app)
     run_cmd.register(app)
     bench_cmd.register(app)
     report_cmd.register(app)
+    sweep_cmd.register(app)
     app.add_typer(archive_cmd.app, name="archive", help="List, show, verify, export, import and clean up archived runs.")
     app.add_typer(identify_cmd.app, name="identify", help="Identify k_u, the eigenfrequency, k_m; validate the model.")
     app.add_typer(rig_cmd.app, name="rig", help="The real-time target: its emulator and a connectivity check.")

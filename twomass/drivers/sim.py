@@ -26,7 +26,7 @@ from ..status import RunStatus
 from .base import RunEnd, SampleBatch
 from .kernel import STATUS_WATCHDOG, pack_params, step_block
 
-__all__ = ["SimDriver", "SimSession", "Twin", "twin_from_config", "zoh"]
+__all__ = ["SimDriver", "SimSession", "Twin", "controller_matrices", "kernel_params", "noise_generator", "twin_from_config", "zoh"]
 
 
 def zoh(A: np.ndarray, B: np.ndarray, Ts_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -63,6 +63,38 @@ def twin_from_config(cfg: Config) -> Twin:
     return Twin(plant=cfg.sim_plant, sim=cfg.sim, x1_min_m=cfg.rig.x1_min_m, x1_max_m=cfg.rig.x1_max_m)
 
 
+
+def controller_matrices(plan: ExperimentPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The plan's discrete controller ``(A, B, C, D)`` as contiguous float arrays (empty for open loop)."""
+    ctrl = plan.controller
+    if ctrl is None:
+        return np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), np.zeros((1, 2))
+    A, B, C, D = (np.ascontiguousarray(M, dtype=float) for M in (ctrl.A, ctrl.B, ctrl.C, ctrl.D))
+    return A, B, C, D
+
+
+def noise_generator(seed: int) -> np.random.Generator:
+    """The generator of a run's sensor noise: ``noise[k] = std * z[k]`` with ``z`` its standard normals in order."""
+    return np.random.default_rng([int(seed), 0x5E750])
+
+
+def kernel_params(plan: ExperimentPlan, twin: Twin) -> np.ndarray:
+    """The kernel's packed scalars (:data:`~twomass.drivers.kernel.PARAM_NAMES`) for ``plan`` on ``twin``."""
+    sm = model.state_matrices(twin.plant)
+    c = twin.sim.u_ss_coeffs
+    return pack_params(
+        u_bias_V=plan.u_bias_V, u_gain=plan.u_gain,
+        jit_amp_V=plan.jitter_amplitude_V, jit_w_rad_s=plan.jitter_freq_rad_s, jit_phase_rad=plan.jitter_phase_rad,
+        Ts_s=plan.Ts_s, u_min_V=plan.limits.u_min_V, u_max_V=plan.limits.u_max_V,
+        y_min_m=plan.limits.y_min_m, y_max_m=plan.limits.y_max_m,
+        x1_min_m=twin.x1_min_m, x1_max_m=twin.x1_max_m,
+        c0=c[0], c1=c[1], c2=c[2], km_ud_V=twin.sim.k_m * twin.u_d_V,
+        F_static_N=twin.sim.static_friction_N, F_coulomb_N=twin.sim.coulomb_friction_N,
+        v_stick_m_s=twin.sim.stick_velocity_m_s, mass_m_kg=twin.plant.m,
+        a10=sm.A[1, 0], a11=sm.A[1, 1], a12=sm.A[1, 2], a13=sm.A[1, 3], b1=sm.B[1, 0],
+    )
+
+
 class SimSession:
     """One plan on the twin, steppable in blocks; the arrays hold everything recorded so far."""
 
@@ -71,34 +103,14 @@ class SimSession:
         n = plan.n_samples
         Ts = plan.Ts_s
         self.Ap, self.Bp, self.Ep = twin.discretize(Ts)
-        sm = model.state_matrices(twin.plant)
-        ctrl = plan.controller
-        if ctrl is None:
-            self.Ac = np.zeros((0, 0))
-            self.Bc = np.zeros((0, 2))
-            self.Cc = np.zeros((1, 0))
-            self.Dc = np.zeros((1, 2))
-        else:
-            self.Ac, self.Bc, self.Cc, self.Dc = (np.ascontiguousarray(M, dtype=float) for M in (ctrl.A, ctrl.B, ctrl.C, ctrl.D))
+        self.Ac, self.Bc, self.Cc, self.Dc = controller_matrices(plan)
         self.xc = np.array(plan.controller_x0, dtype=float).copy()
         self.xp = np.array(plan.x0, dtype=float)
         self.nd = plan.delay_samples
         self.dbuf = np.full(self.nd + 1, plan.u_hold_V)
         std = twin.sim.sensor_noise_std_m
-        rng = np.random.default_rng([plan.seed, 0x5E750])
-        self.noise = rng.normal(0.0, std, n) if std > 0 else np.zeros(n)
-        c = twin.sim.u_ss_coeffs
-        self.par = pack_params(
-            u_bias_V=plan.u_bias_V, u_gain=plan.u_gain,
-            jit_amp_V=plan.jitter_amplitude_V, jit_w_rad_s=plan.jitter_freq_rad_s, jit_phase_rad=plan.jitter_phase_rad,
-            Ts_s=Ts, u_min_V=plan.limits.u_min_V, u_max_V=plan.limits.u_max_V,
-            y_min_m=plan.limits.y_min_m, y_max_m=plan.limits.y_max_m,
-            x1_min_m=twin.x1_min_m, x1_max_m=twin.x1_max_m,
-            c0=c[0], c1=c[1], c2=c[2], km_ud_V=twin.sim.k_m * twin.u_d_V,
-            F_static_N=twin.sim.static_friction_N, F_coulomb_N=twin.sim.coulomb_friction_N,
-            v_stick_m_s=twin.sim.stick_velocity_m_s, mass_m_kg=twin.plant.m,
-            a10=sm.A[1, 0], a11=sm.A[1, 1], a12=sm.A[1, 2], a13=sm.A[1, 3], b1=sm.B[1, 0],
-        )
+        self.noise = noise_generator(plan.seed).normal(0.0, std, n) if std > 0 else np.zeros(n)
+        self.par = kernel_params(plan, twin)
         self.y = np.zeros(n)
         self.u = np.zeros(n)
         self.x1 = np.zeros(n)

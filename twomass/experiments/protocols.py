@@ -22,6 +22,7 @@ __all__ = [
     "check_delay_factor",
     "check_repetitions",
     "check_seeds",
+    "at_delay",
     "disturbance_plan",
     "limits_from",
     "max_disturbance_amplitude",
@@ -147,6 +148,20 @@ def tracking_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition
             "feedforward_lead_s": tau_n if ctrl.flatness_feedforward else 0.0}
     return _plan(cfg, "tracking", ctrl.name, disc, delay_factor, r, u_ff, np.zeros_like(t), x0,
                  (tp.start_s, tp.start_s + tp.horizon_s), seed, repetition, info)
+
+
+def at_delay(cfg: Config, plan: ExperimentPlan, delay_factor: float) -> ExperimentPlan:
+    """The same tracking or disturbance plan at another delay factor ``tau / tau_n``.
+
+    In these plans the delay enters only as ``delay_factor`` and ``tau_s`` (the
+    feedforward leads by ``tau_n``, not by ``tau``; the disturbance's saturation
+    check is the one other use, and it is not repeated here), so this equals
+    building the plan anew at ``delay_factor`` without that check.
+    """
+    if plan.protocol not in PROTOCOLS:
+        raise InputError(f"at_delay: only {', '.join(PROTOCOLS)} plans, got '{plan.protocol}'")
+    f = check_delay_factor(delay_factor, cfg, plan.n_samples * cfg.rig.Ts_s)
+    return replace(plan, delay_factor=f, tau_s=f * model.nominal_delay(cfg.plant))
 
 
 def predict_disturbance_peaks(cfg: Config, ctrl: Controller, d_segment_V: np.ndarray, tau_s: float) -> dict[str, float]:
