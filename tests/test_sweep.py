@@ -103,7 +103,7 @@ def test_spec_problems_found_with_the_configuration(cli, tmp_path, short_cfg):
     assert "gives k =" in err and "must be > 0" in err
 
 
-def test_unreachable_scheduler_is_one_line_exit_2(tmp_path, short_cfg):
+def test_unreachable_scheduler_is_one_line_exit_2(cli, tmp_path, short_cfg):
     port = _free_port()
     p = tmp_path / "spec.toml"
     p.write_text(spec_text())
@@ -114,9 +114,9 @@ def test_unreachable_scheduler_is_one_line_exit_2(tmp_path, short_cfg):
     assert_one_line_error(r.stderr)
     assert "cannot reach the Dask scheduler" in r.stderr
     assert time.monotonic() - t0 < 60
-    r = run_twomass("sweep", p, "--scheduler", "nonsense", timeout=60, env={"PYTHONPATH": str(ROOT)})
-    assert r.returncode == 2 and "--scheduler takes tcp://HOST:PORT" in r.stderr
-    assert_one_line_error(r.stderr)
+    code, _, err = cli("--config", short_cfg[1], "sweep", p, "--archive", tmp_path / "a", "--scheduler", "nonsense")
+    assert code == 2 and "--scheduler takes tcp://HOST:PORT" in err
+    assert_one_line_error(err)
 
 
 # ----------------------------------------------------------------------------- points

@@ -57,7 +57,7 @@ class Point:
 
 def sweep_points(spec: SweepSpec) -> list[Point]:
     """Every point of ``spec`` in order: protocols x controllers x delay factors x draws."""
-    out = []
+    out: list[Point] = []
     for proto in spec.protocols:
         for ctrl in spec.controllers:
             for f in spec.delay_factors:

@@ -35,7 +35,8 @@ def summary_table(points: pd.DataFrame) -> pd.DataFrame:
     for (proto, ctrl, f), g in points.groupby(["protocol", "controller", "delay_factor"], sort=True):
         er, em = g["e_rms_mm"].to_numpy(), g["e_max_mm"].to_numpy()
         rows.append({
-            "protocol": proto, "controller": ctrl, "delay_factor": float(f), "draws": len(g),
+            "protocol": proto, "controller": ctrl, "delay_factor": float(f),  # type: ignore[arg-type]  # a float column
+            "draws": len(g),
             "stable": int(g["stable"].sum()), "stable_share": float(g["stable"].mean()),
             "p_unstable": float(1.0 - g["stable"].mean()), "watchdog": int((g["status"] == "watchdog").sum()),
             "e_rms_p5_mm": float(np.nanpercentile(er, 5)), "e_rms_median_mm": float(np.nanmedian(er)),
@@ -57,6 +58,7 @@ def boundaries(summary: pd.DataFrame) -> dict[str, dict[str, dict[str, Any]]]:
         g = g.sort_values("delay_factor")
         ok = (g["stable_share"] >= STABLE_SHARE - 1e-12).to_numpy()
         f = g["delay_factor"].to_numpy()
+        entry: dict[str, Any]
         if not ok[0]:
             entry = {"boundary": None, "censored": "below"}
         elif ok.all():
@@ -123,7 +125,11 @@ def _save(fig: Any, stem: Path) -> list[Path]:
     files = []
     for ext in ("png", "pdf"):
         path = stem.with_suffix("." + ext)
-        atomic_write(path, lambda p, e=ext: fig.savefig(p, format=e, dpi=130))
+
+        def write(p: Path, e: str = ext) -> None:
+            fig.savefig(p, format=e, dpi=130)
+
+        atomic_write(path, write)
         files.append(path)
     return files
 
