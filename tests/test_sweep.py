@@ -185,7 +185,7 @@ def test_lanes_reproduce_the_sim_driver(short_cfg, fo):
         n = plans[0].n_samples
         w = 5000
         st = run_lanes(plans[0], twins, seeds, (n - 2 * w, n - w, n), disturbances=[p.d_V for p in plans])
-        for b, (tw, plan) in enumerate(zip(twins, plans)):
+        for b, (tw, plan) in enumerate(zip(twins, plans, strict=True)):
             s = SimSession(plan, tw)
             s.step(n)
             m = run_metrics(np.arange(s.k) * plan.Ts_s, plan.r_m[:s.k], s.y[:s.k], s.u[:s.k], plan.eval_start_s, plan.eval_stop_s)

@@ -153,7 +153,7 @@ def step_lanes(k0, k1, alive, kend, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc
             v = u_bias + u_gain * (u[b] + ufk)
             if jit_amp != 0.0:
                 v = v + jk
-            u[b] = u_lo if v < u_lo else (u_hi if v > u_hi else v)  # noqa: FURB136 - step_block's clamp, NaN included
+            u[b] = u_lo if v < u_lo else (u_hi if v > u_hi else v)
         # --- what the run records at sample k, then the stroke watchdog (branch-free per lane: selects)
         if e_lo <= k < e_hi:
             for b in range(B):
@@ -193,7 +193,7 @@ def step_lanes(k0, k1, alive, kend, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc
             dbuf[w, b] = u[b]
         for b in range(B):
             v = dbuf[rd, b] + dch[c, b]
-            v = u_lo if v < u_lo else (u_hi if v > u_hi else v)  # noqa: FURB136 - as step_block
+            v = u_lo if v < u_lo else (u_hi if v > u_hi else v)
             xa = xp[0, b]
             us = c0[b] + xa * (c1[b] + c2[b] * xa)
             ueff[b] = km_ud[b] * (v / us - 1.0)
@@ -334,7 +334,7 @@ def run_lanes(plan: ExperimentPlan, twins: Sequence[Twin], seeds: Sequence[int],
     alive = np.ones(B, dtype=np.bool_)
     kend = np.full(B, n, dtype=np.int64)
     st = np.zeros((_NS, B))
-    rngs = [noise_generator(s) if sd > 0 else None for s, sd in zip(seeds, std)]
+    rngs = [noise_generator(s) if sd > 0 else None for s, sd in zip(seeds, std, strict=True)]
     CH = min(CHUNK_SAMPLES, max(n, 1))
     zch = np.zeros((CH, B))   # sample-major for the kernel (lanes contiguous) ...
     dch = np.zeros((CH, B))

@@ -18,11 +18,11 @@ from .signals import bandlimited_noise, transition
 
 __all__ = [
     "PROTOCOLS",
+    "at_delay",
     "campaign_plans",
     "check_delay_factor",
     "check_repetitions",
     "check_seeds",
-    "at_delay",
     "disturbance_plan",
     "limits_from",
     "max_disturbance_amplitude",

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..config import Config
 from .spec import SweepSpec, parse_spec
+import contextlib
 
 __all__ = ["LABELS", "bench_spec", "sweep_bench"]
 
@@ -83,10 +84,8 @@ class _MemorySampler:
                 own = self._proc.memory_info().rss / 2**20
                 kids = []
                 for c in self._proc.children(recursive=True):
-                    try:
+                    with contextlib.suppress(psutil.Error):
                         kids.append(c.memory_info().rss / 2**20)
-                    except psutil.Error:
-                        pass
             except psutil.Error:
                 continue
             self.client_mb = max(self.client_mb, own)

@@ -278,7 +278,7 @@ def _check_workers(cl: Cluster) -> None:
     want = _worker_identity()
     try:
         ids = cl.client.run(_worker_identity)
-    except Exception as exc:  # noqa: BLE001 - a worker that cannot import twomass
+    except Exception as exc:
         cl.close()
         raise DriverError(f"the Dask workers at {cl.address} cannot run twomass ({type(exc).__name__}: {str(exc)[:200]})") from None
     for addr, got in ids.items():
@@ -392,7 +392,7 @@ def _execute(cl: Cluster, spec: SweepSpec, store: SweepStore, jobs: Sequence[Bat
                     out = fut.result()
                 except TwomassError:
                     raise
-                except Exception as exc:  # noqa: BLE001 - a worker's exception (or KilledWorker) ends the sweep in one line
+                except Exception as exc:
                     raise DriverError(f"sweep task {job.batch.batch_id} failed: {type(exc).__name__}: "
                                       f"{' '.join(str(exc).split())[:300]}; {stored} of {total} points are stored") from None
                 store.write_chunk(out["batch_id"], out["columns"])

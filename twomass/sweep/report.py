@@ -54,8 +54,8 @@ def boundaries(summary: pd.DataFrame) -> dict[str, dict[str, dict[str, Any]]]:
     ``"below"``: already the smallest factor is not.
     """
     out: dict[str, dict[str, dict[str, Any]]] = {}
-    for (proto, ctrl), g in summary.groupby(["protocol", "controller"], sort=False):
-        g = g.sort_values("delay_factor")
+    for (proto, ctrl), group in summary.groupby(["protocol", "controller"], sort=False):
+        g = group.sort_values("delay_factor")
         ok = (g["stable_share"] >= STABLE_SHARE - 1e-12).to_numpy()
         f = g["delay_factor"].to_numpy()
         entry: dict[str, Any]
@@ -80,13 +80,13 @@ def _figures(summary: pd.DataFrame, bounds: Mapping[str, Any], linear: Mapping[s
     files: list[Path] = []
     for proto, gp in summary.groupby("protocol", sort=False):
         fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-        for ctrl, g in gp.groupby("controller", sort=False):
-            g = g.sort_values("delay_factor")
-            c = colors.get(str(ctrl), None)
-            for ax, m in zip(axes, ("e_rms", "e_max")):
+        for ctrl, group in gp.groupby("controller", sort=False):
+            g = group.sort_values("delay_factor")
+            c = colors.get(str(ctrl))
+            for ax, m in zip(axes, ("e_rms", "e_max"), strict=True):
                 ax.fill_between(g["delay_factor"], g[f"{m}_p5_mm"], g[f"{m}_p95_mm"], color=c, alpha=0.2, lw=0)
                 ax.plot(g["delay_factor"], g[f"{m}_median_mm"], color=c, label=f"{labels.get(str(ctrl), ctrl)} median, 5-95 %")
-        for ax, title in zip(axes, ("e_RMS [mm]", "|e_max| [mm]")):
+        for ax, title in zip(axes, ("e_RMS [mm]", "|e_max| [mm]"), strict=True):
             ax.set_xlabel("delay factor tau / tau_n")
             ax.set_ylabel(title)
             ax.set_yscale("log")
@@ -96,9 +96,9 @@ def _figures(summary: pd.DataFrame, bounds: Mapping[str, Any], linear: Mapping[s
         files += _save(fig, out / f"{proto}_errors")
         plt.close(fig)
         fig, ax = plt.subplots(figsize=(6.5, 4), constrained_layout=True)
-        for ctrl, g in gp.groupby("controller", sort=False):
-            g = g.sort_values("delay_factor")
-            c = colors.get(str(ctrl), None)
+        for ctrl, group in gp.groupby("controller", sort=False):
+            g = group.sort_values("delay_factor")
+            c = colors.get(str(ctrl))
             ax.plot(g["delay_factor"], g["p_unstable"], "o-", ms=3, color=c, label=f"{labels.get(str(ctrl), ctrl)}")
             b = bounds[str(proto)][str(ctrl)]["boundary"]
             if b is not None:

@@ -256,7 +256,7 @@ def _verdict(v: Any) -> VerdictCriterion:
     crit = VerdictCriterion(**kw)
     if not crit.window_s > 0:
         raise _err(where + ".window_s", f"must be > 0, got {crit.window_s:g}")
-    if not 0 < crit.decay_ratio:
+    if not crit.decay_ratio > 0:
         raise _err(where + ".decay_ratio", f"must be > 0, got {crit.decay_ratio:g}")
     if not crit.floor_mm >= 0:
         raise _err(where + ".floor_mm", f"must be >= 0, got {crit.floor_mm:g}")
