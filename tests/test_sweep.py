@@ -3,6 +3,7 @@ and real Dask clusters (``dask scheduler`` + ``dask worker`` processes) with the
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -444,10 +445,8 @@ def test_sigkilled_sweep_runs_only_the_missing_points_again(tmp_path, short_cfg)
         os.kill(proc.pid, signal.SIGKILL)  # the sweep command only
         proc.wait(timeout=30)
     finally:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)  # and the embedded cluster's processes it leaves behind
-        except ProcessLookupError:
-            pass
     stored = sum(len(pd.read_parquet(p)) for p in chunks.glob("*.parquet"))
     assert 0 < stored < 144
     res = _sweep(tmp_path, spec, archive, "--workers", "2", cfg=cfgp)

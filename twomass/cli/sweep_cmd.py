@@ -3,56 +3,62 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import typer
 
-from .common import config, console, emit_json, err_console, fmt, progress
+from .common import ARCHIVE_OPT, Command, config, emit_json, fmt, progress, say
 
 
 def _print(res: dict[str, Any]) -> None:
-    con = console()
-    con.print(f"sweep {res['sweep']}: {res['points']} points ({res['ran']} run now, {res['skipped']} already stored), "
-              f"{res['complete']} complete, {res['stable']} stable", highlight=False)
+    """The sweep's result as plain lines on stdout."""
+    say(f"sweep {res['sweep']}: {res['points']} points ({res['ran']} run now, {res['skipped']} already stored), "
+              f"{res['complete']} complete, {res['stable']} stable")
     for proto, per in res["boundaries"].items():
         for ctrl, b in per.items():
             lin = res["linear_boundary"].get(ctrl)
             tw = res["linear_boundary_twin"].get(ctrl, {}).get(proto)
             cens = {"above": " (every grid point stable)", "below": " (already the smallest factor fails)"}.get(b["censored"] or "", "")
-            con.print(f"  {proto:<11} {ctrl:<4} boundary {fmt(b['boundary'])}{cens}   linear: design model {fmt(lin)}, "
-                      f"twin at set point {fmt(tw)}", highlight=False)
+            say(f"  {proto:<11} {ctrl:<4} boundary {fmt(b['boundary'])}{cens}   linear: design model {fmt(lin)}, "
+                f"twin at set point {fmt(tw)}")
     for k in res["kept"]:
-        con.print(f"  kept {k['key']} as run {k['run_id']} ({k['status']}, e_RMS {fmt(k['e_rms_mm_run'])} mm)", highlight=False)
-    con.print(f"  results and report in {res['directory']}", highlight=False)
+        say(f"  kept {k['key']} as run {k['run_id']} ({k['status']}, e_RMS {fmt(k['e_rms_mm_run'])} mm)")
+    say(f"  results and report in {res['directory']}")
 
 
 def _bench(points: int, as_json: bool) -> None:
+    """Run the sweep benchmark; its numbers on stdout, its progress on stderr."""
     from ..sweep.bench import LABELS, sweep_bench
 
-    err = err_console()
-    res = sweep_bench(config(), points=points, progress=(None if as_json else lambda m: err.print(f"bench: {m} ...")))
+    def note(message: str) -> None:
+        say(f"bench: {message} ...", err=True)
+
+    res = sweep_bench(config(), points=points, progress=None if as_json else note)
     if as_json:
         emit_json(res)
         return
-    con = console()
     for key, label, unit in LABELS:
         v = res.get(key)
         if v is not None:
-            con.print(f"{label:<62} {v:>12.4g} {unit}", highlight=False)
+            say(f"{label:<62} {v:>12.4g} {unit}")
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("sweep")
+    """Add ``sweep`` to ``app``."""
+
+    @app.command("sweep", cls=Command)
     def sweep(
-        spec: Annotated[Path | None, typer.Argument(help="The sweep spec (TOML), see README.")] = None,
-        scheduler: Annotated[str | None, typer.Option("--scheduler", help="tcp://HOST:PORT of a Dask scheduler (default: an embedded cluster).")] = None,
-        workers: Annotated[int | None, typer.Option("--workers", help="Worker processes of the embedded cluster (default: one per core).")] = None,
-        archive: Annotated[Path | None, typer.Option("--archive", help="Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive).")] = None,
-        keep_samples: Annotated[int, typer.Option("--keep-samples", help="Archive the N worst runs per protocol and controller as ordinary runs.")] = 0,
-        batch_points: Annotated[int | None, typer.Option("--batch-points", help="Points per Dask task (default: about four tasks per worker, 16..512).")] = None,
-        bench: Annotated[bool, typer.Option("--bench", help="Instead: the sweep benchmark (a 10 000-run tracking sweep, 1 vs 2 workers, memory, storage).")] = False,
-        bench_points: Annotated[int, typer.Option("--bench-points", help="With --bench: points of the large sweep.")] = 10000,
-        as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+        spec: Path | None = typer.Argument(None, metavar="SPEC", help="The sweep spec (TOML), see README."),
+        scheduler: str | None = typer.Option(None, "--scheduler", metavar="tcp://HOST:PORT",
+                                             help="A Dask scheduler (default: an embedded cluster)."),
+        workers: int | None = typer.Option(None, "--workers", metavar="N", help="Worker processes of the embedded cluster (default: one per core)."),
+        archive: Path | None = ARCHIVE_OPT,
+        keep_samples: int = typer.Option(0, "--keep-samples", metavar="N", help="Archive the N worst runs per protocol and controller as ordinary runs."),
+        batch_points: int | None = typer.Option(None, "--batch-points", metavar="N",
+                                                help="Points per Dask task (default: about four tasks per worker, 16..512)."),
+        bench: bool = typer.Option(False, "--bench", help="Instead: the sweep benchmark (a 10 000-run tracking sweep, 1 vs 2 workers, memory, storage)."),
+        bench_points: int = typer.Option(10000, "--bench-points", metavar="N", help="With --bench: points of the large sweep."),
+        as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
     ) -> None:
         """Run a robustness sweep: the nominal controllers over a delay grid and Monte Carlo draws of the twin's truth.
 

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import tempfile
 import threading
@@ -24,7 +25,6 @@ import numpy as np
 
 from ..config import Config
 from .spec import SweepSpec, parse_spec
-import contextlib
 
 __all__ = ["LABELS", "bench_spec", "sweep_bench"]
 
