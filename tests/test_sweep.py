@@ -104,6 +104,7 @@ def test_spec_problems_found_with_the_configuration(cli, tmp_path, short_cfg):
     assert "gives k =" in err and "must be > 0" in err
 
 
+@pytest.mark.slow  # ~16 s: a real process waits out the connect timeout; CI runs it
 def test_unreachable_scheduler_is_one_line_exit_2(cli, tmp_path, short_cfg):
     port = _free_port()
     p = tmp_path / "spec.toml"
