@@ -59,21 +59,29 @@ def check_delays(cfg: Config) -> Config:
                               f"the {duration:g} s {shortest} run (protocol.{shortest}.start_s + horizon_s; tau_n = {tau_n:.4g} s)")
     return cfg
 
-def _read_toml(path: Path) -> dict[str, Any]:
+
+def read_toml(path: Path, what: str = "config") -> dict[str, Any]:
+    """The TOML file at ``path`` as a dict; ``what`` names it in the one-line error.
+
+    Raises
+    ------
+    ConfigError
+        A missing, unreadable, non-UTF-8 or malformed file.
+    """
     try:
         text = path.read_bytes()
     except FileNotFoundError:
-        raise ConfigError(f"config: file not found: {path}") from None
+        raise ConfigError(f"{what}: file not found: {path}") from None
     except IsADirectoryError:
-        raise ConfigError(f"config: is a directory, not a TOML file: {path}") from None
+        raise ConfigError(f"{what}: is a directory, not a TOML file: {path}") from None
     except OSError as exc:
-        raise ConfigError(f"config: cannot read {path}: {exc.strerror}") from None
+        raise ConfigError(f"{what}: cannot read {path}: {exc.strerror}") from None
     try:
         return tomllib.loads(text.decode("utf-8"))
     except UnicodeDecodeError:
-        raise ConfigError(f"config: {path} is not UTF-8 text") from None
+        raise ConfigError(f"{what}: {path} is not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config: malformed TOML in {path}: {exc}") from None
+        raise ConfigError(f"{what}: malformed TOML in {path}: {exc}") from None
 
 
 def _defaults() -> dict[str, Any]:
@@ -190,7 +198,7 @@ def load_config(paths: Iterable[str | Path] = (), overrides: Mapping[str, Any] |
     sources = []
     for given in paths:
         p = Path(given)
-        data = _merge(data, _read_toml(p))
+        data = _merge(data, read_toml(p))
         sources.append(str(p))
     if overrides:
         data = _merge(data, overrides)

@@ -29,12 +29,12 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ..config import MAX_SEED, Config, PlantParams, SimParams
+from ..config.load import read_toml
 from ..design import CONTROLLERS
 from ..errors import ConfigError
 from ..experiments import PROTOCOLS
@@ -313,18 +313,5 @@ def load_spec(path: str | Path) -> SweepSpec:
         A missing, unreadable or malformed file, or an invalid spec.
     """
     p = Path(path)
-    try:
-        text = p.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"sweep spec: file not found: {p}") from None
-    except IsADirectoryError:
-        raise ConfigError(f"sweep spec: is a directory, not a TOML file: {p}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"sweep spec: {p} is not UTF-8 text") from None
-    except OSError as exc:
-        raise ConfigError(f"sweep spec: cannot read {p}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"sweep spec: malformed TOML in {p}: {exc}") from None
+    data = read_toml(p, "sweep spec")
     return parse_spec(data, source=str(p))
