@@ -536,10 +536,14 @@ def test_cli_ctrl_c_aborts_the_target_and_archives(tmp_path, short_cfg):
     toml = tmp_path / "long.toml"
     toml.write_text("[protocol.tracking]\nhorizon_s = 30.0\n[link]\nreply_timeout_s = 0.5\n")
     with start_emulator(short_cfg, realtime=True) as emu:
+        # Ctrl-C as on a terminal: a shell's background job (how CI may run us) has SIGINT ignored, and a
+        # child inherits an ignored signal; a handled one is reset to the default in the child
+        old_sigint = signal.signal(signal.SIGINT, signal.default_int_handler)
         proc = subprocess.Popen([sys.executable, "-m", "twomass", "--config", str(toml), "run", "tracking", "--controller", "fo",
                                  "--delay", "1", "--reps", "1", "--driver", "rig", "--target", emu.target,
                                  "--archive", str(tmp_path / "arch")],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
+        signal.signal(signal.SIGINT, old_sigint)
         try:
             end = time.monotonic() + 60
             while emu.emulator.live.get("k", 0) < 2000 and time.monotonic() < end and proc.poll() is None:
