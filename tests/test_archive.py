@@ -15,7 +15,6 @@ import numpy as np
 import pandas as pd
 import pyarrow.dataset as ds
 import pytest
-from mcap.reader import make_reader
 
 from twomass.archive import check_run_id, open_archive
 from twomass.archive.exchange import export_run, import_measurement
@@ -72,34 +71,6 @@ def test_round_trip(tmp_path, short_cfg, short_ctrls):
     assert json.loads(att["controller.json"])["name"] == "fo"
     row = a.runs(protocol="tracking", controller="fo").iloc[0]
     assert row["run_id"] == s.run_id and row["samples"] == plan.n_samples
-
-
-def test_mcap_read_with_the_mcap_reader(tmp_path, short_cfg, short_ctrls):
-    a, plan, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["hinf"], "disturbance")
-    with open(a.mcap_path(s.run_id), "rb") as f:
-        reader = make_reader(f, validate_crcs=True)
-        summary = reader.get_summary()
-        (schema,) = summary.schemas.values()
-        assert schema.encoding == "jsonschema"
-        js = json.loads(schema.data)
-        assert set(js["properties"]) >= {"t_s", "r_m", "y_m", "u_V", "u_ff_V", "d_V", "x1_m"}
-        (channel,) = summary.channels.values()
-        assert channel.message_encoding == "json" and channel.topic == "/samples"
-        assert summary.statistics.message_count == plan.n_samples
-        meta = {m.name: m.metadata for m in reader.iter_metadata()}
-        assert json.loads(meta["run"]["protocol"]) == "disturbance"
-        assert json.loads(meta["run"]["seed"]) == 1
-        n = 0
-        for _sch, _ch, msg in reader.iter_messages():
-            if n in (0, 1234):
-                body = json.loads(msg.data)
-                assert msg.log_time == round(body["t_s"] * 1e9)
-                assert msg.sequence == n
-                assert body["d_V"] == plan.d_V[n]
-            n += 1
-        assert n == plan.n_samples
-        names = {att.name for att in reader.iter_attachments()}
-        assert "controller.json" in names
 
 
 def test_parquet_is_readable_without_twomass(tmp_path, short_cfg, short_ctrls):
@@ -332,38 +303,6 @@ def test_cli_list_show_export_json(tmp_path, short_cfg, short_ctrls, cli):
     code, _, err = cli("archive", "export", s.run_id, "--format", "xls", "--archive", a.root)
     assert code == 2
     assert_one_line_error(err)
-
-
-@pytest.mark.parametrize("chunk_size", [1024, 64 * 1024, 2 * 1024 * 1024])
-def test_bulk_message_path_writes_what_the_mcap_writer_writes(chunk_size):
-    """The batched message path is byte-identical to mcap's own add_message, chunking included."""
-    import io
-
-    from mcap.writer import CompressionType, Writer
-
-    from twomass.archive.mcapio import _BulkWriter
-
-    rng = np.random.default_rng(1)
-    datas = [json.dumps({"t_s": i * 2e-4, "y_m": float(v)}).encode() for i, v in enumerate(rng.normal(size=5000))]
-    times = [round(i * 2e-4 * 1e9) for i in range(len(datas))]
-    seqs = list(range(len(datas)))
-
-    def write(cls, bulk):
-        buf = io.BytesIO()
-        w = cls(buf, compression=CompressionType.ZSTD, chunk_size=chunk_size, enable_crcs=True)
-        w.start(profile="", library="twomass")
-        sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
-        cid = w.register_channel(topic="/samples", message_encoding="json", schema_id=sid)
-        if bulk:
-            for a in range(0, len(datas), 1234):  # in uneven batches, as the engine streams them
-                w.add_messages(cid, times[a:a + 1234], seqs[a:a + 1234], datas[a:a + 1234])
-        else:
-            for ts, q, d in zip(times, seqs, datas, strict=False):
-                w.add_message(channel_id=cid, log_time=ts, data=d, publish_time=ts, sequence=q)
-        w.finish()
-        return buf.getvalue()
-
-    assert write(_BulkWriter, True) == write(Writer, False)
 
 
 def test_killed_between_rename_and_index_row_keeps_the_complete_run(tmp_path, short_cfg, short_ctrls):

@@ -4,7 +4,9 @@
   loop written in plain C and compiled with the machine's C compiler (if any);
 * one 20 s run end to end (plan, simulation, archive), and its parts:
   archiving one run (MCAP + parquet) and reading its samples back;
-* the 36-run campaign end to end with archive writes (two processes);
+* the 36-run campaign as a cold ``twomass campaign`` process (runs, evaluation and
+  report; ``campaign_cold_s``) and the stored bytes per sample of its runs, MCAP and
+  parquet together (``bytes_per_sample``); the same campaign in this process;
 * ``archive list`` and ``report`` over an archive of 1000 runs;
 * peak memory.
 """
@@ -185,6 +187,30 @@ def _many_runs(root: Path, n: int, samples: int = 50) -> float:
     return time.perf_counter() - t0
 
 
+def _bytes_per_sample(archive, run_ids: Sequence[str] | None = None) -> float | None:
+    """Stored bytes per sample of the archive's runs (or of ``run_ids``): MCAP and samples parquet together."""
+    idx = archive.index()
+    if run_ids is not None:
+        idx = idx[idx["run_id"].isin(list(run_ids))]
+    n = int(idx["samples"].sum())
+    size = sum((archive.root / str(r["mcap"])).stat().st_size + (archive.root / str(r["samples_file"])).stat().st_size for _, r in idx.iterrows())
+    return size / n if n else None
+
+
+def _campaign_cold(cfg: Config, root: Path) -> dict:
+    """``twomass campaign`` as a new process (imports, designs, 36 runs on 2 workers, evaluation, report)
+    with this configuration: its wall time and the stored bytes per sample of its runs."""
+    cfg_file = root.with_suffix(".toml")
+    cfg_file.write_text(cfg.to_toml())
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "twomass", "--config", str(cfg_file), "campaign", "--archive", str(root), "--json"],
+                       capture_output=True, check=False)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        return {"campaign_cold_error": r.stderr.decode(errors="replace").strip().splitlines()[-1:]}
+    return {"campaign_cold_s": wall, "bytes_per_sample": _bytes_per_sample(open_archive(root))}
+
+
 def _rig_numbers(cfg: Config, realtime: bool) -> dict:
     """A 20 s tracking run over the link: in-process emulator (throughput) or, for ``realtime``, a
     separate ``twomass rig serve --realtime`` process (deadline misses, host load)."""
@@ -223,10 +249,11 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
         root = Path(td)
         say("one run")
         a = open_archive(root / "one", create=True)
+        hinf = build_controller(cfg, "hinf")  # designing is a stage of its own: a campaign designs once
         t0 = time.perf_counter()
-        p = tracking_plan(cfg, build_controller(cfg, "hinf"), 1.0, 1, 1)
+        p = tracking_plan(cfg, hinf, 1.0, 1, 1)
         s = execute(p, SimDriver(cfg), a, cfg)
-        out["run_s"] = time.perf_counter() - t0
+        out["run_end_to_end_s"] = out["run_s"] = time.perf_counter() - t0
         # archiving alone: the same samples once more through the writer
         df = a.samples(s.run_id)
         cols = {c: df[c].to_numpy() for c in df.columns}
@@ -236,18 +263,20 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
         out["archive_write_s"] = time.perf_counter() - t0
         out["archive_write_samples"] = len(df)
         out["samples_read_s"] = _best(lambda: a.samples(s.run_id), 5)
+        out["run_bytes_per_sample"] = _bytes_per_sample(a, [s.run_id])
         if not quick:
-            say("campaign")
+            say("campaign (a cold `twomass campaign` process)")
+            out.update(_campaign_cold(cfg, root / "campaign"))
             from .campaign import run_campaign
-
-            t0 = time.perf_counter()
-            res = run_campaign(cfg, open_archive(root / "campaign", create=True), workers=2)
-            out["campaign_s"] = time.perf_counter() - t0
-            out["campaign_runs"] = len(res)
             from .report.build import build_report
 
+            say("campaign (in this process)")
             t0 = time.perf_counter()
-            build_report(cfg, open_archive(root / "campaign"), root / "campaign-report")
+            res = run_campaign(cfg, open_archive(root / "campaign-lib", create=True), workers=2)
+            out["campaign_s"] = time.perf_counter() - t0
+            out["campaign_runs"] = len(res)
+            t0 = time.perf_counter()
+            build_report(cfg, open_archive(root / "campaign-lib"), root / "campaign-report")
             out["campaign_report_s"] = time.perf_counter() - t0
             say("1000 runs")
             out["fill_1000_runs_s"] = _many_runs(root / "many", 1000)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ from .drivers import Driver, Stoppable, make_driver
 from .errors import DriverError, RunAborted, TwomassError
 from .evaluate.metrics import run_metrics
 from .experiments.plan import ExperimentPlan
+from .record import RunObserver, log_times_ns
 from .status import RunStatus
 
 __all__ = ["RunFailure", "RunResult", "RunSummary", "completed_keys", "execute", "run_meta", "run_plans"]
@@ -107,8 +109,13 @@ def _attachments(plan: ExperimentPlan, cfg: Config, controller_doc: bytes | None
 
 
 def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config, controller_doc: bytes | None = None,
-            progress: Callable[[int, int], None] | None = None) -> RunSummary:
+            progress: Callable[[int, int], None] | None = None, observers: Sequence[RunObserver] = ()) -> RunSummary:
     """Run one plan on ``driver`` and archive it (also when it ends early).
+
+    Parameters
+    ----------
+    observers : sequence of RunObserver
+        Told of the run's start, of every batch of samples and of its end (the live view).
 
     Raises
     ------
@@ -119,15 +126,30 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
     """
     info = driver.describe()
     writer = archive.begin_run(run_meta(plan, cfg, driver.name, info), _attachments(plan, cfg, controller_doc))
+    for obs in observers:
+        obs.run_started(writer.meta, writer.start_ns)
     Ts = plan.Ts_s
     ys, us = [], []
     status, reason = RunStatus.FAILED, ""
+
+    def finish(st: str, why: str, extra: dict | None = None) -> dict:
+        row = writer.finish(st, why, extra)
+        for obs in observers:
+            obs.run_finished(st, why, writer.count)
+        return row
+
     try:
         driver.load(plan)
         for batch in driver.run():
+            published_ns = time.time_ns()
             k = np.arange(batch.k0, batch.k0 + len(batch), dtype=np.int64)
-            writer.append({"k": k, "t_s": k * Ts, "r_m": plan.r_m[k], "y_m": batch.y_m, "u_V": batch.u_V,
-                           "u_ff_V": plan.u_ff_V[k], "d_V": plan.d_V[k], "x1_m": batch.x1_m})
+            cols = {"t_s": k * Ts, "r_m": plan.r_m[k], "y_m": batch.y_m, "u_V": batch.u_V,
+                    "u_ff_V": plan.u_ff_V[k], "d_V": plan.d_V[k], "x1_m": batch.x1_m}
+            writer.append({"k": k, **cols}, published_ns)
+            if observers:
+                log_ns = log_times_ns(writer.start_ns, k, Ts)
+                for obs in observers:
+                    obs.samples(k, cols, log_ns)
             ys.append(batch.y_m)
             us.append(batch.u_V)
             if progress:
@@ -137,18 +159,18 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
         extra = {"driver_end": end.info if end else {}}
     except KeyboardInterrupt:
         _safe_stop(driver)
-        writer.finish(RunStatus.ABORTED, "interrupted (Ctrl-C)")
+        finish(RunStatus.ABORTED, "interrupted (Ctrl-C)")
         raise
     except DriverError as exc:
         _safe_stop(driver)
         st = exc.status if isinstance(exc, RunAborted) else RunStatus.ABORTED
-        row = writer.finish(st, str(exc))
+        row = finish(st, str(exc))
         raise RunAborted(f"run {row['run_id']} {st}: {exc}", status=st) from None
     except BaseException as exc:
         _safe_stop(driver)
-        writer.finish(RunStatus.FAILED, f"{type(exc).__name__}: {exc}")
+        finish(RunStatus.FAILED, f"{type(exc).__name__}: {exc}")
         raise
-    row = writer.finish(status, reason, extra)
+    row = finish(status, reason, extra)
     n = sum(a.size for a in ys)
     y = np.concatenate(ys) if ys else np.zeros(0)
     u = np.concatenate(us) if us else np.zeros(0)
@@ -194,12 +216,14 @@ def _worker(args: tuple) -> RunResult:
 def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, driver_name: str = "sim",
               driver_opts: dict | None = None, workers: int = 1, resume: bool = True,
               controller_docs: dict[str, bytes] | None = None,
-              on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
+              on_result: Callable[[RunResult], None] | None = None,
+              observers: Sequence[RunObserver] = ()) -> list[RunResult]:
     """Run many plans, skipping those already complete in the archive (``resume``).
 
     With ``workers > 1`` the plans run in that many processes, each writing its
-    own runs into the shared archive.  Results come back in plan order; a run
-    that did not complete yields a :class:`RunFailure`.
+    own runs into the shared archive; with ``observers`` (which live in this
+    process) they run here, one after the other.  Results come back in plan
+    order; a run that did not complete yields a :class:`RunFailure`.
     """
     driver_opts = driver_opts or {}
     docs = controller_docs or {}
@@ -214,7 +238,7 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
                 on_result(summary)
         else:
             todo.append(i)
-    if workers > 1 and len(todo) > 1:
+    if workers > 1 and len(todo) > 1 and not observers:
         ctx = get_context("fork") if "fork" in get_all_start_methods() else get_context("spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
             futs = {pool.submit(_worker, (plans[i], cfg, str(archive.root), driver_name, driver_opts, docs.get(plans[i].controller_name))): i for i in todo}
@@ -232,7 +256,7 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
         driver = make_driver(driver_name, cfg, **driver_opts)
         for i in todo:
             try:
-                res = execute(plans[i], driver, archive, cfg, docs.get(plans[i].controller_name))
+                res = execute(plans[i], driver, archive, cfg, docs.get(plans[i].controller_name), observers=observers)
             except RunAborted as exc:
                 res = RunFailure(plans[i].key, RunStatus(exc.status), str(exc))
             results[i] = res

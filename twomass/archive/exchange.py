@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -54,6 +55,8 @@ def _plain(v: Any) -> Any:
         v = v.item()
     if isinstance(v, float) and not np.isfinite(v):
         return None
+    if isinstance(v, datetime):  # the index's timestamps: ISO 8601 UTC, as the MCAP's metadata writes them
+        return v.isoformat(timespec="microseconds")
     return v
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import ArchiveError
 from ..files import sha256_file
-from .layout import INDEX_REL, INDEX_SCHEMA, PARQUET_ERRORS, SAMPLE_COLUMNS, TEMPORARY_KINDS, mcap_rel, read_parquet, reason, samples_rel
+from .layout import INDEX_REL, INDEX_SCHEMA, PARQUET_ERRORS, SAMPLE_COLUMNS, TEMPORARY_KINDS, mcap_rel, parse_utc, read_parquet, reason, samples_rel
 from .lock import writer_alive
 
 if TYPE_CHECKING:
@@ -221,6 +221,7 @@ def index_file_names(run: IndexedRun) -> str | None:
 INDEX_METADATA_FIELDS = ("protocol", "controller", "status", "driver", "repetition", "seed", "delay_factor", "started_utc", "finished_utc")
 """The index fields compared with the MCAP's metadata record (where the record has them)."""
 _NUMERIC_FIELDS = ("repetition", "seed", "delay_factor")
+_TIME_FIELDS = ("started_utc", "finished_utc")
 
 
 def index_matches_metadata(run: IndexedRun) -> str | None:
@@ -232,6 +233,11 @@ def index_matches_metadata(run: IndexedRun) -> str | None:
         have, want = run.row[key], meta[key]
         if key in _NUMERIC_FIELDS:
             same = isinstance(want, (int, float)) and float(have) == float(want)
+        elif key in _TIME_FIELDS:
+            try:
+                same = parse_utc(have) == parse_utc(want)
+            except (TypeError, ValueError):
+                same = False
         else:
             same = have == str(want)
         if not same:

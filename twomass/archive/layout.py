@@ -54,24 +54,37 @@ __all__ = [
     "LOCK",
     "MARKER",
     "PARQUET_ERRORS",
+    "READABLE_FORMATS",
+    "SAMPLES_ENCODING",
     "SAMPLES_FILE_SCHEMA",
     "SAMPLE_COLUMNS",
     "TEMPORARY_KINDS",
     "VERIFY_HINT",
     "Layout",
     "mcap_rel",
+    "parse_utc",
     "partial_path",
     "read_parquet",
     "reason",
     "samples_rel",
     "samples_table",
+    "utc_from_ns",
     "utc_now",
     "write_marker",
     "write_parquet",
 ]
 
-FORMAT_VERSION = 1
-"""The archive format this version of twomass reads and writes (the marker's ``format``)."""
+FORMAT_VERSION = 2
+"""The archive format this version of twomass writes (the marker's ``format``).
+
+Format 2 (December 2026) stores runs as protobuf MCAP files with wall-clock log
+times and plain-string metadata, samples byte-stream split, and timestamps in the
+index as timestamps.  Format 1 archives are read as they are; the first write
+into one raises its marker to 2 (its old runs stay as they are and still read:
+see :mod:`twomass.archive.mcapio`).
+"""
+READABLE_FORMATS = (1, 2)
+"""The archive formats this version reads."""
 MARKER = "twomass-archive.json"
 """The marker file at the root: it makes a directory an archive and names its format."""
 LOCK = ".lock"
@@ -100,8 +113,8 @@ INDEX_SCHEMA = pa.schema([
     ("mcap", pa.string()),
     ("samples_file", pa.string()),
     ("sha256", pa.string()),
-    ("started_utc", pa.string()),
-    ("finished_utc", pa.string()),
+    ("started_utc", pa.timestamp("us", tz="UTC")),
+    ("finished_utc", pa.timestamp("us", tz="UTC")),
     ("config_digest", pa.string()),
     ("plan_key", pa.string()),
     ("software_version", pa.string()),
@@ -112,6 +125,10 @@ SAMPLE_COLUMNS = ("k", "t_s", "r_m", "y_m", "u_V", "u_ff_V", "d_V", "x1_m")
 SAMPLES_FILE_SCHEMA = pa.schema([("run_id", pa.dictionary(pa.int32(), pa.string())), ("k", pa.int64())]
                                 + [(c, pa.float64()) for c in SAMPLE_COLUMNS[1:]])
 """Schema of a samples parquet file: the run id (dictionary-encoded) and :data:`SAMPLE_COLUMNS`."""
+SAMPLES_ENCODING = {"k": "DELTA_BINARY_PACKED", **dict.fromkeys(SAMPLE_COLUMNS[1:], "BYTE_STREAM_SPLIT")}
+"""How a samples file encodes its columns: the sample index as deltas, the float64 values byte-stream
+split (each of the eight bytes of a value in its own stream, which zstd then compresses well); exact,
+and 18 (tracking) to 23 (disturbance) bytes per sample against 39 with the defaults."""
 
 TEMPORARY_KINDS = ("partial", "samples_partial")
 """The kinds of :meth:`Layout.run_files` that are temporary files of a writer."""
@@ -242,6 +259,23 @@ def utc_now() -> str:
     return datetime.now(UTC).isoformat(timespec="microseconds")
 
 
+def parse_utc(text: str | datetime) -> datetime:
+    """An archive timestamp (ISO 8601, see :func:`utc_now`) as an aware UTC datetime.
+
+    Raises
+    ------
+    ValueError
+        If ``text`` is not an ISO 8601 time.
+    """
+    t = text if isinstance(text, datetime) else datetime.fromisoformat(str(text))
+    return t.replace(tzinfo=UTC) if t.tzinfo is None else t.astimezone(UTC)
+
+
+def utc_from_ns(ns: int) -> str:
+    """A time [ns since the epoch] as ISO 8601 UTC to the microsecond (see :func:`utc_now`)."""
+    return datetime.fromtimestamp(ns // 10**9, UTC).replace(microsecond=(ns // 1000) % 10**6).isoformat(timespec="microseconds")
+
+
 def reason(exc: BaseException) -> str:
     """The first line of an exception's message (or its type when it has none)."""
     text = str(getattr(exc, "strerror", None) or exc).strip()
@@ -278,7 +312,7 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
         return f.read(columns=columns)
 
 
-def write_parquet(table: pa.Table, path: Path) -> None:
+def write_parquet(table: pa.Table, path: Path, column_encoding: Mapping[str, str] | None = None) -> None:
     """Write ``table`` to ``path`` (zstd, page checksums), whole or not at all.
 
     The content goes to ``.<name>.partial`` first (see :func:`partial_path`), so
@@ -290,10 +324,16 @@ def write_parquet(table: pa.Table, path: Path) -> None:
         The content.
     path : Path
         The file to create or replace.
+    column_encoding : mapping, optional
+        Parquet encodings by column (those columns are not dictionary-encoded),
+        e.g. :data:`SAMPLES_ENCODING`.
     """
+    enc = dict(column_encoding or {})
+    options: dict = {"column_encoding": enc, "use_dictionary": [c for c in table.column_names if c not in enc]} if enc else {}
+
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
-            pq.write_table(table, f, compression="zstd", write_page_checksum=True)
+            pq.write_table(table, f, compression="zstd", write_page_checksum=True, **options)
 
     atomic_write(path, write, tmp=partial_path(path))
 

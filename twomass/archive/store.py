@@ -27,6 +27,7 @@ from .layout import (
     INDEX_SCHEMA,
     MARKER,
     PARQUET_ERRORS,
+    READABLE_FORMATS,
     SAMPLE_COLUMNS,
     VERIFY_HINT,
     Layout,
@@ -79,11 +80,13 @@ class Archive(Layout):
             info = json.loads(marker.read_text())
         except (OSError, ValueError) as exc:
             raise ArchiveError(f"cannot read {marker}: {exc}") from None
-        if not isinstance(info, dict) or info.get("format") != FORMAT_VERSION:
+        if not isinstance(info, dict) or info.get("format") not in READABLE_FORMATS:
             fmt_ = info.get("format") if isinstance(info, dict) else None
-            raise ArchiveError(f"{self.root}: archive format {fmt_!r} is not supported (expected {FORMAT_VERSION})")
+            raise ArchiveError(f"{self.root}: archive format {fmt_!r} is not supported (expected one of {READABLE_FORMATS})")
         if create:  # opened for writing: refuse now if the index is damaged, before any run is made
             self.check_index()
+        self.format: int = int(info["format"])
+        """The archive's format (the marker's); the first run written raises it to :data:`FORMAT_VERSION`."""
 
     # ------------------------------------------------------------------ layout
     def check_output_path(self, path: str | Path) -> Path:
@@ -377,6 +380,10 @@ class Archive(Layout):
         Refuses (:class:`ArchiveError`) before writing anything if the run index is damaged.
         """
         self.check_index()
+        if self.format != FORMAT_VERSION:  # this run is written in this version's format: say so first
+            with self._locked():
+                write_marker(self)
+            self.format = FORMAT_VERSION
         return RunWriter(self, meta, attachments or {})
 
     def _append_index(self, row: dict[str, Any]) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
+import time
 from collections.abc import Mapping
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, Self
@@ -20,9 +21,10 @@ import numpy as np
 from .. import __version__
 from ..errors import ArchiveError, InputError
 from ..files import fsync_dir, sha256_file
+from ..record import log_times_ns, status_message
 from ..status import RunStatus
 from .ids import check_name, check_run_id, new_run_id
-from .layout import SAMPLE_COLUMNS, mcap_rel, partial_path, samples_rel, samples_table, utc_now, write_parquet
+from .layout import SAMPLE_COLUMNS, SAMPLES_ENCODING, mcap_rel, parse_utc, partial_path, samples_rel, samples_table, utc_from_ns, write_parquet
 from .lock import create_held
 
 if TYPE_CHECKING:
@@ -67,7 +69,9 @@ class RunWriter:
                                                                  float(self.meta["delay_factor"]), int(self.meta["repetition"]))
         check_run_id(self.run_id)
         self.meta["run_id"] = self.run_id
-        self.meta.setdefault("started_utc", utc_now())
+        self.start_ns: int = time.time_ns()
+        """The run's start [ns since the epoch, UTC]: sample ``k`` is logged at ``start_ns + k * Ts``."""
+        self.meta.setdefault("started_utc", utc_from_ns(self.start_ns))
         self.meta.setdefault("software_version", __version__)
         self.meta.setdefault("host", socket.gethostname())
         self._final = archive.run_file(self.run_id)
@@ -83,12 +87,16 @@ class RunWriter:
         self._file = os.fdopen(fd, "w+b")
         self._mcap = McapRunWriter(self._file)
         for name, (media_type, data) in attachments.items():
-            self._mcap.add_attachment(name, media_type, data)
+            self._mcap.add_attachment(name, media_type, data, self.start_ns)
+        self._mcap.write_status(self.start_ns, status_message(self.meta, RunStatus.RUNNING))
+        Ts = float(self.meta.get("Ts_s", np.nan))
+        self._Ts_s = Ts if np.isfinite(Ts) and Ts > 0 else None
         self._cols: dict[str, list[np.ndarray]] = {c: [] for c in SAMPLE_COLUMNS}
         self.count = 0
+        self._last_log_ns = self.start_ns
         self.finished: dict[str, Any] | None = None
 
-    def append(self, cols: Mapping[str, np.ndarray]) -> None:
+    def append(self, cols: Mapping[str, np.ndarray], published_ns: int | None = None) -> None:
         """Append samples.
 
         Parameters
@@ -96,6 +104,9 @@ class RunWriter:
         cols : mapping
             ``k`` and the sample fields, arrays of one length (``x1_m`` and any
             other missing field are NaN).
+        published_ns : int, optional
+            When the driver handed these samples over [ns since the epoch, UTC]
+            (the MCAP messages' publish time); default now.
 
         Raises
         ------
@@ -107,7 +118,12 @@ class RunWriter:
         k = np.asarray(cols["k"], dtype=np.int64)
         n = k.size
         data = {c: np.asarray(cols.get(c, np.full(n, np.nan)), dtype=np.float64) for c in SAMPLE_COLUMNS[1:]}
-        self._mcap.write_samples(k, data)
+        if self._Ts_s is not None:
+            log_ns = log_times_ns(self.start_ns, k, self._Ts_s)
+        else:  # no period recorded (an imported run): the samples' own times
+            log_ns = np.int64(self.start_ns) + np.round(np.nan_to_num(data["t_s"]) * 1e9).astype(np.int64)
+        self._mcap.write_samples(data, log_ns, time.time_ns() if published_ns is None else published_ns)
+        self._last_log_ns = int(log_ns[-1]) if n else self._last_log_ns
         self._cols["k"].append(k)
         for c, v in data.items():
             self._cols[c].append(v)
@@ -133,8 +149,11 @@ class RunWriter:
         if self.finished is not None:
             return self.finished
         a = self.archive
+        finished_ns = time.time_ns()
         meta = {**self.meta, **(extra or {}), "status": status, "reason": reason, "samples": self.count,
-                "finished_utc": utc_now()}
+                "finished_utc": utc_from_ns(finished_ns)}
+        end_ns = self._last_log_ns + (round(self._Ts_s * 1e9) if self._Ts_s and self.count else 0)
+        self._mcap.write_status(end_ns, status_message(meta, status, reason, self.count))
         self._mcap.finish(meta)
         self._file.flush()
         os.fsync(self._file.fileno())
@@ -145,7 +164,7 @@ class RunWriter:
         spath.parent.mkdir(parents=True, exist_ok=True)
         cols = {c: (np.concatenate(v) if v else np.zeros(0, dtype=np.int64 if c == "k" else np.float64)) for c, v in self._cols.items()}
         n = cols["k"].size
-        write_parquet(samples_table(self.run_id, cols), spath)
+        write_parquet(samples_table(self.run_id, cols), spath, SAMPLES_ENCODING)
         # the writer holds its lock on this file, so it renames it itself rather than through files.atomic_write
         os.replace(self._partial, self._final)
         fsync_dir(a.runs_dir)
@@ -167,8 +186,8 @@ class RunWriter:
             "mcap": mcap_rel(self.run_id),
             "samples_file": samples_file,
             "sha256": sha,
-            "started_utc": str(meta["started_utc"]),
-            "finished_utc": str(meta["finished_utc"]),
+            "started_utc": parse_utc(meta["started_utc"]),
+            "finished_utc": parse_utc(meta["finished_utc"]),
             "config_digest": str(meta.get("config_digest", "")),
             "plan_key": str(meta.get("plan_key", "")),
             "software_version": str(meta["software_version"]),

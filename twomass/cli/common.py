@@ -7,6 +7,7 @@ import math
 import os
 import sys
 from collections.abc import Iterable
+from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -41,6 +42,11 @@ ARCHIVE_HELP = "Archive directory (default $TWOMASS_ARCHIVE or ./twomass-archive
 ARCHIVE_OPT = typer.Option(None, "--archive", metavar="DIR", help=ARCHIVE_HELP)
 DRIVER_OPT = typer.Option("sim", "--driver", metavar="NAME", help="sim (the twin of [sim], [sim.plant]) or rig.")
 TARGET_OPT = typer.Option(None, "--target", metavar="HOST:PORT", help="The real-time target (driver rig).")
+LIVE_OPT = typer.Option(None, "--live", metavar="[HOST:]PORT",
+                        help="Stream every run to Foxglove while it executes: a Foxglove WebSocket server on HOST:PORT "
+                             "(host default 127.0.0.1, e.g. --live 8765); the runs go one after the other.")
+REALTIME_OPT = typer.Option(False, "--realtime", help="Driver sim: pace the runs at Ts (a 21 s run takes 21 s), to watch "
+                                                       "them with --live; the rig always runs in real time.")
 """The options several commands share, declared once."""
 
 
@@ -113,6 +119,8 @@ def jsonable(obj: Any) -> Any:
         return None
     if isinstance(obj, Path):
         return str(obj)
+    if isinstance(obj, datetime):  # the index's timestamps
+        return obj.isoformat(timespec="microseconds")
     return obj
 
 
