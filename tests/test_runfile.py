@@ -4,7 +4,9 @@ readable by mcap's own reader and by protobuf, and archives of format 1 still re
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -178,3 +180,46 @@ def test_format1_archive_still_reads_and_takes_new_runs(tmp_path):
     assert check_file(b.mcap_path(w.run_id), deep=True).ok
     res = run_twomass("archive", "list", "--archive", root, "--json")
     assert res.returncode == 0 and len(json.loads(res.stdout)["runs"]) == 3
+
+
+NODE_PACKAGES = ("@mcap/core@2.2.2", "protobufjs@7", "@foxglove/wasm-zstd@1.0")
+"""The independent TypeScript reader Foxglove is built on, protobuf's JavaScript decoder, and Foxglove's zstd."""
+
+
+@pytest.fixture(scope="session")
+def node_modules(tmp_path_factory) -> Path:
+    """The npm packages of :data:`NODE_PACKAGES`, installed once per session from the npm registry."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        pytest.skip("node and npm are not installed")
+    root = tmp_path_factory.mktemp("node")
+    res = subprocess.run([npm, "install", "--silent", "--no-audit", "--no-fund", "--prefix", str(root), *NODE_PACKAGES],
+                         capture_output=True, text=True, timeout=300, check=False)
+    assert res.returncode == 0, res.stderr
+    return root / "node_modules"
+
+
+@pytest.mark.slow  # installs three npm packages (a few seconds); CI runs it
+def test_read_by_the_typescript_reader_foxglove_uses(tmp_path, node_modules):
+    """@mcap/core reads the summary, metadata and attachments through its indexed reader, finds no chunk
+    index (so Foxglove takes its sequential path), and its stream reader with protobufjs gives back every
+    sample bit for bit, NaN and infinities included."""
+    a = open_archive(tmp_path / "a", create=True)
+    cols = _awkward_cols(30_000, np.random.default_rng(11))
+    with a.begin_run({"protocol": "disturbance", "controller": "hinf", "delay_factor": 0.9, "repetition": 2, "Ts_s": 2e-4},
+                     {"note.txt": ("text/plain", b"hello")}) as w:
+        w.append(cols)
+    res = subprocess.run(["node", str(Path(__file__).parent / "js" / "read_mcap.js"), str(a.mcap_path(w.run_id))],
+                         capture_output=True, text=True, timeout=120, check=False, env={**os.environ, "NODE_PATH": str(node_modules)})
+    assert res.returncode == 0, res.stderr
+    got = json.loads(res.stdout)
+    assert got["done"] and got["chunkIndexes"] == 0 and got["messageCount"] == 30_002
+    assert {c["topic"]: c["messageEncoding"] for c in got["channels"]} == {"/samples": "protobuf", "/run": "json"}
+    assert got["metadata"]["protocol"] == "disturbance" and got["metadata"]["delay_factor"] == "0.9" and got["metadata"]["repetition"] == "2"
+    assert "note.txt" in got["attachments"]
+    for name in SAMPLE_FIELDS:
+        want = [format(int(b) & 0xFFFFFFFFFFFFFFFF, "x") for b in _bits(cols[name])]
+        assert got["samples"][name] == want, name
+    logs = np.array([int(t) for t in got["logTimes"]], dtype=np.int64)
+    assert np.all(np.diff(logs) == 200_000)
+    assert [s["status"] for s in got["status"]] == ["running", "complete"]

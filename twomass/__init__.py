@@ -8,9 +8,5 @@ Stages, in the order data flows through them::
 ``identify`` closes the loop from measured runs back to parameters.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("twomass")
-except PackageNotFoundError:  # running from a source tree without installation
-    __version__ = "0.0.0+unknown"
+__version__ = "0.1.0"
+"""The package's version; pyproject.toml reads it from here (importlib.metadata would cost 45 ms per command)."""

@@ -181,8 +181,10 @@ class Archive(Layout):
         if not self.index_path.exists():
             return INDEX_SCHEMA.empty_table()
         t = self._read_index_file(self.index_path, "the run index")
+        if t.schema.equals(INDEX_SCHEMA, check_metadata=False):
+            return t  # no cast: Table.cast would load pyarrow.compute (45 ms per command)
         try:
-            return t.cast(INDEX_SCHEMA)
+            return t.cast(INDEX_SCHEMA)  # an index of format 1 (its timestamps were strings)
         except PARQUET_ERRORS as exc:
             raise ArchiveError(f"the run index {self.index_path} has an unexpected schema ({reason(exc)}); {VERIFY_HINT}") from None
 
