@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import stat
 import tomllib
 import typing
 from collections.abc import Iterable, Mapping
@@ -60,28 +62,49 @@ def check_delays(cfg: Config) -> Config:
     return cfg
 
 
+TOML_MAX_BYTES = 1 << 20
+"""The largest TOML file read (a configuration or a sweep spec is a few kB)."""
+
+
 def read_toml(path: Path, what: str = "config") -> dict[str, Any]:
     """The TOML file at ``path`` as a dict; ``what`` names it in the one-line error.
+
+    Only a regular file of at most :data:`TOML_MAX_BYTES` is read: a FIFO would
+    block forever and ``/dev/zero`` never ends.
 
     Raises
     ------
     ConfigError
-        A missing, unreadable, non-UTF-8 or malformed file.
+        A missing, unreadable, special, oversized, non-UTF-8, malformed or too deeply nested file.
     """
     try:
-        text = path.read_bytes()
+        with open(path, "rb", opener=_open_nonblocking) as f:
+            st = os.fstat(f.fileno())
+            if not stat.S_ISREG(st.st_mode):
+                kind = "a directory" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+                raise ConfigError(f"{what}: {path} is {kind}, not a TOML file")
+            text = f.read(TOML_MAX_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"{what}: file not found: {path}") from None
     except IsADirectoryError:
-        raise ConfigError(f"{what}: is a directory, not a TOML file: {path}") from None
+        raise ConfigError(f"{what}: {path} is a directory, not a TOML file") from None
     except OSError as exc:
-        raise ConfigError(f"{what}: cannot read {path}: {exc.strerror}") from None
+        raise ConfigError(f"{what}: cannot read {path}: {exc.strerror or exc}") from None
+    if len(text) > TOML_MAX_BYTES:
+        raise ConfigError(f"{what}: {path} is larger than {TOML_MAX_BYTES // 1024} kB; not a configuration")
     try:
         return tomllib.loads(text.decode("utf-8"))
     except UnicodeDecodeError:
         raise ConfigError(f"{what}: {path} is not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{what}: malformed TOML in {path}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{what}: {path} nests tables or arrays too deeply") from None
+
+
+def _open_nonblocking(path: str, flags: int) -> int:
+    """``open`` without blocking on a FIFO that has no writer (it is refused as not a regular file)."""
+    return os.open(path, flags | os.O_NONBLOCK)
 
 
 def _defaults() -> dict[str, Any]:

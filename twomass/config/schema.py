@@ -310,6 +310,7 @@ class Config:
 
     def __post_init__(self) -> None:
         _check_protocol_against_rig(self)
+        _check_plausible(self)
 
     @property
     def sim_plant(self) -> PlantParams:
@@ -357,6 +358,46 @@ def _check_protocol_against_rig(cfg: Config) -> None:
     for key, v in refs.items():
         if not lo <= v <= hi:
             raise ConfigError(f"config: '{key}' must lie inside the stroke rig.y_min_m..rig.y_max_m = {lo:g}..{hi:g} m, got {v:g}")
+
+
+# Physical plausibility: bounds of a lab-scale two-mass oscillator, generous by orders of magnitude.
+# A value outside them validates as a number but is no rig (a typo, a unit slip) and makes the numerics
+# blow up later (a NaN run archived as complete); it is refused before anything runs.
+PLANT_RANGES: dict[str, tuple[float, float]] = {
+    "k": (1e-2, 1e7), "m": (1e-3, 1e3), "M": (1e-3, 1e3), "eta": (0.0, 1e6), "zeta": (1e-6, 1e6),
+    "Psi": (1e-3, 1e4), "R": (1e-3, 1e4), "g": (0.1, 100.0),
+}
+"""Plausible ranges of the ``[plant]`` (and ``[sim.plant]``) fields, in their SI units."""
+MAX_RATE_TS = 0.5
+"""The mechanics' spring frequencies (``sqrt(k/m)``, ``sqrt(k/M)``) times ``Ts`` must stay below this
+(12 or more samples per period): an oscillation the sample time does not resolve is no model of the rig the
+loop runs on.  Fast real poles (the damping rates) need no such bound: the twin's ZOH is exact for them."""
+
+
+def _plant_rates(p: PlantParams) -> dict[str, float]:
+    """The mechanics' spring frequencies [rad/s], by formula."""
+    return {"sqrt(k/m)": math.sqrt(p.k / p.m), "sqrt(k/M)": math.sqrt(p.k / p.M)}
+
+
+def _check_plausible(cfg: Config) -> None:
+    """Both plants (the model's and the twin's) lie in :data:`PLANT_RANGES` and are resolved by
+    ``rig.Ts_s`` (:data:`MAX_RATE_TS`); both ``u_ss`` polynomials hold a positive voltage over the stroke."""
+    for table, plant in (("plant", cfg.plant), ("sim.plant", cfg.sim_plant)):
+        for key, (lo, hi) in PLANT_RANGES.items():
+            v = getattr(plant, key)
+            if not lo <= v <= hi:
+                raise ConfigError(f"config: '{table}.{key}' = {v:g} is not a plausible rig (expected {lo:g}..{hi:g})")
+        for name, rate in _plant_rates(plant).items():
+            if not rate * cfg.rig.Ts_s <= MAX_RATE_TS:
+                raise ConfigError(f"config: [{table}] gives {name} = {rate:.4g} rad/s, too fast for rig.Ts_s = {cfg.rig.Ts_s:g} s "
+                                  f"(rate * Ts must be <= {MAX_RATE_TS:g}): not a plausible rig")
+    lo, hi = cfg.rig.x1_min_m, cfg.rig.x1_max_m
+    for table, (c0, c1, c2) in (("actuator", cfg.actuator.u_ss_coeffs), ("sim", cfg.sim.u_ss_coeffs)):
+        xs = [lo, hi] + ([-c1 / (2 * c2)] if c2 and lo < -c1 / (2 * c2) < hi else [])
+        low = min(c0 + c1 * x + c2 * x * x for x in xs)
+        if not low > 0:
+            raise ConfigError(f"config: '{table}.u_ss_coeffs' gives u_ss(x1) = {low:.4g} V inside the stroke "
+                              f"rig.x1_min_m..rig.x1_max_m = {lo:g}..{hi:g} m; the holding voltage must stay > 0")
 
 
 def run_lengths_s(proto: ProtocolParams) -> dict[str, tuple[float, float]]:

@@ -15,7 +15,10 @@ The loop is ``L = -C_inf,2 * G`` (positive-feedback convention of hinfsyn).
 
 from __future__ import annotations
 
+import multiprocessing
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
 
 import control as ct
 import numpy as np
@@ -108,6 +111,66 @@ class HinfDesign:
     tau_n_s: float
 
 
+HINFSYN_TIMEOUT_S = 60.0
+"""The longest the H-infinity synthesis may take [s] (the defaults take about 0.5 s; weights decades
+apart can make slycot's gamma iteration run for many minutes)."""
+
+
+def _hinfsyn_child(P: ct.StateSpace, conn: Connection) -> None:
+    try:
+        K, _, gamma, _ = ct.hinfsyn(P, 2, 1)
+        conn.send(("ok", (np.asarray(K.A), np.asarray(K.B), np.asarray(K.C), np.asarray(K.D), float(gamma))))
+    except Exception as exc:  # slycot raises its own error types
+        conn.send(("error", " ".join(str(exc).split()) or type(exc).__name__))  # slycot's messages span several lines
+    finally:
+        conn.close()
+
+
+def hinfsyn_bounded(P: ct.StateSpace, h: HinfDesignParams, timeout_s: float | None = None) -> tuple[Any, ...]:
+    """``hinfsyn(P, 2, 1)`` in a forked process that is killed after ``timeout_s`` (default
+    :data:`HINFSYN_TIMEOUT_S`): slycot's Fortran cannot be interrupted from Python.
+
+    Returns
+    -------
+    tuple
+        ``A, B, C, D`` of the controller and ``gamma``.
+
+    Raises
+    ------
+    DesignError
+        If the synthesis fails or does not finish in time (naming the weights of ``[design.hinf]``).
+    """
+    limit = HINFSYN_TIMEOUT_S if timeout_s is None else timeout_s
+    if "fork" not in multiprocessing.get_all_start_methods():  # no fork (not on Linux): unbounded, in this process
+        try:
+            K, _, gamma, _ = ct.hinfsyn(P, 2, 1)
+        except Exception as exc:
+            raise DesignError(f"hinfsyn failed: {' '.join(str(exc).split())[:200]}") from None
+        return np.asarray(K.A), np.asarray(K.B), np.asarray(K.C), np.asarray(K.D), float(gamma)
+    ctx = multiprocessing.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_hinfsyn_child, args=(P, send), daemon=True)
+    proc.start()
+    send.close()
+    try:
+        if not recv.poll(limit):
+            raise DesignError(f"hinfsyn did not finish within {limit:g} s: the weights of [design.hinf] (w1_gain = {h.w1_gain:g}, "
+                              f"w2_gain = {h.w2_gain:g}, measurement_noise_weight = {h.measurement_noise_weight:g}) make the "
+                              "gamma iteration ill-conditioned")
+        try:
+            kind, value = recv.recv()
+        except EOFError:
+            raise DesignError(f"hinfsyn failed: its process ended with code {proc.exitcode}") from None
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join()
+        recv.close()
+    if kind != "ok":
+        raise DesignError(f"hinfsyn failed: {str(value)[:200]}")
+    return value
+
+
 def design_hinf(cfg: Config) -> HinfDesign:
     """Synthesize, substitute the integrator and reduce ``C_inf`` from the model and ``[design.hinf]``."""
     h = cfg.design.hinf
@@ -115,12 +178,8 @@ def design_hinf(cfg: Config) -> HinfDesign:
     G_tilde = ct.series(ct.ss(pade(tau_n, h.pade_order)), plant_ss(cfg.plant))
     W1, W2 = weights(h)
     P = generalized_plant(G_tilde, W1, W2, h.measurement_noise_weight)
-    try:
-        K, _, gamma, _ = ct.hinfsyn(P, 2, 1)
-    except Exception as exc:  # slycot raises its own error types
-        reason = " ".join(str(exc).split()) or type(exc).__name__  # slycot's messages span several lines
-        raise DesignError(f"hinfsyn failed: {reason[:200]}") from None
-    K = ct.ss(K.A, K.B, K.C, K.D, inputs=["r", "y"], outputs=["u"], name="C_inf")
+    A, B, C, D, gamma = hinfsyn_bounded(P, h)
+    K = ct.ss(A, B, C, D, inputs=["r", "y"], outputs=["u"], name="C_inf")
     Ki, lam = substitute_integrator(K, -h.w1_pole_rad_s)
     if h.reduced_order < 1 or h.reduced_order > Ki.nstates:
         raise DesignError(f"reduced_order must lie in [1, {Ki.nstates}]")

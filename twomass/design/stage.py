@@ -103,11 +103,24 @@ def build_controller(cfg: Config, name: str) -> Controller:
         numerically (overflow, singular matrices, non-finite results).
     """
     label = LABELS[check_controller(name)]
+    key = (cfg.digest(), name)
+    if key in _DESIGNS:
+        return _DESIGNS[key]
     with _design_numerics(label):
         ctrl = _build(cfg, name)
         ss = ctrl.ss
         _check_finite(label, A=ss.A, B=ss.B, C=ss.C, D=ss.D, numerator=ctrl.C_y.num[0][0], denominator=ctrl.C_y.den[0][0])
+    if len(_DESIGNS) >= _DESIGN_CACHE_SIZE:
+        _DESIGNS.pop(next(iter(_DESIGNS)))
+    _DESIGNS[key] = ctrl
     return ctrl
+
+
+_DESIGN_CACHE_SIZE = 16
+_DESIGNS: dict[tuple[str, str], Controller] = {}
+"""Designs made in this process, by (configuration digest, name): a design is a pure function of the
+configuration, and the H-infinity synthesis alone takes about a second (a report, a campaign after its
+runs, identify's stages would each redo it)."""
 
 
 def analyze_controller(cfg: Config, ctrl: Controller) -> ControllerAnalysis:

@@ -22,6 +22,7 @@ __all__ = [
     "campaign_plans",
     "check_delay_factor",
     "check_repetitions",
+    "check_request",
     "check_seeds",
     "disturbance_plan",
     "limits_from",
@@ -263,14 +264,19 @@ def open_loop_plan(cfg: Config, u_V: np.ndarray, x0: Sequence[float], protocol: 
     return replace(plan, tau_s=0.0, delay_factor=0.0, u_hold_V=float(u[0]))
 
 
-def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols: Iterable[str] = PROTOCOLS,
-                   delay_factors: Sequence[float] | None = None, repetitions: int | None = None,
-                   seed: int | None = None, amplitude_V: float | None = None) -> list[ExperimentPlan]:
-    """Every plan of the campaign: protocols x controllers x delays x repetitions.
+def check_request(cfg: Config, protocols: Iterable[str] = PROTOCOLS, delay_factors: Sequence[float] | None = None,
+                  repetitions: int | None = None, seed: int | None = None) -> tuple[list[str], list[float], int, int]:
+    """Check a request for plans before anything is designed or built.
 
-    Repetition ``i`` uses seed ``seed + i``: the same disturbance for every
-    controller and delay, so the cells of the table differ only by what they
-    compare.
+    Returns
+    -------
+    tuple
+        The protocols, the delay factors, the repetitions and the base seed, defaults filled in.
+
+    Raises
+    ------
+    InputError
+        An unknown protocol, no or a bad delay factor, a bad repetition count or seed.
     """
     factors = list(cfg.protocol.delay_factors if delay_factors is None else delay_factors)
     reps = cfg.protocol.repetitions if repetitions is None else int(repetitions)
@@ -285,6 +291,19 @@ def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols
             raise InputError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
         for f in factors:
             check_delay_factor(f, cfg, run_duration_s(cfg, protocol))
+    return protocols, factors, reps, base
+
+
+def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols: Iterable[str] = PROTOCOLS,
+                   delay_factors: Sequence[float] | None = None, repetitions: int | None = None,
+                   seed: int | None = None, amplitude_V: float | None = None) -> list[ExperimentPlan]:
+    """Every plan of the campaign: protocols x controllers x delays x repetitions.
+
+    Repetition ``i`` uses seed ``seed + i``: the same disturbance for every
+    controller and delay, so the cells of the table differ only by what they
+    compare.
+    """
+    protocols, factors, reps, base = check_request(cfg, protocols, delay_factors, repetitions, seed)
     if not controllers:
         raise InputError("no controller given")
     plans = []
