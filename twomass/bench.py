@@ -291,6 +291,10 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
             out["report_1000_s"] = time.perf_counter() - t0
         else:
             out["campaign_s"] = None
+    say("live view")
+    from .live import measure_overhead
+
+    out["live_overhead"] = measure_overhead(cfg)["live_overhead"]  # best of 3, one subscribed client
     say("rig link")
     out.update(_rig_numbers(cfg, realtime=False))
     if not quick:

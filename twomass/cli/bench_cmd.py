@@ -16,6 +16,7 @@ LABELS = [
     ("run_bytes_per_sample", "  its files (MCAP + parquet) per sample", "B"),
     ("archive_write_s", "archiving one run (MCAP + parquet)", "s"),
     ("samples_read_s", "reading its samples back", "s"),
+    ("live_overhead", "--live: unpaced run with one Foxglove client / without - 1", ""),
     ("campaign_cold_s", "twomass campaign, cold process (36 runs, evaluation, report)", "s"),
     ("bytes_per_sample", "  its runs' files (MCAP + parquet) per sample", "B"),
     ("campaign_s", "36-run campaign in the library (2 processes)", "s"),

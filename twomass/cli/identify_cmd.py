@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from .common import ARCHIVE_OPT, DRIVER_OPT, TARGET_OPT, Command, config, console, emit_json, fmt, say
+from .common import ARCHIVE_OPT, DRIVER_OPT, LIVE_OPT, REALTIME_OPT, TARGET_OPT, Command, config, console, emit_json, fmt, say
 from .common import progress as _progress
 
 app = typer.Typer(no_args_is_help=True)
@@ -28,6 +28,13 @@ def _check_driver(driver: str, target: str | None) -> None:
     check_driver(driver, target)
 
 
+def _live(address: str | None) -> Any:
+    """The live view of ``--live`` (a context manager giving the observers; none without it)."""
+    from ..live import live_observers
+
+    return live_observers(address, lambda line: say(line, err=True))
+
+
 @app.command("ku", cls=Command)
 def ku(
     grid: str | None = GRID_OPT,
@@ -38,6 +45,8 @@ def ku(
     plots: Path | None = PLOTS_OPT,
     controller: str = CONTROLLER_OPT,
     workers: int = WORKERS_OPT,
+    live: str | None = LIVE_OPT,
+    realtime: bool = REALTIME_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Closed-loop steady states on a grid from both ends of the stroke; least-squares u_ss(x1), k_u, mean(k_u^-1).
@@ -49,10 +58,10 @@ def ku(
     grid_mm = parse_grid(grid) if grid is not None else None
     pts = grid_points(cfg, grid_mm)
     _check_driver(driver, target)
-    with _progress(not as_json) as bar:
+    with _live(live) as observers, _progress(not as_json) as bar:
         task = bar.add_task("identify ku runs", total=2 * len(pts))
         res = identify_ku(cfg, grid_mm, driver, target, archive, out, plots, controller, workers,
-                          on_run=lambda rec: bar.advance(task))
+                          on_run=lambda rec: bar.advance(task), observers=observers, realtime=realtime)
     d = res.to_dict()
     if as_json:
         emit_json(d)
@@ -102,6 +111,8 @@ def eigen(
     archive: Path | None = ARCHIVE_OPT,
     out: Path = typer.Option(DEFAULT_OUT, "--out", metavar="FILE", help="Identified-parameters TOML to write ([plant] k, eta; other keys kept)."),
     plots: Path | None = PLOTS_OPT,
+    live: str | None = LIVE_OPT,
+    realtime: bool = REALTIME_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Open-loop symmetric doublet at mid-stroke; fit omega0 and the damping, and calibrate k and eta (m, M held).
@@ -111,7 +122,8 @@ def eigen(
 
     cfg = config()
     _check_driver(driver, target)
-    d = identify_eigen(cfg, driver, target, archive, plots, out=out).to_dict()
+    with _live(live) as observers:
+        d = identify_eigen(cfg, driver, target, archive, plots, out=out, observers=observers, realtime=realtime).to_dict()
     if as_json:
         emit_json(d)
         return
@@ -147,6 +159,8 @@ def gain(
     out: Path = typer.Option(DEFAULT_OUT, "--out", metavar="FILE", help="Identified-parameters TOML to write ([actuator] k_m; other keys kept)."),
     plots: Path | None = PLOTS_OPT,
     controller: str = CONTROLLER_OPT,
+    live: str | None = LIVE_OPT,
+    realtime: bool = REALTIME_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Closed-loop step; least-squares k_m against the model re-simulated with the same plan.
@@ -156,7 +170,8 @@ def gain(
 
     cfg = config()
     _check_driver(driver, target)
-    d = identify_gain(cfg, driver, target, archive, out, plots, controller).to_dict()
+    with _live(live) as observers:
+        d = identify_gain(cfg, driver, target, archive, out, plots, controller, observers=observers, realtime=realtime).to_dict()
     if as_json:
         emit_json(d)
         return
@@ -177,6 +192,8 @@ def all_(
     plots: Path | None = PLOTS_OPT,
     controller: str = CONTROLLER_OPT,
     workers: int = WORKERS_OPT,
+    live: str | None = LIVE_OPT,
+    realtime: bool = REALTIME_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Calibrate the model: ku -> eigen -> gain -> validate, each stage on the model the previous ones calibrated.
@@ -190,11 +207,12 @@ def all_(
     grid_mm = parse_grid(grid) if grid is not None else None
     n_ku = 2 * len(grid_points(cfg, grid_mm))
     _check_driver(driver, target)
-    with _progress(not as_json) as bar:
+    with _live(live) as observers, _progress(not as_json) as bar:
         task = bar.add_task("identify all: ku", total=n_ku + 3)
         res = identify_all(cfg, driver, target, archive, out, plots, controller, grid_mm, workers,
                            on_run=lambda rec: bar.advance(task),
-                           on_stage=lambda name: bar.update(task, description=f"identify all: {name}"))
+                           on_stage=lambda name: bar.update(task, description=f"identify all: {name}"),
+                           observers=observers, realtime=realtime)
     d = res.to_dict()
     if as_json:
         emit_json(d)

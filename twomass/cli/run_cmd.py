@@ -8,12 +8,29 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from .common import ARCHIVE_OPT, DRIVER_OPT, TARGET_OPT, Command, config, emit_json, fmt, progress, result_line, split_list
+from .common import (
+    ARCHIVE_OPT,
+    DRIVER_OPT,
+    LIVE_OPT,
+    REALTIME_OPT,
+    TARGET_OPT,
+    Command,
+    config,
+    emit_json,
+    fmt,
+    progress,
+    result_line,
+    say,
+    split_list,
+)
 
 if TYPE_CHECKING:  # the engine imports the control toolbox: only when a command runs
+    from collections.abc import Sequence
+
     from ..archive import Archive
     from ..config import Config
     from ..engine import RunResult
+    from ..record import RunObserver
 
 
 
@@ -40,7 +57,8 @@ def _row(r: RunResult) -> dict[str, Any]:
 
 
 def _execute(cfg: Config, plans: list, docs: dict[str, bytes], arch: Archive, driver: str, target: str | None,
-             workers: int, resume: bool, as_json: bool, title: str) -> list[RunResult]:
+             workers: int, resume: bool, as_json: bool, title: str, observers: Sequence[RunObserver] = (),
+             realtime: bool = False) -> list[RunResult]:
     """Run the plans with a progress bar (stderr) and one result line per finished run (stdout)."""
     from ..campaign import execute_plans
 
@@ -54,7 +72,8 @@ def _execute(cfg: Config, plans: list, docs: dict[str, bytes], arch: Archive, dr
             if not as_json:
                 result_line(bar, _line(r))
 
-        execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=resume, on_result=done)
+        execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=resume, on_result=done, observers=observers,
+                      realtime=realtime)
     return results
 
 
@@ -67,6 +86,11 @@ def _exit_if_failed(results: list[RunResult], as_json: bool) -> None:
         # one plain line (a rich console would wrap it)
         print(f"error: {len(failed)} of {len(results)} runs did not complete: {failed[0].error}", file=sys.stderr)
         raise typer.Exit(1)
+
+
+def _announce(line: str) -> None:
+    """The live view's address, once, on stderr."""
+    say(line, err=True)
 
 
 def _archive(path: Path | None) -> Archive:
@@ -92,12 +116,15 @@ def register(app: typer.Typer) -> None:
         amplitude: float | None = typer.Option(None, "--amplitude", metavar="VOLTS", help="Disturbance peak [V] (disturbance protocol)."),
         archive: Path | None = ARCHIVE_OPT,
         workers: int = typer.Option(1, "--workers", metavar="N", help="Parallel processes (driver sim)."),
+        live: str | None = LIVE_OPT,
+        realtime: bool = REALTIME_OPT,
         as_json: bool = typer.Option(False, "--json", help="Print the runs as JSON."),
     ) -> None:
         """Run one protocol's plans, archive every run, print one line per run (stdout; progress on stderr)."""
         from ..campaign import prepare_protocol
         from ..drivers import check_driver
         from ..errors import InputError
+        from ..live import live_observers
 
         cfg = config()
         try:
@@ -107,9 +134,11 @@ def register(app: typer.Typer) -> None:
         if workers < 1:
             raise InputError("--workers must be >= 1")
         check_driver(driver, target)
-        plans, docs = prepare_protocol(cfg, protocol, split_list(controller), factors, reps, seed, amplitude)
-        arch = _archive(archive)
-        results = _execute(cfg, plans, docs, arch, driver, target, workers, False, as_json, f"{protocol} runs")
+        with live_observers(live, _announce) as observers:  # a bad or busy address ends here, before any work
+            plans, docs = prepare_protocol(cfg, protocol, split_list(controller), factors, reps, seed, amplitude)
+            arch = _archive(archive)
+            results = _execute(cfg, plans, docs, arch, driver, target, workers, False, as_json, f"{protocol} runs",
+                               observers, realtime)
         if as_json:
             emit_json({"runs": [_row(r) for r in results]})
         _exit_if_failed(results, as_json)
@@ -121,6 +150,8 @@ def register(app: typer.Typer) -> None:
         driver: str = DRIVER_OPT,
         target: str | None = TARGET_OPT,
         workers: int = typer.Option(2, "--workers", metavar="N", help="Parallel processes (driver sim)."),
+        live: str | None = LIVE_OPT,
+        realtime: bool = REALTIME_OPT,
         as_json: bool = typer.Option(False, "--json", help="Print runs and report as JSON."),
     ) -> None:
         """The whole paper: both controllers, both protocols, three delays, three repetitions; then evaluate and report.
@@ -129,19 +160,24 @@ def register(app: typer.Typer) -> None:
         from ..campaign import prepare_campaign
         from ..drivers import check_driver
         from ..errors import InputError
+        from ..live import live_observers, parse_live_address
 
         cfg = config()
         if workers < 1:
             raise InputError("--workers must be >= 1")
         check_driver(driver, target)
+        if live is not None:
+            parse_live_address(live)  # a bad address ends here, before the archive is created
         arch = _archive(archive)
         if out is not None:
             from ..outputs import ensure_out_dir
 
             arch.check_output_path(out)  # never into runs/, samples/ or index/
             ensure_out_dir(out, "--out")
-        plans, docs = prepare_campaign(cfg)
-        results = _execute(cfg, plans, docs, arch, driver, target, workers, True, as_json, "campaign runs")
+        with live_observers(live, _announce) as observers:
+            plans, docs = prepare_campaign(cfg)
+            results = _execute(cfg, plans, docs, arch, driver, target, workers, True, as_json, "campaign runs",
+                               observers, realtime)
         report = _report_after_campaign(cfg, arch, out, as_json)
         if as_json:
             emit_json({"runs": [_row(r) for r in results], "report": report})

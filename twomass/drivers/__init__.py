@@ -58,7 +58,12 @@ def preflight(name: str, cfg: Config, target: str | None = None) -> dict | None:
 
 
 def make_driver(name: str, cfg: Config, target: str | None = None, **opts: Any) -> Driver:
-    """A driver by name: ``"sim"`` or ``"rig"`` (which needs ``target="HOST:PORT"``)."""
+    """A driver by name: ``"sim"`` or ``"rig"`` (which needs ``target="HOST:PORT"``).
+
+    ``opts`` are the driver's options; ``realtime`` paces ``sim`` at ``Ts``
+    (:class:`~twomass.drivers.sim.SimDriver`) and is dropped for ``rig``, which
+    always runs in real time.
+    """
     if name == "sim":
         from .sim import SimDriver
 
@@ -68,5 +73,6 @@ def make_driver(name: str, cfg: Config, target: str | None = None, **opts: Any) 
             raise InputError("driver 'rig' needs --target HOST:PORT")
         from .rig.client import RigDriver
 
+        opts.pop("realtime", None)  # the target paces itself
         return RigDriver(cfg, target, **opts)
     raise InputError(f"unknown driver '{name}' (choose from {', '.join(DRIVERS)})")

@@ -9,10 +9,14 @@ from the model the controllers were designed on):
   model input is ``k_m u_d (v / u_ss(x1) - 1)`` for a plant input ``v`` [V];
 * input saturation, end stops of the active mass, the input delay to the
   sample, the jitter of the plan, optional Karnopp friction and sensor noise.
+
+The twin runs as fast as it can; with ``realtime=True`` it is paced at ``Ts``
+like the rig (a 21 s run takes 21 s), so that a run can be watched live.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -147,19 +151,33 @@ class SimSession:
 
 
 class SimDriver:
-    """The ``sim`` driver: runs plans in-process on the twin."""
+    """The ``sim`` driver: runs plans in-process on the twin.
+
+    Parameters
+    ----------
+    cfg : Config
+        The twin's truth (``[sim]``, ``[sim.plant]``) and the rig's stroke.
+    block_samples : int
+        Samples stepped (and handed out) at a time.
+    realtime : bool
+        Pace the run at ``Ts``: samples ``k0 .. k1 - 1`` are not handed out before
+        ``k1 * Ts`` after the run started, in blocks of at most :attr:`REALTIME_BLOCK_S`.
+    """
 
     name = "sim"
+    REALTIME_BLOCK_S = 0.05
+    """Longest block of a paced run [s] (a viewer sees the run 20 times a second)."""
 
-    def __init__(self, cfg: Config, block_samples: int = 20000) -> None:
+    def __init__(self, cfg: Config, block_samples: int = 20000, realtime: bool = False) -> None:
         self.twin = twin_from_config(cfg)
         self.block_samples = int(block_samples)
+        self.realtime = bool(realtime)
         self._session: SimSession | None = None
         self._end: RunEnd | None = None
         self._stop = False
 
     def describe(self) -> dict:
-        return {"driver": "sim", "twin_plant": dict(vars(self.twin.plant)), "twin": {
+        return {"driver": "sim", "realtime": self.realtime, "twin_plant": dict(vars(self.twin.plant)), "twin": {
             k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self.twin.sim).items() if k != "plant"}}
 
     def load(self, plan: ExperimentPlan) -> None:
@@ -171,15 +189,28 @@ class SimDriver:
     def end(self) -> RunEnd | None:
         return self._end
 
+    def _block(self, Ts_s: float) -> int:
+        """Samples per block: :attr:`block_samples`, and when paced at most :attr:`REALTIME_BLOCK_S` of them."""
+        if not self.realtime:
+            return self.block_samples
+        return max(1, min(self.block_samples, round(self.REALTIME_BLOCK_S / Ts_s)))
+
     def run(self) -> Iterator[SampleBatch]:
         s = self._session
         if s is None:
             raise RuntimeError("load a plan first")
+        Ts = s.plan.Ts_s
+        block = self._block(Ts)
+        t0 = time.monotonic()
         while not s.done:
             if self._stop:
                 s.status, s.reason = RunStatus.ABORTED, "stopped by the host"
                 break
-            k0, k1 = s.step(self.block_samples)
+            k0, k1 = s.step(block)
+            if self.realtime:  # not before the last sample of the block is due
+                wait_s = t0 + k1 * Ts - time.monotonic()
+                if wait_s > 0:
+                    time.sleep(wait_s)
             if k1 > k0:
                 yield s.batch(k0, k1)
         self._end = RunEnd(status=s.status, reason=s.reason, n_samples=s.k)

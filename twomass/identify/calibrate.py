@@ -33,6 +33,7 @@ from .. import model
 from ..archive import Archive
 from ..config import Config
 from ..outputs import ensure_out_dir, ensure_out_file
+from ..record import RunObserver
 from .common import (
     IdentificationError,
     Record,
@@ -105,7 +106,8 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
                  out: str | Path | None = None, plots: str | Path | None = None, controller: str = "fo",
                  grid_mm: Sequence[float] | None = None, workers: int = 1,
                  on_run: Callable[[Record], None] | None = None,
-                 on_stage: Callable[[str], None] | None = None) -> CalibrationResult:
+                 on_stage: Callable[[str], None] | None = None, observers: Sequence[RunObserver] = (),
+                 realtime: bool = False) -> CalibrationResult:
     """Run ``ku -> eigen -> gain -> validate``, each on the model the previous stages calibrated.
 
     Parameters
@@ -124,6 +126,10 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
         The ``ku`` grid [mm].
     on_stage : callable, optional
         Called with each stage's name as it starts.
+    observers : sequence of RunObserver
+        Watch every run while it executes (the live view).
+    realtime : bool
+        Pace driver ``sim`` at ``Ts`` (the rig always runs in real time).
 
     Raises
     ------
@@ -146,19 +152,20 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
             on_stage(name)
 
     stage("ku")
-    ku = identify_ku(cfg, grid_mm, driver, target, arch, None, plots, controller, workers, on_run)
+    ku = identify_ku(cfg, grid_mm, driver, target, arch, None, plots, controller, workers, on_run, observers, realtime)
     cfg1 = with_model(cfg, u_ss_coeffs=ku.fit.coeffs)
     stage("eigen")
-    eig = identify_eigen(cfg1, driver, target, arch, plots, on_run)
+    eig = identify_eigen(cfg1, driver, target, arch, plots, on_run, observers=observers, realtime=realtime)
     if eig.plant_fit is None:  # pragma: no cover - identify_eigen calibrates by default
         raise IdentificationError("identify eigen did not calibrate the plant")
     cfg2 = with_model(cfg1, plant={key: getattr(eig.plant_fit.plant, key) for key in FITTED})
     stage("gain")
-    gain = identify_gain(cfg2, driver, target, arch, None, plots, controller, on_run)
+    gain = identify_gain(cfg2, driver, target, arch, None, plots, controller, on_run, observers, realtime)
     cfg3 = with_model(cfg2, k_m=gain.fit.k_m)
     stage("validate")
     ctrl = controller_for(cfg3, controller)
-    (rec,) = run_and_fetch(cfg3, [validation_plan(cfg3, ctrl)], {controller: ctrl}, arch, driver, target, 1, on_run)
+    (rec,) = run_and_fetch(cfg3, [validation_plan(cfg3, ctrl)], {controller: ctrl}, arch, driver, target, 1, on_run,
+                           observers, realtime)
     val = validate_run(cfg3, rec.run_id, arch, plots)
     limit = cfg.identify.fit_max_nrmse_pct
     if not val.nrmse_y_pct <= limit:

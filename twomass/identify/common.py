@@ -35,6 +35,7 @@ from ..errors import ConfigError, DriverError, InputError, RunAborted, TwomassEr
 from ..experiments import setpoint_plan, transition
 from ..experiments.plan import ExperimentPlan
 from ..files import atomic_write_bytes
+from ..record import RunObserver
 from ..status import RunStatus
 
 __all__ = [
@@ -187,13 +188,15 @@ def with_model(cfg: Config, plant: Mapping[str, float] | None = None, u_ss_coeff
 # --------------------------------------------------------------------------- drivers and runs
 
 
-def open_driver(cfg: Config, name: str, target: str | None = None):
+def open_driver(cfg: Config, name: str, target: str | None = None, realtime: bool = False):
     """A driver through :func:`twomass.drivers.make_driver`, reachable (:func:`~twomass.drivers.preflight`)
-    before anything is archived; an unavailable driver is a :class:`DriverError`."""
+    before anything is archived; an unavailable driver is a :class:`DriverError`.
+
+    ``realtime`` paces driver ``sim`` at ``Ts`` (the rig always runs in real time)."""
     check_driver(name, target)
     try:
         preflight(name, cfg, target)
-        return make_driver(name, cfg, target=target)
+        return make_driver(name, cfg, target=target, **({"realtime": True} if realtime else {}))
     except ImportError as exc:
         raise DriverError(f"driver '{name}' is not available in this installation ({exc})") from None
 
@@ -239,7 +242,8 @@ def _record(arch: Archive, run_id: str, plan: ExperimentPlan) -> Record:
 
 def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[str, Controller] | None = None,
                   archive: Archive | str | Path | None = None, driver: str = "sim", target: str | None = None,
-                  workers: int = 1, on_run: Callable[[Record], None] | None = None) -> list[Record]:
+                  workers: int = 1, on_run: Callable[[Record], None] | None = None,
+                  observers: Sequence[RunObserver] = (), realtime: bool = False) -> list[Record]:
     """Run the plans on the driver, archive every run, and read the recorded samples back.
 
     Parameters
@@ -257,6 +261,10 @@ def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[s
         Parallel processes for the ``sim`` driver.
     on_run : callable, optional
         Called with each :class:`Record` as it is read back.
+    observers : sequence of RunObserver
+        Watch every run while it executes (the live view); the runs then go one after the other.
+    realtime : bool
+        Pace driver ``sim`` at ``Ts`` (a run of 10 s takes 10 s); the rig always runs in real time.
 
     Raises
     ------
@@ -268,7 +276,7 @@ def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[s
     arch = open_or_create(archive)
     docs = controller_documents(cfg, dict(ctrls)) if ctrls else {}
     out: list[Record] = []
-    if driver == "sim" and workers > 1 and len(plans) > 1:
+    if driver == "sim" and workers > 1 and len(plans) > 1 and not observers:
         check_driver(driver, target)
         by_key = {plan.key: plan for plan in plans}
         if len(by_key) != len(plans):
@@ -283,16 +291,16 @@ def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[s
             if on_run:
                 on_run(rec)
 
-        results = run_plans(list(plans), cfg, arch, "sim", {}, workers=workers, resume=False, controller_docs=docs,
-                            on_result=arrived)
+        opts = {"realtime": True} if realtime else {}
+        results = run_plans(list(plans), cfg, arch, "sim", opts, workers=workers, resume=False, controller_docs=docs, on_result=arrived)
         for res in results:
             if isinstance(res, RunFailure):
                 raise DriverError(f"{res.plan_key} run did not complete: {res.error}")
         return [fetched[plan.key] for plan in plans]
-    drv = open_driver(cfg, driver, target)
+    drv = open_driver(cfg, driver, target, realtime)
     for plan in plans:
         try:
-            summary = execute(plan, drv, arch, cfg, docs.get(plan.controller_name))
+            summary = execute(plan, drv, arch, cfg, docs.get(plan.controller_name), observers=observers)
         except RunAborted as exc:
             raise DriverError(f"{plan.protocol} run did not complete: {exc.reason}") from None
         rec = _record(arch, summary.run_id, plan)

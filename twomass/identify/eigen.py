@@ -42,7 +42,7 @@ them to ``[plant]`` of the identified-parameters file.  ``omega0`` and
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -57,6 +57,7 @@ from ..config import Config
 from ..experiments import open_loop_plan
 from ..experiments.plan import ExperimentPlan
 from ..outputs import ensure_out_dir, ensure_out_file
+from ..record import RunObserver
 from .common import (
     IdentificationError,
     Record,
@@ -293,7 +294,7 @@ def _check_inside(cfg: Config, rec: Record, k0: int) -> None:
 def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
                    archive: Archive | str | Path | None = None, plots: str | Path | None = None,
                    on_run: Callable[[Record], None] | None = None, out: str | Path | None = None,
-                   calibrate: bool = True) -> EigenResult:
+                   calibrate: bool = True, observers: Sequence[RunObserver] = (), realtime: bool = False) -> EigenResult:
     """Run the open-loop doublet, fit the low-damped mode and calibrate ``k``, ``eta``.
 
     Parameters
@@ -307,6 +308,10 @@ def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
         Identified-parameters TOML: ``[plant] k, eta`` are written (other keys kept).
     calibrate : bool
         Run the grey-box fit of ``k`` and ``eta`` (:mod:`twomass.identify.greybox`).
+    observers : sequence of RunObserver
+        Watch every run while it executes (the live view).
+    realtime : bool
+        Pace driver ``sim`` at ``Ts`` (the rig always runs in real time).
 
     Raises
     ------
@@ -319,7 +324,7 @@ def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
     if out is not None:
         ensure_out_file(out, "--out")
     plan = eigen_plan(cfg)
-    (rec,) = run_and_fetch(cfg, [plan], None, archive, driver, target, 1, on_run)
+    (rec,) = run_and_fetch(cfg, [plan], None, archive, driver, target, 1, on_run, observers, realtime)
     t0 = float(plan.info["fit_start_s"])
     k0 = int(np.searchsorted(rec.t_s, t0 - 0.5 * plan.Ts_s))
     _check_inside(cfg, rec, k0)

@@ -39,7 +39,7 @@ above ``[identify] fit_max_rel_std`` or an NRMSE above ``fit_max_nrmse_pct``.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,6 +55,7 @@ from ..design.controller import Controller
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
 from ..outputs import ensure_out_dir, ensure_out_file
+from ..record import RunObserver
 from .common import (
     IdentificationError,
     Record,
@@ -232,8 +233,12 @@ class GainResult:
 def identify_gain(cfg: Config, driver: str = "sim", target: str | None = None,
                   archive: Archive | str | Path | None = None, out: str | Path | None = None,
                   plots: str | Path | None = None, controller: str = "fo",
-                  on_run: Callable[[Record], None] | None = None) -> GainResult:
+                  on_run: Callable[[Record], None] | None = None, observers: Sequence[RunObserver] = (),
+                  realtime: bool = False) -> GainResult:
     """Run the closed-loop step and fit ``k_m``; optionally write ``[actuator] k_m`` to ``out``.
+
+    ``observers`` watch the run while it executes (the live view); ``realtime``
+    paces driver ``sim`` at ``Ts``.
 
     Raises
     ------
@@ -249,7 +254,7 @@ def identify_gain(cfg: Config, driver: str = "sim", target: str | None = None,
         ensure_out_file(out, "--out")
     ctrl = controller_for(cfg, controller)
     plan = gain_plan(cfg, ctrl)
-    (rec,) = run_and_fetch(cfg, [plan], {controller: ctrl}, archive, driver, target, 1, on_run)
+    (rec,) = run_and_fetch(cfg, [plan], {controller: ctrl}, archive, driver, target, 1, on_run, observers, realtime)
     fit = fit_km(cfg, plan, rec.y_m, float(plan.info["fit_start_s"]))
     written = None
     if out is not None:

@@ -63,6 +63,7 @@ from ..design.controller import Controller
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
 from ..outputs import ensure_out_dir, ensure_out_file
+from ..record import RunObserver
 from .common import (
     IdentificationError,
     Record,
@@ -335,7 +336,8 @@ def _store_result(archive, fit: UssFit, mu: float, points: list[dict], driver: s
 def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str = "sim", target: str | None = None,
                 archive: Archive | str | Path | None = None, out: str | Path | None = None,
                 plots: str | Path | None = None, controller: str = "fo", workers: int = 1,
-                on_run: Callable[[Record], None] | None = None) -> KuResult:
+                on_run: Callable[[Record], None] | None = None, observers: Sequence[RunObserver] = (),
+                realtime: bool = False) -> KuResult:
     """Run the ``k_u`` identification and fit ``u_ss(x1)``.
 
     Parameters
@@ -358,6 +360,10 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
         Parallel processes (driver ``sim``).
     on_run : callable, optional
         Progress: called with each run's record.
+    observers : sequence of RunObserver
+        Watch every run while it executes (the live view).
+    realtime : bool
+        Pace driver ``sim`` at ``Ts`` (the rig always runs in real time).
 
     Raises
     ------
@@ -382,7 +388,7 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
                          f"({window_s:.4g} s: identify.settle_window_s rounded to whole jitter periods)")
     ctrl = controller_for(cfg, controller)
     plans = ku_plans(cfg, ctrl, pts)
-    records = run_and_fetch(cfg, plans, {controller: ctrl}, archive, driver, target, workers, on_run)
+    records = run_and_fetch(cfg, plans, {controller: ctrl}, archive, driver, target, workers, on_run, observers, realtime)
     crit = settle_criterion(cfg)
     points: list[dict[str, Any]] = []
     unsettled: list[dict[str, Any]] = []

@@ -1,0 +1,516 @@
+"""The live view: runs streamed to Foxglove over its WebSocket protocol while they execute.
+
+``--live [HOST:]PORT`` starts a Foxglove WebSocket server (the ``foxglove-sdk``
+package) that carries every run as the archive's MCAP does
+(:mod:`twomass.record`): ``/samples``, one protobuf ``twomass.Sample`` per
+sample logged at ``start + k * Ts``, and ``/run``, the JSON status of the run
+(``running`` when it starts and about once a second while it runs, then
+``complete``, ``aborted`` or ``failed``).  In Foxglove: Open connection ->
+Foxglove WebSocket -> ``ws://127.0.0.1:8765``.  (The SDK's server names the
+protocol ``foxglove.sdk.v1``: the protocol ``foxglove.websocket.v1`` renamed;
+a client that offers only the old name is refused.)
+
+The live view watches, it never holds a run up:
+
+* nothing is encoded or logged while no client subscribes to a topic;
+* the server keeps at most :data:`BACKLOG_MESSAGES` messages per client and
+  drops the oldest for a client that reads too slowly (or not at all);
+  :meth:`LiveServer.samples` hands messages to the server and returns;
+* a run in real time -- the rig, or the twin with ``--realtime`` -- is
+  streamed sample by sample (5000 a second); a run ahead of real time by more
+  than :data:`REALTIME_SLACK_S` -- the twin unpaced, a 21 s run in a fraction
+  of a second -- is previewed: every n-th sample, at most
+  :data:`PREVIEW_RATE_HZ` of them a second of wall time (the archive has them
+  all).  Handing one message to the server costs from 0.3 to tens of
+  microseconds (more on a loaded machine, where it may wake the server's
+  thread), which would double the time of an unpaced run (105 000 samples in
+  0.1-0.2 s); as a preview, streaming costs it about a millisecond.
+
+The SDK is imported only when a server starts: ``twomass run`` without
+``--live`` does not load it.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator, Mapping
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, Self
+
+import numpy as np
+
+from .errors import InputError
+from .record import (
+    SAMPLE_MESSAGE_BYTES,
+    SAMPLE_SCHEMA_ENCODING,
+    SAMPLE_SCHEMA_NAME,
+    SAMPLE_TOPIC,
+    STATUS_SCHEMA,
+    STATUS_TOPIC,
+    encode_samples,
+    log_times_ns,
+    sample_schema,
+    status_message,
+)
+
+if TYPE_CHECKING:
+    from .config import Config
+    from .record import RunObserver
+
+__all__ = [
+    "BACKLOG_MESSAGES",
+    "DEFAULT_HOST",
+    "DEFAULT_PORT",
+    "PREVIEW_RATE_HZ",
+    "REALTIME_SLACK_S",
+    "STATUS_PERIOD_S",
+    "STOP_GRACE_S",
+    "LiveServer",
+    "live_observers",
+    "measure_overhead",
+    "parse_live_address",
+]
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8765
+BACKLOG_MESSAGES = 16384
+"""Messages the server buffers per client before it drops the oldest (about 3 s of a 5 kHz run)."""
+REALTIME_SLACK_S = 0.5
+"""A batch of samples whose end is ahead of real time (``k * Ts`` against the wall time since the run
+started) by at most this much [s] is streamed in full (the rig's clock against the host's, its batching)."""
+PREVIEW_RATE_HZ = 1000.0
+"""Sample messages a second of wall time at most for a run ahead of real time (an unpaced twin)."""
+PREVIEW_BURST_S = 0.05
+"""A preview's largest burst, in seconds of :data:`PREVIEW_RATE_HZ`."""
+STATUS_PERIOD_S = 1.0
+"""A running run repeats its ``/run`` status this often [s wall], for a viewer who connects late."""
+STOP_GRACE_S = 0.25
+"""How long a stopping server waits for its queues to reach the subscribed clients [s] (a fixed time, never a client)."""
+
+_USAGE = "--live takes [HOST:]PORT with PORT in 1..65535"
+
+
+def parse_live_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` as ``(host, port)``; the host defaults to :data:`DEFAULT_HOST`.
+
+    An IPv6 host is written in brackets: ``[::1]:8765``.
+
+    Raises
+    ------
+    InputError
+        Empty, a non-numeric port, a port outside 1..65535, or an empty host before the colon.
+    """
+    s = str(text).strip()
+    if not s:
+        raise InputError(f"{_USAGE}, got an empty value")
+    host, sep, port_s = s.rpartition(":")
+    if not sep:
+        host = DEFAULT_HOST
+    elif host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    elif ":" in host:
+        raise InputError(f"{_USAGE} (an IPv6 host in brackets: [::1]:8765), got '{s}'")
+    if sep and not host.strip():
+        raise InputError(f"{_USAGE}, got an empty host in '{s}'")
+    if not port_s:
+        raise InputError(f"{_USAGE}, got no port in '{s}'")
+    if not port_s.isascii() or not port_s.isdigit():
+        raise InputError(f"{_USAGE}, got a port that is not a number in '{s}'")
+    port = int(port_s)
+    if not 1 <= port <= 65535:
+        raise InputError(f"{_USAGE}, got port {port}")
+    return host.strip(), port
+
+
+class LiveServer:
+    """A Foxglove WebSocket server that streams runs as they execute; a :class:`~twomass.record.RunObserver`.
+
+    Parameters
+    ----------
+    host : str
+        Address to listen on (default loopback only; ``0.0.0.0`` for every interface).
+    port : int
+        TCP port; 0 picks a free one (see :attr:`port` once started).
+    name : str
+        The server's name, as Foxglove shows it.
+    backlog : int
+        Messages buffered per client before the oldest are dropped.
+    realtime_slack_s : float
+        How far ahead of real time a batch may be and still be streamed in full [s] (see the module docstring).
+    preview_hz : float
+        Sample messages a second of wall time at most for a run further ahead (``inf``: every sample).
+
+    Use it as a context manager (``with LiveServer(...) as live``), or call
+    :meth:`start` and :meth:`stop`.  It streams one run at a time, in the
+    engine's thread.
+    """
+
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, name: str = "twomass",
+                 backlog: int = BACKLOG_MESSAGES, realtime_slack_s: float = REALTIME_SLACK_S,
+                 preview_hz: float = PREVIEW_RATE_HZ) -> None:
+        self.host = host
+        self._port = int(port)
+        self.name = name
+        self.backlog = int(backlog)
+        self.realtime_slack_s = float(realtime_slack_s)
+        self.preview_hz = float(preview_hz)
+        self._run_t = 0.0
+        self._server: Any = None
+        self._ctx: Any = None
+        self._samples_ch: Any = None
+        self._status_ch: Any = None
+        self._meta: dict[str, Any] = {}
+        self._start_ns = 0
+        self._Ts_s = float("nan")
+        self._tokens = 0.0
+        self._token_t = 0.0
+        self._status_t = 0.0
+        self.sent = 0
+        """Sample messages handed to the server (for every subscribed client) since it started."""
+        self.busy_s = 0.0
+        """Time the engine spent in :meth:`samples` [s]: what streaming held the runs up by, directly."""
+        self.error: str | None = None
+        """Why streaming stopped, if the SDK ever failed (the runs go on without the live view)."""
+
+    # ------------------------------------------------------------------ server
+
+    @property
+    def port(self) -> int:
+        """The port it listens on (the one chosen, once started with port 0)."""
+        return int(self._server.port) if self._server is not None else self._port
+
+    @property
+    def url(self) -> str:
+        """``ws://HOST:PORT``, what to open in Foxglove."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
+
+    @property
+    def channel_ids(self) -> dict[str, int]:
+        """``topic -> channel id`` of the two channels (once started)."""
+        return {ch.topic(): int(ch.id()) for ch in (self._samples_ch, self._status_ch) if ch is not None}
+
+    def subscribed(self) -> bool:
+        """Whether a client subscribes to ``/samples`` now."""
+        return self._samples_ch is not None and bool(self._samples_ch.has_sinks())
+
+    def start(self) -> Self:
+        """Listen; the channels are advertised to every client that connects.
+
+        Raises
+        ------
+        InputError
+            The address cannot be listened on (port in use, unknown host), as one line.
+        """
+        if self._server is not None:
+            return self
+        import foxglove
+
+        # its own context, kept while the server runs: nothing else logged in this process reaches the viewer
+        self._ctx = ctx = foxglove.Context()
+        self._samples_ch = foxglove.Channel(SAMPLE_TOPIC, message_encoding=SAMPLE_SCHEMA_ENCODING, context=ctx,
+                                            schema=foxglove.Schema(name=SAMPLE_SCHEMA_NAME, encoding=SAMPLE_SCHEMA_ENCODING,
+                                                                   data=sample_schema()))
+        self._status_ch = foxglove.Channel(STATUS_TOPIC, schema=STATUS_SCHEMA, context=ctx)
+        try:
+            self._server = foxglove.start_server(name=self.name, host=self.host, port=self._port, context=ctx,
+                                                 message_backlog_size=self.backlog)
+        except (RuntimeError, OSError, ValueError, OverflowError) as exc:
+            self._close_channels()
+            why = str(exc).removeprefix("FoxgloveError: ").strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            where = f"[{self.host}]" if ":" in self.host else self.host
+            raise InputError(f"--live {where}:{self._port}: cannot listen: {why}") from None
+        return self
+
+    def stop(self) -> None:
+        """Stop listening and disconnect the clients, after :data:`STOP_GRACE_S` if one is subscribed.
+
+        The grace lets the server send what it holds -- the last run's final
+        status -- to a client that reads; it is waited for whatever the clients do.
+        """
+        server, self._server = self._server, None
+        if server is not None:
+            with contextlib.suppress(Exception):
+                if any(ch is not None and ch.has_sinks() for ch in (self._samples_ch, self._status_ch)):
+                    time.sleep(STOP_GRACE_S)
+                server.stop()
+        self._close_channels()
+
+    def _close_channels(self) -> None:
+        for ch in (self._samples_ch, self._status_ch):
+            if ch is not None:
+                with contextlib.suppress(Exception):
+                    ch.close()
+        self._samples_ch = self._status_ch = self._ctx = None
+
+    def __enter__(self) -> Self:
+        """Started (see :meth:`start`)."""
+        return self.start()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        """Stopped."""
+        self.stop()
+
+    # ------------------------------------------------------------------ RunObserver
+
+    def _failed(self, exc: BaseException) -> None:
+        """The SDK raised: the live view ends here, the run goes on."""
+        self.error = f"{type(exc).__name__}: {exc}"
+        self._samples_ch = self._status_ch = None
+
+    def _status(self, status: str, reason: str, samples: int, log_ns: int) -> None:
+        ch = self._status_ch
+        if ch is None or not ch.has_sinks():
+            return
+        try:
+            ch.log(status_message(self._meta, status, reason, samples), log_time=int(log_ns))
+        except Exception as exc:  # never into the run
+            self._failed(exc)
+
+    def run_started(self, meta: Mapping[str, Any], start_ns: int) -> None:
+        """A run begins: ``running`` on ``/run``, logged at its start [ns, UTC]."""
+        self._meta = dict(meta)
+        self._start_ns = int(start_ns)
+        self._Ts_s = float(meta.get("Ts_s", float("nan")))
+        self._run_t = self._token_t = self._status_t = time.monotonic()
+        self._tokens = self.preview_hz * PREVIEW_BURST_S if np.isfinite(self.preview_hz) else np.inf
+        self._status("running", "", 0, self._start_ns)
+
+    def samples(self, k: np.ndarray, cols: Mapping[str, np.ndarray], log_ns: np.ndarray) -> None:
+        """Samples ``k`` on ``/samples``, each logged at its ``log_ns`` [ns, UTC] (every n-th when faster than the cap)."""
+        t0 = time.perf_counter()
+        try:
+            self._log_samples(k, cols, log_ns)
+        finally:
+            self.busy_s += time.perf_counter() - t0
+
+    def _log_samples(self, k: np.ndarray, cols: Mapping[str, np.ndarray], log_ns: np.ndarray) -> None:
+        ch = self._samples_ch
+        if ch is None:
+            return
+        now = time.monotonic()
+        if np.isfinite(self.preview_hz):
+            self._tokens = min(self.preview_hz * PREVIEW_BURST_S, self._tokens + (now - self._token_t) * self.preview_hz)
+        self._token_t = now
+        n = len(k)
+        if n and ch.has_sinks():
+            ahead_s = (int(k[-1]) + 1) * self._Ts_s - (now - self._run_t)  # NaN (no Ts): taken as real time
+            take: np.ndarray | None = None  # every sample
+            if ahead_s > self.realtime_slack_s and self._tokens < n:  # a preview: every n-th
+                m = int(self._tokens)
+                take = np.linspace(0, n - 1, m).astype(np.int64) if m >= 1 else np.zeros(0, dtype=np.int64)
+            if take is None:  # in real time: the preview's budget is not touched
+                sel, times = cols, np.asarray(log_ns).tolist()
+            else:
+                sel, times = {name: np.asarray(v)[take] for name, v in cols.items()}, np.asarray(log_ns)[take].tolist()
+                self._tokens -= take.size
+            data = encode_samples(sel).tobytes()
+            log = ch.base.log  # the SDK's channel itself: the Python wrapper re-checks the type per message
+            size = SAMPLE_MESSAGE_BYTES
+            try:
+                for i, t in enumerate(times):
+                    log(data[i * size:(i + 1) * size], t, None)
+            except Exception as exc:  # never into the run
+                self._failed(exc)
+                return
+            self.sent += len(times)
+        if n and now - self._status_t >= STATUS_PERIOD_S:
+            self._status_t = now
+            self._status("running", "", int(k[-1]) + 1, int(log_ns[-1]))
+
+    def run_finished(self, status: str, reason: str, samples: int) -> None:
+        """The run ended: its status on ``/run``, logged one period after its last sample."""
+        if np.isfinite(self._Ts_s):
+            end_ns = int(log_times_ns(self._start_ns, np.asarray([samples]), self._Ts_s)[0])
+        else:
+            end_ns = time.time_ns()
+        self._status(str(status), reason, samples, end_ns)
+
+
+def _sdk_logging() -> None:
+    """The SDK's own diagnostics off the command line's stderr, unless ``FOXGLOVE_LOG_LEVEL`` asks for them.
+
+    They concern the viewers (a browser tab closed without a closing handshake,
+    a client that is not Foxglove), not the run, and would print between the
+    result lines.  ``FOXGLOVE_LOG_LEVEL=info`` shows them.
+    """
+    import logging
+
+    import foxglove
+
+    if os.environ.get("FOXGLOVE_LOG_LEVEL"):
+        foxglove.set_log_level()  # the variable's level, through logging.basicConfig
+    else:
+        logger = logging.getLogger("foxglove")
+        if logger.level == logging.NOTSET and not logger.handlers:  # left alone if the application configured it
+            logger.setLevel(logging.CRITICAL)
+
+
+@contextlib.contextmanager
+def live_observers(address: str | None, announce: Callable[[str], None] | None = None) -> Iterator[tuple[RunObserver, ...]]:
+    """The observers of ``--live [HOST:]PORT``: a started :class:`LiveServer`, or none without an address.
+
+    Parameters
+    ----------
+    address : str or None
+        ``[HOST:]PORT`` (:func:`parse_live_address`); None streams nothing.
+    announce : callable, optional
+        Called once with ``"live: Foxglove WebSocket on ws://HOST:PORT"`` when the server listens.
+
+    Raises
+    ------
+    InputError
+        A bad address or one that cannot be listened on, before anything runs.
+    """
+    if address is None:
+        yield ()
+        return
+    host, port = parse_live_address(address)
+    _sdk_logging()
+    with LiveServer(host, port) as live:
+        if announce:
+            announce(f"live: Foxglove WebSocket on {live.url}")
+        yield (live,)
+
+
+# ---------------------------------------------------------------------- the benchmark's client and number
+
+def _ws_connect(host: str, port: int, timeout_s: float = 10.0) -> tuple[socket.socket, bytearray]:
+    """A WebSocket connection by hand (the SDK ships no client).
+
+    The SDK's server speaks the Foxglove WebSocket protocol as ``foxglove.sdk.v1``,
+    the same protocol as ``foxglove.websocket.v1`` under its new name; both are offered.
+    Returns the socket and what was read past the handshake.
+    """
+    sock = socket.create_connection((host, port), timeout=timeout_s)
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall((f"GET / HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+                  "Sec-WebSocket-Protocol: foxglove.sdk.v1, foxglove.websocket.v1\r\n\r\n").encode())
+    head = b""
+    while b"\r\n\r\n" not in head:
+        chunk = sock.recv(4096)
+        if not chunk:
+            raise ConnectionError("the server closed the connection during the handshake")
+        head += chunk
+    if not head.startswith(b"HTTP/1.1 101"):
+        raise ConnectionError(f"no WebSocket upgrade: {head.splitlines()[0]!r}")
+    return sock, bytearray(head[head.index(b"\r\n\r\n") + 4:])
+
+
+def _ws_text(sock: socket.socket, text: str) -> None:
+    """Send one masked text frame (a client must mask)."""
+    data = text.encode()
+    n = len(data)
+    head = bytes([0x81]) + (bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + n.to_bytes(2, "big") if n < 65536
+                            else bytes([0x80 | 127]) + n.to_bytes(8, "big"))
+    mask = os.urandom(4)
+    sock.sendall(head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
+
+
+def _ws_frame(sock: socket.socket, buf: bytearray) -> tuple[int, bytes]:
+    """The next frame ``(opcode, payload)`` from the server (which does not mask); ``buf`` holds what was read ahead."""
+
+    def need(n: int) -> None:
+        while len(buf) < n:
+            chunk = sock.recv(1 << 16)
+            if not chunk:
+                raise ConnectionError("the server closed the connection")
+            buf.extend(chunk)
+
+    need(2)
+    opcode, n, at = buf[0] & 0x0F, buf[1] & 0x7F, 2
+    if n >= 126:
+        size = 2 if n == 126 else 8
+        need(at + size)
+        n, at = int.from_bytes(buf[at:at + size], "big"), at + size
+    need(at + n)
+    payload = bytes(buf[at:at + n])
+    del buf[:at + n]
+    return opcode, payload
+
+
+def _drain(host: str, port: int, topics: list[str]) -> None:
+    """A viewer for the benchmark: connect, subscribe to ``topics`` once advertised, read everything until the server closes."""
+    sock, buf = _ws_connect(host, port)
+    ids: dict[str, int] = {}
+    while not set(topics) <= set(ids):
+        opcode, payload = _ws_frame(sock, buf)
+        if opcode == 0x1:
+            msg = json.loads(payload)
+            if msg.get("op") == "advertise":
+                ids.update({c["topic"]: int(c["id"]) for c in msg["channels"]})
+    subs = [{"id": i + 1, "channelId": ids[t]} for i, t in enumerate(topics)]
+    _ws_text(sock, json.dumps({"op": "subscribe", "subscriptions": subs}))
+    sock.settimeout(None)
+    with contextlib.suppress(OSError):
+        while sock.recv(1 << 20):
+            pass
+
+
+def measure_overhead(cfg: Config, repeat: int = 3) -> dict[str, float]:
+    """The cost of watching: one unpaced 21 s tracking run (fo) with a :class:`LiveServer` and one subscribed client.
+
+    The client is a separate process that reads everything (as Foxglove would)
+    and stays connected throughout; runs with and without the observer
+    alternate, each timed best of ``repeat``.  On a loaded machine the number
+    scatters by several percent either way: the run takes about 0.2 s, and
+    streaming costs it a few milliseconds.
+
+    Returns
+    -------
+    dict
+        ``live_overhead`` (time with / time without - 1), ``live_run_s``, ``live_plain_run_s`` [s],
+        and of the fastest live run ``live_messages`` (sample messages streamed) and ``live_busy_s``
+        (the time spent in the observer: the direct cost, without the noise of the rest of the run).
+    """
+    import tempfile
+
+    from .archive import open_archive
+    from .design import build_controller
+    from .drivers.sim import SimDriver
+    from .engine import execute
+    from .experiments import tracking_plan
+
+    plan = tracking_plan(cfg, build_controller(cfg, "fo"), 1.0, 1, 1)
+    best = {"plain": np.inf, "live": np.inf}
+    messages, busy_s = 0, 0.0
+    with tempfile.TemporaryDirectory(prefix="twomass-live-bench-") as td, LiveServer(port=0) as live:
+        client = subprocess.Popen([sys.executable, "-c", "import sys; from twomass.live import _drain; "
+                                   "_drain(sys.argv[1], int(sys.argv[2]), sys.argv[3:])", live.host, str(live.port), SAMPLE_TOPIC, STATUS_TOPIC],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            deadline = time.monotonic() + 30.0
+            while not live.subscribed():
+                if client.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError("the benchmark's live client did not subscribe")
+                time.sleep(0.02)
+            execute(plan, SimDriver(cfg), open_archive(os.path.join(td, "warm"), create=True), cfg)  # compile, caches
+            for i in range(repeat):
+                for mode in ("plain", "live") if i % 2 == 0 else ("live", "plain"):  # neither always runs after the other
+                    arch = open_archive(os.path.join(td, f"{mode}{i}"), create=True)
+                    drv = SimDriver(cfg)
+                    sent, busy0 = live.sent, live.busy_s
+                    t0 = time.perf_counter()
+                    execute(plan, drv, arch, cfg, observers=(live,) if mode == "live" else ())
+                    dt = time.perf_counter() - t0
+                    if dt < best[mode]:
+                        best[mode] = dt
+                        if mode == "live":
+                            messages, busy_s = live.sent - sent, live.busy_s - busy0
+        finally:
+            live.stop()
+            try:
+                client.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                client.kill()
+                client.wait()
+    return {"live_overhead": best["live"] / best["plain"] - 1.0, "live_run_s": best["live"], "live_plain_run_s": best["plain"],
+            "live_messages": float(messages), "live_busy_s": busy_s}
