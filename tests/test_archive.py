@@ -305,27 +305,54 @@ def test_cli_list_show_export_json(tmp_path, short_cfg, short_ctrls, cli):
     assert_one_line_error(err)
 
 
-def test_killed_between_rename_and_index_row_keeps_the_complete_run(tmp_path, short_cfg, short_ctrls):
-    """The window after the MCAP's rename and before the index row: the run never finished (the index row
-    is the commit), so verify passes and lists an orphan, and list does not show it; but its data are
-    complete, so gc keeps its files. (A SIGKILL mid-run can land here: CI once did.)"""
-    root = tmp_path / "a"
-    a, _, good = _archive_one(root, short_cfg, short_ctrls["fo"])
-    w = a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 1.0, "repetition": 3})
+def _unfinished(a, rep):
+    w = a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 1.0, "repetition": rep})
     ks = np.arange(100)
     w.append({"k": ks, "t_s": ks * 2e-4, "r_m": ks * 0.0, "y_m": ks * 0.0, "u_V": ks * 0.0, "u_ff_V": ks * 0.0, "d_V": ks * 0.0})
-    a._append_index = lambda row: (_ for _ in ()).throw(KeyboardInterrupt())  # die exactly there
+    return w
+
+
+def test_killed_before_its_index_row_the_run_never_finished(tmp_path, short_cfg, short_ctrls):
+    """The window after the samples, before the index row (the commit): the run never finished, so verify
+    passes and lists its files, list does not show it, and gc removes them."""
+    root = tmp_path / "a"
+    a, _, good = _archive_one(root, short_cfg, short_ctrls["fo"])
+    w = _unfinished(a, 3)
+    a._append_index = lambda row, then=None: (_ for _ in ()).throw(KeyboardInterrupt())  # die exactly there
     with pytest.raises(KeyboardInterrupt):
         w.finish("complete")
-    mcap = root / "runs" / f"{w.run_id}.mcap"
-    assert mcap.exists()
     rep = open_archive(root).verify()
-    assert rep.ok and rep.checked == 1 and rep.problems == []
-    assert any(x["file"] == f"runs/{w.run_id}.mcap" and "complete run file without an index row" in x["problem"]
-               for x in rep.leftovers), rep.leftovers
+    assert rep.ok and rep.checked == 1 and len(rep.leftovers) == 2, rep  # the temporary MCAP and the samples
     assert list(open_archive(root).runs()["run_id"]) == [good.run_id]
-    before = sorted(p for p in root.rglob("*") if p.is_file() and p.name != ".lock")
-    assert open_archive(root).gc() == []
     res = run_twomass("archive", "gc", "--archive", root)
     assert res.returncode == 0, res.stderr
-    assert sorted(p for p in root.rglob("*") if p.is_file() and p.name != ".lock") == before and mcap.exists()
+    assert not list((root / "runs").glob(f"*{w.run_id}*")) and not list((root / "samples").rglob(f"*{w.run_id}*"))
+    rep = open_archive(root).verify()
+    assert rep.ok and rep.leftovers == []
+
+
+def test_killed_between_index_row_and_rename_the_commit_is_completed(tmp_path, short_cfg, short_ctrls):
+    """The window after the index row, before the MCAP's rename (both under the archive's lock): the run is
+    committed and readable; verify says the rename is missing, gc (or the next writer) completes it."""
+    root = tmp_path / "a"
+    a, _, _good = _archive_one(root, short_cfg, short_ctrls["fo"])
+    for opener in ("gc", "writer"):
+        w = _unfinished(a, 3 if opener == "gc" else 4)
+        w._rename = lambda: (_ for _ in ()).throw(KeyboardInterrupt())  # die exactly there
+        with pytest.raises(KeyboardInterrupt):
+            w.finish("complete")
+        mcap = root / "runs" / f"{w.run_id}.mcap"
+        assert not mcap.exists() and (root / "runs" / f".{w.run_id}.mcap.partial").exists()
+        assert w.run_id in set(open_archive(root).runs()["run_id"])
+        assert open_archive(root).metadata(w.run_id)["status"] == "complete"  # read from its temporary file meanwhile
+        rep = open_archive(root).verify()
+        assert [p["run_id"] for p in rep.problems] == [w.run_id] and "during its commit" in rep.problems[0]["problem"], rep
+        if opener == "gc":
+            res = run_twomass("archive", "gc", "--archive", root)
+            assert res.returncode == 0 and res.stdout.strip().endswith("0 file(s)"), res.stdout + res.stderr
+        else:
+            open_archive(root, create=True)
+        assert mcap.exists()
+        rep = open_archive(root).verify(deep=True)
+        assert rep.ok and rep.leftovers == [], rep
+

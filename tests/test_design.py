@@ -225,22 +225,36 @@ def test_steady_state_start_is_at_rest(cfg, ctrls):
     ],
 )
 def test_numerical_failures_are_design_errors(overrides, controller, match):
+    """The configuration refuses such plants; should one get past it, the design still fails cleanly."""
     from twomass.config import load_config
     from twomass.design import build_controller
-    from twomass.errors import DesignError
+    from twomass.errors import ConfigError, DesignError
 
+    with pytest.raises(ConfigError, match="not a plausible rig"):
+        load_config(overrides=overrides)
     with pytest.raises(DesignError, match=match) as exc:
-        build_controller(load_config(overrides=overrides), controller)
+        build_controller(_unchecked(**overrides["plant"]), controller)
     assert "\n" not in str(exc.value)
 
 
-def test_no_gain_crossover_is_a_design_error_without_warnings(recwarn):
+def _unchecked(**plant: float):
+    """The default configuration with ``plant`` values put in past the configuration's own checks
+    (the design's guards are tested on their own, as a second line of defence)."""
+    import dataclasses
+
     from twomass.config import load_config
+
+    cfg = load_config()
+    object.__setattr__(cfg, "plant", dataclasses.replace(cfg.plant, **plant))
+    return cfg
+
+
+def test_no_gain_crossover_is_a_design_error_without_warnings(recwarn):
     from twomass.design import design_stage
     from twomass.errors import DesignError
 
     with pytest.raises(DesignError, match="cannot design C_FO with these parameters: the open loop has no gain crossover"):
-        design_stage(load_config(overrides={"plant": {"k": 1e26}}), ["fo"])
+        design_stage(_unchecked(k=1e26), ["fo"])
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
 
 
@@ -254,4 +268,4 @@ def test_cli_design_failure_is_one_line(tmp_path, text):
     res = run_twomass("--config", f, "design", "--out", tmp_path / "d", timeout=120)
     assert res.returncode == 2
     assert_one_line_error(res.stderr)
-    assert "cannot design" in res.stderr and "internal error" not in res.stderr
+    assert "not a plausible rig" in res.stderr and "internal error" not in res.stderr

@@ -4,6 +4,10 @@ Plans are data (:mod:`twomass.experiments`), drivers reach the hardware
 (:mod:`twomass.drivers`), the archive stores (:mod:`twomass.archive`); the
 engine only connects them, like bluesky's RunEngine.  Every run is archived,
 also when it is aborted or fails; Ctrl-C stops the driver safely first.
+
+A resuming :func:`run_plans` (the campaign) claims each plan before it runs
+it (:mod:`twomass.archive.claims`), so that campaigns started on one archive
+at the same time split the plans and every plan gets one complete run.
 """
 
 from __future__ import annotations
@@ -21,8 +25,9 @@ import numpy as np
 
 from . import __version__
 from .archive import Archive, open_archive
+from .archive.claims import PlanClaims
 from .config import Config
-from .drivers import Driver, Stoppable, make_driver
+from .drivers import Driver, Stoppable, Warmable, make_driver
 from .errors import DriverError, RunAborted, TwomassError
 from .evaluate.metrics import run_metrics
 from .experiments.plan import ExperimentPlan
@@ -203,14 +208,47 @@ def _summary_from_archive(archive: Archive, plan: ExperimentPlan, run_id: str) -
                       e_max_mm=m.e_max_mm, u_max_V=m.u_max_V, status=RunStatus.COMPLETE, skipped=True)
 
 
-def _worker(args: tuple) -> RunResult:
-    plan, cfg, root, driver_name, driver_opts, controller_doc = args
+def _claimed(plan: ExperimentPlan, archive: Archive, cfg: Config, claims: PlanClaims | None, wait: bool,
+             run: Callable[[], RunResult]) -> RunResult | None:
+    """``run()`` the plan holding its claim, unless the archive got a complete run of it meanwhile.
+
+    Parameters
+    ----------
+    claims : PlanClaims, optional
+        None: no claims (the plan runs whatever the archive holds).
+    wait : bool
+        Wait while another process holds the plan's claim; else give up at once.
+
+    Returns
+    -------
+    RunResult or None
+        The run's result, the complete run another process made (as a skipped
+        summary), or None if another process holds the claim (without ``wait``).
+    """
+    if claims is None:
+        return run()
+    with claims.hold(plan.key, wait) as mine:
+        if not mine:
+            return None
+        run_id = completed_keys(archive, cfg, claims.driver).get(plan.key)  # another campaign may have completed it
+        return _summary_from_archive(archive, plan, run_id) if run_id else run()
+
+
+def _worker(args: tuple) -> RunResult | None:
+    plan, cfg, root, driver_name, driver_opts, controller_doc, claims, wait = args
     archive = open_archive(root)
-    driver = make_driver(driver_name, cfg, **driver_opts)
+
+    def run() -> RunResult:
+        driver = make_driver(driver_name, cfg, **driver_opts)
+        try:
+            return execute(plan, driver, archive, cfg, controller_doc)
+        except TwomassError as exc:
+            return RunFailure(plan.key, RunStatus(getattr(exc, "status", RunStatus.FAILED)), str(exc))
+
     try:
-        return execute(plan, driver, archive, cfg, controller_doc)
-    except TwomassError as exc:
-        return RunFailure(plan.key, RunStatus(getattr(exc, "status", RunStatus.FAILED)), str(exc))
+        return _claimed(plan, archive, cfg, claims, wait, run)
+    except TwomassError as exc:  # the claim failed (a read-only archive), or the complete run there is unreadable
+        return RunFailure(plan.key, RunStatus.FAILED, str(exc))
 
 
 def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, driver_name: str = "sim",
@@ -224,12 +262,18 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
     own runs into the shared archive; with ``observers`` (which live in this
     process) they run here, one after the other.  Results come back in plan
     order; a run that did not complete yields a :class:`RunFailure`.
+
+    With ``resume`` every plan is claimed before it runs (:mod:`twomass.archive.claims`),
+    so that other processes resuming into the same archive at the same time
+    split the plans with this one: the plans another process holds are left for
+    last, then waited for, and taken from the archive once complete (or run
+    here, if that process died or its run did not complete).
     """
     driver_opts = driver_opts or {}
     docs = controller_docs or {}
     done = completed_keys(archive, cfg, driver_name) if resume else {}
+    claims = PlanClaims(archive.root, cfg.digest(), driver_name) if resume else None
     results: list[RunResult | None] = [None] * len(plans)
-    res: RunResult
     todo = []
     for i, plan in enumerate(plans):
         if plan.key in done:
@@ -238,28 +282,46 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
                 on_result(summary)
         else:
             todo.append(i)
+
+    def arrived(i: int, res: RunResult | None, left: list[int]) -> None:
+        if res is None:  # claimed by another process: waited for in the second pass
+            left.append(i)
+            return
+        results[i] = res
+        if on_result:
+            on_result(res)
+
     if workers > 1 and len(todo) > 1 and not observers:
         ctx = get_context("fork") if "fork" in get_all_start_methods() else get_context("spawn")
+        warming: Driver = make_driver(driver_name, cfg, **driver_opts)
+        if isinstance(warming, Warmable):  # once here, not once per forked worker (the twin's kernel: 0.4 s)
+            warming.warm(plans[todo[0]])
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futs = {pool.submit(_worker, (plans[i], cfg, str(archive.root), driver_name, driver_opts, docs.get(plans[i].controller_name))): i for i in todo}
-            try:
-                for fut in as_completed(futs):
-                    i = futs[fut]
-                    results[i] = res = fut.result()
-                    if on_result:
-                        on_result(res)
-            except KeyboardInterrupt:
-                for f in futs:
-                    f.cancel()
-                raise
+            for wait in (False, True):
+                left: list[int] = []
+                futs = {pool.submit(_worker, (plans[i], cfg, str(archive.root), driver_name, driver_opts,
+                                              docs.get(plans[i].controller_name), claims, wait)): i for i in todo}
+                try:
+                    for fut in as_completed(futs):
+                        arrived(futs[fut], fut.result(), left)
+                except KeyboardInterrupt:
+                    for f in futs:
+                        f.cancel()
+                    raise
+                todo = sorted(left)
     else:
         driver = make_driver(driver_name, cfg, **driver_opts)
-        for i in todo:
-            try:
-                res = execute(plans[i], driver, archive, cfg, docs.get(plans[i].controller_name), observers=observers)
-            except RunAborted as exc:
-                res = RunFailure(plans[i].key, RunStatus(exc.status), str(exc))
-            results[i] = res
-            if on_result:
-                on_result(res)
+        for wait in (False, True):
+            left = []
+            for i in todo:
+                plan = plans[i]
+
+                def run(plan: ExperimentPlan = plan) -> RunResult:
+                    try:
+                        return execute(plan, driver, archive, cfg, docs.get(plan.controller_name), observers=observers)
+                    except RunAborted as exc:
+                        return RunFailure(plan.key, RunStatus(exc.status), str(exc))
+
+                arrived(i, _claimed(plan, archive, cfg, claims, wait, run), left)
+            todo = left
     return [r for r in results if r is not None]

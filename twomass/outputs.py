@@ -8,7 +8,7 @@ from pathlib import Path
 
 from .errors import InputError
 
-__all__ = ["ensure_out_dir", "ensure_out_file"]
+__all__ = ["ensure_out_dir", "ensure_out_file", "refuse_archive_files"]
 
 
 def ensure_out_dir(path: str | Path, option: str = "--out") -> Path:
@@ -28,12 +28,14 @@ def ensure_out_dir(path: str | Path, option: str = "--out") -> Path:
     Raises
     ------
     InputError
-        If ``path`` is empty, exists as something other than a directory, cannot be
-        created or cannot be written (a probe file is created and removed).
+        If ``path`` is empty, lies in an archive's managed files (:func:`refuse_archive_files`),
+        exists as something other than a directory, cannot be created or cannot be
+        written (a probe file is created and removed).
     """
     if str(path).strip() == "":
         raise InputError(f"{option} must name a directory, got an empty path")
     p = Path(path)
+    refuse_archive_files(p, option)
     if p.exists() and not p.is_dir():
         raise InputError(f"{option} {p}: exists and is not a directory")
     try:
@@ -47,11 +49,32 @@ def ensure_out_dir(path: str | Path, option: str = "--out") -> Path:
 
 
 def ensure_out_file(path: str | Path, option: str = "--out") -> Path:
-    """Check that the file ``path`` can be written: not a directory, its directory writable (created if needed)."""
+    """Check that the file ``path`` can be written: not a directory, not in an archive's managed files
+    (:func:`refuse_archive_files`), its directory writable (created if needed)."""
     if str(path).strip() == "":
         raise InputError(f"{option} must name a file, got an empty path")
     p = Path(path)
+    refuse_archive_files(p, option)
     if p.is_dir():
         raise InputError(f"{option} {p}: is a directory, expected a file")
     ensure_out_dir(p.parent if str(p.parent) else Path("."), option)
     return p
+
+
+def refuse_archive_files(path: str | Path, option: str = "--out") -> None:
+    """Refuse an output inside any archive's managed files: its ``runs/``, ``samples/``, ``index/``, marker, lock, claims.
+
+    The archive a command works on refuses them too (:meth:`twomass.archive.Archive.check_output_path`,
+    which also refuses hard links); this finds any archive above ``path``
+    (:func:`twomass.archive.layout.enclosing_archive`).
+
+    Raises
+    ------
+    InputError
+        Naming the archive and what of it ``path`` lies in.
+    """
+    from .archive.layout import enclosing_archive
+
+    hit = enclosing_archive(path)
+    if hit is not None:
+        raise InputError(f"refusing to write {option} {path}: it is inside the archive's {hit[1]} at {hit[0]}")

@@ -8,7 +8,8 @@ Modules, by job:
 
 * :mod:`~twomass.archive.layout`: the layout on disk (and its rules), the
   schemas, the marker, the parquet helpers;
-* :mod:`~twomass.archive.lock`: the lock between processes and the writer-liveness test;
+* :mod:`~twomass.archive.lock`: the locks between processes and the writer-liveness test;
+* :mod:`~twomass.archive.claims`: plan claims, so that concurrent campaigns split their plans;
 * :mod:`~twomass.archive.store`: :class:`Archive` -- opening or creating, the index, runs, tables;
 * :mod:`~twomass.archive.writer`: :class:`RunWriter`, writing one run;
 * :mod:`~twomass.archive.integrity`: ``verify`` (its list of checks) and ``gc``;

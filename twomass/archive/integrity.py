@@ -13,14 +13,14 @@ Adding a check is appending one function to one of the two lists:
 * a run check takes an :class:`IndexedRun` and returns its problem's message,
   or ``None``.
 
-:func:`leftovers` classifies the files of runs without an index row (and the
-temporary files of indexed runs); ``verify`` lists them and :func:`gc`
-removes the removable ones.
+:func:`leftovers` classifies the files of runs without an index row, the
+temporary files of indexed runs and the plan claims; ``verify`` lists them (a
+complete run without its index row as a problem) and :func:`gc` removes the
+removable ones, under the archive's lock, after :func:`complete_commits`.
 """
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -28,20 +28,37 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pyarrow as pa
 
 from ..errors import ArchiveError
-from ..files import sha256_file
-from .layout import INDEX_REL, INDEX_SCHEMA, PARQUET_ERRORS, SAMPLE_COLUMNS, TEMPORARY_KINDS, mcap_rel, parse_utc, read_parquet, reason, samples_rel
+from ..files import fsync_dir, sha256_file
+from ..record import metadata_strings
+from .claims import claim_files, claim_held, remove_stale_claim
+from .layout import (
+    INDEX_REL,
+    INDEX_SCHEMA,
+    PARQUET_ERRORS,
+    SAMPLES_ENCODING,
+    SAMPLES_FILE_SCHEMA,
+    TEMPORARY_KINDS,
+    encoding_problem,
+    mcap_rel,
+    parse_utc,
+    partial_path,
+    read_parquet,
+    reason,
+    samples_rel,
+)
 from .lock import writer_alive
 
 if TYPE_CHECKING:
     import pandas as pd
-    import pyarrow as pa
 
     from .mcapio import FileCheck
     from .store import Archive
 
-__all__ = ["ARCHIVE_CHECKS", "RUN_CHECKS", "IndexedRun", "Leftover", "VerifyReport", "gc", "leftovers", "verify"]
+__all__ = ["ARCHIVE_CHECKS", "INDEX_METADATA_FIELDS", "RUN_CHECKS", "IndexedRun", "Leftover", "VerifyReport", "complete_commits", "gc",
+           "leftovers", "verify"]
 
 Problem = dict[str, str]
 """One finding: ``{"file": ..., "problem": ...}`` or ``{"run_id": ..., "problem": ...}``."""
@@ -68,24 +85,62 @@ class VerifyReport:
 
 
 # ---------------------------------------------------------------------------- the archive's checks
+def _index_schema_problem(schema: pa.Schema) -> str | None:
+    """What is wrong with the schema of a run index file as stored: :data:`INDEX_SCHEMA` (format 1: its times as strings)."""
+    if schema.names != INDEX_SCHEMA.names:
+        return f"unexpected columns {schema.names} (expected {INDEX_SCHEMA.names})"
+    for want in INDEX_SCHEMA:
+        have = schema.field(want.name).type
+        if have != want.type and not (pa.types.is_timestamp(want.type) and pa.types.is_string(have)):
+            return f"column {want.name} is {have}, expected {want.type}"
+    return None
+
+
+def index_encoding_intact(archive: Archive, index: pd.DataFrame) -> list[Problem]:
+    """The run index file has the index's schema as stored, and the footer its content gives
+    (:func:`~twomass.archive.layout.encoding_problem`).
+
+    An unreadable or missing index is reported where it is read (:func:`verify`).
+    """
+    try:
+        data = archive.index_path.read_bytes()  # once: a commit may replace the file meanwhile
+        table = read_parquet(data)
+        problem = _index_schema_problem(table.schema) or encoding_problem(data, table)
+    except PARQUET_ERRORS:
+        return []
+    return [] if problem is None else [{"file": INDEX_REL, "problem": problem}]
+
+
+def index_run_ids_unique(archive: Archive, index: pd.DataFrame) -> list[Problem]:
+    """Every run has one index row."""
+    counts = index["run_id"].value_counts()
+    return [{"file": INDEX_REL, "problem": f"run {rid} has {int(n)} index rows (duplicated)"} for rid, n in sorted(counts[counts > 1].items())]
+
+
 def other_tables_readable(archive: Archive, index: pd.DataFrame) -> list[Problem]:
-    """Every index table besides the run index reads completely, with its page checksums."""
+    """Every index table besides the run index reads completely, with its page checksums, and has the footer its content gives."""
     if not archive.index_dir.is_dir():
         return []
     problems = []
     for p in sorted(archive.index_dir.glob("*.parquet")):
         if p.name == archive.index_path.name:
             continue
+        rel = str(p.relative_to(archive.root))
         try:
-            read_parquet(p)
+            data = p.read_bytes()
+            problem = encoding_problem(data, read_parquet(data))
         except PARQUET_ERRORS as exc:
-            problems.append({"file": str(p.relative_to(archive.root)), "problem": f"unreadable or corrupt ({reason(exc)})"})
+            problem = f"unreadable or corrupt ({reason(exc)})"
+        if problem is not None:
+            problems.append({"file": rel, "problem": problem})
     return problems
 
 
 ArchiveCheck = Callable[["Archive", "pd.DataFrame"], list[Problem]]
 
 ARCHIVE_CHECKS: list[ArchiveCheck] = [
+    index_encoding_intact,
+    index_run_ids_unique,
     other_tables_readable,
 ]
 """The checks run once over the archive, after the run index has been read."""
@@ -147,10 +202,16 @@ class IndexedRun:
         """The MCAP's metadata record (empty if it has none)."""
         return self.file_check.metadata or {}
 
+    @property
+    def committing(self) -> bool:
+        """True if the run's writer is alive between its index row and its MCAP's rename (a commit under way)."""
+        final = self.archive.run_file(self.run_id)
+        return not final.exists() and partial_path(final).exists() and writer_alive(final)
+
     @cached_property
     def samples(self) -> pa.Table:
-        """The samples file's :data:`SAMPLE_COLUMNS`, read with page checksums; raises one of ``PARQUET_ERRORS``."""
-        return read_parquet(self.samples_path, columns=list(SAMPLE_COLUMNS))
+        """The samples file, every column (the run id too), read with page checksums; raises one of ``PARQUET_ERRORS``."""
+        return read_parquet(self.samples_path)
 
     @cached_property
     def messages(self) -> dict[str, np.ndarray]:
@@ -161,8 +222,13 @@ class IndexedRun:
 
 
 def mcap_present(run: IndexedRun) -> str | None:
-    """The run's MCAP file exists."""
-    return None if run.mcap_path.is_file() else f"run file {run.mcap} is missing"
+    """The run's MCAP file exists (a commit whose rename a killed writer left undone is said so)."""
+    if run.mcap_path.is_file():
+        return None
+    if partial_path(run.mcap_path).is_file():
+        return (f"run file {run.mcap} is missing: its writer was killed during its commit, before the rename "
+                "of its temporary file (twomass archive gc completes it)")
+    return f"run file {run.mcap} is missing"
 
 
 def mcap_intact(run: IndexedRun) -> str | None:
@@ -193,6 +259,37 @@ def samples_readable(run: IndexedRun) -> str | None:
     return None
 
 
+def samples_schema_matches(run: IndexedRun) -> str | None:
+    """The samples file has the archive's columns, of the archive's types (:data:`SAMPLES_FILE_SCHEMA`)."""
+    schema = run.samples.schema
+    if schema.equals(SAMPLES_FILE_SCHEMA, check_metadata=False):
+        return None
+    missing = [f.name for f in SAMPLES_FILE_SCHEMA if f.name not in schema.names]
+    if missing:
+        return f"samples {run.samples_file}: column {', '.join(missing)} missing"
+    odd = [f"{f.name} is {f.type}" for f in schema if f.name not in SAMPLES_FILE_SCHEMA.names or f.type != SAMPLES_FILE_SCHEMA.field(f.name).type]
+    return f"samples {run.samples_file}: unexpected columns ({', '.join(odd) or 'order'}; expected {', '.join(SAMPLES_FILE_SCHEMA.names)})"
+
+
+def samples_name_run(run: IndexedRun) -> str | None:
+    """Every row of the samples file names this run in its ``run_id`` column."""
+    names: set[Any] = set()
+    for chunk in run.samples.column("run_id").chunks:
+        if chunk.null_count:
+            names.add(None)
+        values = chunk.dictionary.to_pylist() if isinstance(chunk, pa.DictionaryArray) else None
+        if values is None:  # a plain string column (not written by the archive; the schema check says so)
+            names.update(chunk.to_pylist())
+            continue
+        used = np.unique(chunk.indices.to_numpy(zero_copy_only=False)[np.asarray(chunk.is_valid())])
+        names.update(values[int(i)] if 0 <= i < len(values) else f"<no dictionary entry {int(i)}>" for i in used)
+    names.discard(run.run_id)
+    if names:
+        shown = ", ".join(repr(n) for n in sorted(names, key=str)[:3])
+        return f"samples {run.samples_file}: its run_id column names {shown}, not this run"
+    return None
+
+
 def samples_rows_match_mcap(run: IndexedRun) -> str | None:
     """The samples file has one row per MCAP message."""
     rows, messages = run.samples.num_rows, run.file_check.messages
@@ -218,10 +315,27 @@ def index_file_names(run: IndexedRun) -> str | None:
     return None
 
 
-INDEX_METADATA_FIELDS = ("protocol", "controller", "status", "driver", "repetition", "seed", "delay_factor", "started_utc", "finished_utc")
-"""The index fields compared with the MCAP's metadata record (where the record has them)."""
-_NUMERIC_FIELDS = ("repetition", "seed", "delay_factor")
-_TIME_FIELDS = ("started_utc", "finished_utc")
+INDEX_FILE_FIELDS = ("run_id", "mcap", "samples_file", "sha256")
+"""The index fields checked against the run's files themselves (the MCAP's metadata does not hold them,
+or, for the run id, :func:`mcap_metadata_names_run` compares it)."""
+INDEX_METADATA_FIELDS = tuple(name for name in INDEX_SCHEMA.names if name not in INDEX_FILE_FIELDS)
+"""The index fields compared with the MCAP's metadata record (where the record has them): every other one."""
+
+
+def _same(field: pa.Field, have: Any, want: Any) -> bool:
+    """Whether an index value equals the metadata's value, compared as the index's type (NaN equals NaN)."""
+    try:
+        if pa.types.is_floating(field.type):
+            if isinstance(want, bool) or not isinstance(want, (int, float)) or have is None:
+                return False
+            return bool(float(have) == float(want) or (np.isnan(float(have)) and np.isnan(float(want))))
+        if pa.types.is_integer(field.type):
+            return not isinstance(want, bool) and isinstance(want, int) and have is not None and int(have) == want
+        if pa.types.is_timestamp(field.type):
+            return parse_utc(have) == parse_utc(want)
+        return isinstance(have, str) and have == (want if isinstance(want, str) else metadata_strings({field.name: want})[field.name])
+    except (TypeError, ValueError, OverflowError):
+        return False
 
 
 def index_matches_metadata(run: IndexedRun) -> str | None:
@@ -231,16 +345,7 @@ def index_matches_metadata(run: IndexedRun) -> str | None:
         if key not in meta:
             continue
         have, want = run.row[key], meta[key]
-        if key in _NUMERIC_FIELDS:
-            same = isinstance(want, (int, float)) and float(have) == float(want)
-        elif key in _TIME_FIELDS:
-            try:
-                same = parse_utc(have) == parse_utc(want)
-            except (TypeError, ValueError):
-                same = False
-        else:
-            same = have == str(want)
-        if not same:
+        if not _same(INDEX_SCHEMA.field(key), have, want):
             return f"{INDEX_REL}: {key} is {have!r}, the run's MCAP says {want!r}"
     return None
 
@@ -273,6 +378,17 @@ def samples_match_messages(run: IndexedRun) -> str | None:
     return None
 
 
+def samples_encoding_intact(run: IndexedRun) -> str | None:
+    """With ``deep``: the samples file's footer is the one its content gives (:func:`~twomass.archive.layout.encoding_problem`)."""
+    if not run.deep:
+        return None
+    try:  # a samples file never changes: the table read before is its content
+        problem = encoding_problem(run.samples_path.read_bytes(), run.samples, (SAMPLES_ENCODING, None))  # format 1 wrote the defaults
+    except PARQUET_ERRORS as exc:
+        problem = f"unreadable ({reason(exc)})"
+    return None if problem is None else f"samples {run.samples_file}: {problem}"
+
+
 RunCheck = Callable[[IndexedRun], str | None]
 
 RUN_CHECKS: list[RunCheck] = [
@@ -281,12 +397,15 @@ RUN_CHECKS: list[RunCheck] = [
     mcap_sha256_matches_index,
     mcap_messages_match_index,
     samples_readable,
+    samples_schema_matches,
+    samples_name_run,
     samples_rows_match_mcap,
     mcap_metadata_names_run,
     index_file_names,
     index_matches_metadata,
     mcap_messages_decode,
     samples_match_messages,
+    samples_encoding_intact,
 ]
 """The checks of every indexed run, in order; a run's first problem ends its checks."""
 
@@ -294,16 +413,20 @@ RUN_CHECKS: list[RunCheck] = [
 # ---------------------------------------------------------------------------- leftovers
 @dataclass(frozen=True)
 class Leftover:
-    """A file of a run without an index row, or a temporary file of an indexed run."""
+    """A file no finished run accounts for: of a run without an index row, a temporary file of an indexed run, a plan claim."""
 
     path: Path
     problem: str
     removable: bool
-    """True if ``gc`` removes it: the remains of a killed write, neither being written nor complete data."""
+    """True if ``gc`` removes it: the remains of a killed write, neither being written nor complete data; a stale claim."""
+    run_id: str | None = None
+    """The run it belongs to (None for a claim)."""
+    damage: bool = False
+    """True if it is a problem rather than a leftover: a complete run file the index has no row for."""
 
 
-_ORPHAN_COMPLETE = ("orphan: a complete run file without an index row (the writer was killed "
-                    "before its index row; gc keeps it)")
+_ORPHAN_COMPLETE = ("a complete run file without an index row: its index row was deleted or lost "
+                    "(restore the index from a backup; gc keeps the file)")
 
 
 def _complete_orphan(files: Mapping[str, Path]) -> bool:
@@ -317,6 +440,9 @@ def _complete_orphan(files: Mapping[str, Path]) -> bool:
 def leftovers(archive: Archive, indexed: set[str]) -> list[Leftover]:
     """The files on disk that no finished run accounts for.
 
+    A run's temporary MCAP whose index row exists while its final MCAP does not is
+    no leftover: its commit was interrupted (see :func:`complete_commits`).
+
     Parameters
     ----------
     archive : Archive
@@ -327,28 +453,85 @@ def leftovers(archive: Archive, indexed: set[str]) -> list[Leftover]:
     Returns
     -------
     list of Leftover
-        By run id, then kind.
+        By run id, then kind; then the plan claims.
     """
     found: list[Leftover] = []
     for rid, files in sorted(archive.run_files().items()):
         if rid in indexed:
-            found += [Leftover(p, "leftover temporary file", True) for kind, p in files.items() if kind in TEMPORARY_KINDS]
+            found += [Leftover(p, "leftover temporary file", True, rid) for kind, p in files.items()
+                      if kind in TEMPORARY_KINDS and (kind != "partial" or "mcap" in files)]
             continue
-        live = writer_alive(files)
-        if not live and _complete_orphan(files):
-            # the writer was killed after the MCAP's rename, before its index row: not a finished run
-            # (the index row is the commit), but complete data, so gc keeps it for the user to inspect
-            found += [Leftover(p, _ORPHAN_COMPLETE, False) for p in files.values()]
+        if writer_alive(archive.run_file(rid)):
+            found += [Leftover(p, "being written", False, rid) for p in files.values()]
+            continue
+        if _complete_orphan(files):
+            # complete data the index has no row for: a writer commits its index row before its MCAP's rename,
+            # so the row was deleted or lost.  A problem, never garbage: gc keeps the files
+            mcap = files["mcap"]
+            found.append(Leftover(mcap, _ORPHAN_COMPLETE, False, rid, damage=True))
+            found += [Leftover(p, f"belongs to {mcap.relative_to(archive.root)}, a complete run without an index row (gc keeps it)", False, rid)
+                      for p in files.values() if p != mcap]
             continue
         # without an index row and without a complete MCAP a run never finished: its files are leftovers, not damage
         for kind, p in files.items():
-            if live:
-                found.append(Leftover(p, "being written", False))
-            elif "partial" in kind:
-                found.append(Leftover(p, "leftover of a killed write", True))
+            if "partial" in kind:
+                found.append(Leftover(p, "leftover of a killed write", True, rid))
             else:
-                found.append(Leftover(p, "orphan: no index row (the writer was killed before finishing)", True))
+                found.append(Leftover(p, "orphan: no index row (the writer was killed before finishing)", True, rid))
+    for claim in claim_files(archive):
+        if claim_held(claim):
+            found.append(Leftover(claim, "plan claimed by a running campaign", False))
+        else:
+            found.append(Leftover(claim, "stale plan claim (its campaign is gone)", True))
     return found
+
+
+def complete_commits(archive: Archive) -> list[str]:
+    """Complete the commits that writers killed between their index row and their MCAP's rename left.
+
+    Call under the archive's lock.  An indexed run whose final MCAP is missing, and
+    whose temporary MCAP no live writer holds and has the sha256 its index row
+    recorded, gets its MCAP renamed into place.
+
+    Parameters
+    ----------
+    archive : Archive
+        The archive (its index readable).
+
+    Returns
+    -------
+    list of str
+        The MCAP files put in place, relative to the root.
+
+    Raises
+    ------
+    ArchiveError
+        If a rename fails.
+    """
+    if not archive.runs_dir.is_dir():
+        return []
+    partials = sorted(p for p in archive.runs_dir.iterdir() if p.name.startswith(".") and p.name.endswith(".mcap.partial"))
+    if not partials:
+        return []
+    index = archive.index_table()
+    sha = dict(zip(index.column("run_id").to_pylist(), index.column("sha256").to_pylist(), strict=True))
+    done = []
+    for p in partials:
+        rid = p.name[1:-len(".mcap.partial")]
+        final = archive.run_file(rid)
+        if rid not in sha or final.exists() or writer_alive(final):
+            continue  # not committed, complete already, or still committing
+        try:
+            if sha256_file(p) != sha[rid]:
+                continue  # not what was committed: verify says so
+            p.replace(final)
+        except FileNotFoundError:
+            continue
+        except OSError as exc:
+            raise ArchiveError(f"cannot complete the commit of run {rid} (rename {p.name}): {reason(exc)}") from None
+        fsync_dir(archive.runs_dir)
+        done.append(str(final.relative_to(archive.root)))
+    return done
 
 
 # ---------------------------------------------------------------------------- the drivers
@@ -365,22 +548,31 @@ def _read_index(archive: Archive) -> tuple[pd.DataFrame, str | None]:
     return index, None
 
 
+def _indexed_now(archive: Archive) -> set[str]:
+    """The run ids of the index as it is now (empty if it cannot be read)."""
+    try:
+        return set(archive.index_table().column("run_id").to_pylist())
+    except ArchiveError:
+        return set()
+
+
 def verify(archive: Archive, deep: bool = False) -> VerifyReport:
-    """Check the archive; touches nothing.
+    """Check the archive; touches nothing, takes no lock.
 
     Parameters
     ----------
     archive : Archive
         The archive.
     deep : bool
-        Also decode every MCAP message and compare the samples parquet with it value by value.
+        Also decode every MCAP message and compare the samples parquet with it value
+        by value, and check the samples files' footers.
 
     Returns
     -------
     VerifyReport
-        The problems of the run index, of :data:`ARCHIVE_CHECKS` and of every
-        indexed run (its first failed check of :data:`RUN_CHECKS`), and the
-        leftovers -- none while the index is not trustworthy.
+        The problems of the run index, of :data:`ARCHIVE_CHECKS`, of every indexed
+        run (its first failed check of :data:`RUN_CHECKS`) and the complete runs
+        without an index row; and the leftovers -- none while the index is not trustworthy.
     """
     rep = VerifyReport()
     index, index_problem = _read_index(archive)
@@ -391,6 +583,9 @@ def verify(archive: Archive, deep: bool = False) -> VerifyReport:
     for record in index.to_dict("records"):
         rep.checked += 1
         run = IndexedRun(archive, {str(k): v for k, v in record.items()}, deep)
+        if run.committing:  # its index row is written, the rename comes next
+            rep.leftovers.append({"file": str(partial_path(archive.run_file(run.run_id)).relative_to(archive.root)), "problem": "being committed"})
+            continue
         for check in RUN_CHECKS:
             problem = check(run)
             if problem:
@@ -398,19 +593,39 @@ def verify(archive: Archive, deep: bool = False) -> VerifyReport:
                 break
     if index_problem is None:  # without a trustworthy index no run file is a leftover
         indexed = set(index["run_id"])
-        rep.leftovers = [{"file": str(x.path.relative_to(archive.root)), "problem": x.problem} for x in leftovers(archive, indexed)]
+        found = leftovers(archive, indexed)
+        late = _indexed_now(archive) - indexed if any(x.run_id is not None for x in found) else set()
+        for x in found:
+            if x.run_id in late:  # committed while this ran (its row is written before its MCAP's rename)
+                continue
+            entry = {"file": str(x.path.relative_to(archive.root)), "problem": x.problem}
+            (rep.problems if x.damage else rep.leftovers).append(entry)
     return rep
 
 
+def _indexed_for_gc(archive: Archive) -> set[str]:
+    """The run ids of a trustworthy index, or an ArchiveError saying gc removed nothing."""
+    try:
+        archive.check_index()
+        return set(archive.index_table().column("run_id").to_pylist())
+    except ArchiveError as exc:
+        raise ArchiveError(f"gc removed nothing: {exc}") from None
+
+
 def gc(archive: Archive, dry_run: bool = False) -> list[str]:
-    """Remove the removable :func:`leftovers` (see :meth:`Archive.gc`).
+    """Remove the removable :func:`leftovers` (see :meth:`Archive.gc`), under the archive's lock.
+
+    Under the lock no writer creates its temporary file or commits, so a run whose
+    writer is alive at the test stays so until gc is done, and a run without an
+    index row cannot gain one meanwhile: gc never removes a file of a run that may
+    still commit.  It first completes interrupted commits (:func:`complete_commits`).
 
     Parameters
     ----------
     archive : Archive
         The archive.
     dry_run : bool
-        Only list what would be removed.
+        Only list what would be removed (without the lock: nothing changes).
 
     Returns
     -------
@@ -420,19 +635,30 @@ def gc(archive: Archive, dry_run: bool = False) -> list[str]:
     Raises
     ------
     ArchiveError
-        Removing nothing, if the run index is unreadable, or missing while run files exist.
+        Removing nothing, if the run index is unreadable, or missing while run files
+        exist, or the archive is read-only; if a file cannot be removed.
     """
-    try:
-        archive.check_index()
-        indexed = set(archive.index_table().column("run_id").to_pylist())
-    except ArchiveError as exc:
-        raise ArchiveError(f"gc removed nothing: {exc}") from None
-    removed = []
-    for x in leftovers(archive, indexed):
-        if not x.removable:
-            continue
-        removed.append(str(x.path.relative_to(archive.root)))
-        if not dry_run:
-            with contextlib.suppress(FileNotFoundError):
-                x.path.unlink()
+    if dry_run:
+        indexed = _indexed_for_gc(archive)
+        return [str(x.path.relative_to(archive.root)) for x in leftovers(archive, indexed) if x.removable]
+    removed: list[str] = []
+    with archive._locked():
+        indexed = _indexed_for_gc(archive)
+        complete_commits(archive)
+        for x in leftovers(archive, indexed):
+            if not x.removable:
+                continue
+            rel = str(x.path.relative_to(archive.root))
+            try:
+                if x.run_id is None:  # a claim: taken over for an instant, so never one a campaign took meanwhile
+                    if not remove_stale_claim(x.path):
+                        continue
+                else:
+                    x.path.unlink()
+            except FileNotFoundError:
+                continue
+            except OSError as exc:
+                done = f"gc removed {len(removed)} file(s), then" if removed else "gc removed nothing:"
+                raise ArchiveError(f"{done} cannot remove {rel}: {reason(exc)}") from None
+            removed.append(rel)
     return removed

@@ -9,23 +9,30 @@ Layout::
     <root>/index/runs.parquet                   the run index, one row per finished run
     <root>/index/<table>.parquet                further tables (metrics)
     <root>/.lock                                serialises index updates between processes
+    <root>/.claims/<hash>.claim                 a plan a campaign is running (flock-ed by it; see claims.py)
 
-A run is *finished* once its index row exists; the row is written last, after
-the MCAP and the samples have been flushed and renamed into place.  Aborted
-and failed runs are finished too, with their status, reason and partial
-samples.  A leftover of a killed write is what a writer leaves before its run
-is complete: the temporary ``.partial`` files, and samples or a damaged MCAP
-without an index row.  ``verify`` lists leftovers, ``gc`` removes them (never
-touching a run whose writer is still alive).  A *complete* MCAP without an
-index row (a writer killed between its rename and the index row) is listed as
-an orphan too -- the run never finished -- but ``gc`` keeps it: it holds
-complete data.  A new archive starts with an empty index, so a missing or
+A run is *finished* once its index row exists: the commit.  A writer holds an
+exclusive ``flock`` on its MCAP from its creation (under the archive's lock)
+until after its commit.  It flushes the MCAP, writes the samples whole, and
+then, under the archive's lock, appends its index row and renames the MCAP
+into place.  Aborted and failed runs are finished too, with their status,
+reason and partial samples.  A leftover of a killed write is what a writer
+leaves before its commit: the temporary ``.partial`` files, and samples or a
+damaged MCAP without an index row.  ``verify`` lists leftovers, ``gc`` removes
+them under the archive's lock (so never a file of a run whose writer may still
+commit).  A writer killed between its index row and the rename leaves a
+committed run whose MCAP still has its temporary name: ``gc`` and the next
+writer complete the rename.  So a *complete* MCAP at its final name without an
+index row is damage (its index row was deleted or lost): ``verify`` reports it
+and ``gc`` keeps it.  A new archive starts with an empty index, so a missing or
 unreadable index is always damage: ``verify`` reports it, ``gc`` and writers
-refuse to work on it.
+refuse to work on it.  An archive never lies inside another archive's managed
+files (:func:`enclosing_archive`).
 
 Every parquet file is written with page checksums; ``verify`` reads each one
 completely with checksum verification (files written without checksums are
-still read, just without that check).
+still read, just without that check), and checks that its footer is the one
+its content gives (:func:`encoding_problem`: the footer has no checksum).
 
 This module holds the names and formats of that layout (:class:`Layout`, the
 schemas, the marker) and the parquet helpers every other module of the archive
@@ -34,10 +41,13 @@ reads and writes with.
 
 from __future__ import annotations
 
+import io
 import json
+import os
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -48,6 +58,7 @@ from ..files import atomic_write, atomic_write_bytes
 from .ids import check_name
 
 __all__ = [
+    "CLAIMS",
     "FORMAT_VERSION",
     "INDEX_REL",
     "INDEX_SCHEMA",
@@ -61,11 +72,14 @@ __all__ = [
     "TEMPORARY_KINDS",
     "VERIFY_HINT",
     "Layout",
+    "enclosing_archive",
+    "encoding_problem",
     "mcap_rel",
     "parse_utc",
     "partial_path",
     "read_parquet",
     "reason",
+    "resolved",
     "samples_rel",
     "samples_table",
     "utc_from_ns",
@@ -89,6 +103,8 @@ MARKER = "twomass-archive.json"
 """The marker file at the root: it makes a directory an archive and names its format."""
 LOCK = ".lock"
 """The lock file at the root, flock-ed while the index or a table is updated."""
+CLAIMS = ".claims"
+"""The directory of plan claims at the root (:mod:`twomass.archive.claims`)."""
 RUNS, SAMPLES, INDEX = "runs", "samples", "index"
 INDEX_REL = f"{INDEX}/runs.parquet"
 """The run index, relative to the root."""
@@ -143,6 +159,15 @@ def partial_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.partial")
 
 
+def resolved(path: str | Path) -> Path:
+    """``path`` absolute, with ``~``, symbolic links and ``..`` resolved as far as they resolve (a loop is left as it is)."""
+    p = Path(path).expanduser()
+    try:
+        return p.resolve(strict=False)
+    except (OSError, RuntimeError):  # a symbolic link loop
+        return Path(os.path.abspath(p))
+
+
 def mcap_rel(run_id: str) -> str:
     """A run's MCAP file, relative to the root (the index's ``mcap`` column)."""
     return f"{RUNS}/{run_id}.mcap"
@@ -195,6 +220,11 @@ class Layout:
         """The lock file."""
         return self.root / LOCK
 
+    @property
+    def claims_dir(self) -> Path:
+        """``.claims/``: the plans campaigns are running (see :mod:`twomass.archive.claims`)."""
+        return self.root / CLAIMS
+
     def table_path(self, name: str) -> Path:
         """The file of the further table ``name`` (checked to be a plain name).
 
@@ -218,7 +248,30 @@ class Layout:
         """The paths the archive owns, each with what it is."""
         return [(self.runs_dir, f"run files ({RUNS}/)"), (self.samples_dir, f"samples ({SAMPLES}/)"),
                 (self.index_dir, f"index tables ({INDEX}/)"), (self.marker_path, f"marker file ({MARKER})"),
-                (partial_path(self.marker_path), f"marker file ({MARKER})"), (self.lock_path, f"lock file ({LOCK})")]
+                (partial_path(self.marker_path), f"marker file ({MARKER})"), (self.lock_path, f"lock file ({LOCK})"),
+                (self.claims_dir, f"plan claims ({CLAIMS}/)")]
+
+    def managed_part(self, path: str | Path) -> str | None:
+        """What of the archive's managed files ``path`` is or lies in (see :meth:`managed`), or None.
+
+        Symbolic links and ``..`` are resolved before the comparison.
+
+        Parameters
+        ----------
+        path : str or Path
+            Any path (it need not exist).
+
+        Returns
+        -------
+        str or None
+            E.g. ``"index tables (index/)"``.
+        """
+        target = resolved(path)
+        for managed, what in self.managed():
+            m = resolved(managed)
+            if target == m or m in target.parents:
+                return what
+        return None
 
     def final_mcaps(self) -> list[Path]:
         """The final (renamed) MCAP files in ``runs/``, sorted."""
@@ -251,6 +304,35 @@ class Layout:
                 elif name.endswith(".parquet"):
                     found.setdefault(name[:-len(".parquet")], {})["samples"] = p
         return found
+
+
+def enclosing_archive(path: str | Path) -> tuple[Path, str] | None:
+    """The archive whose managed files ``path`` is or lies in, if any: a place nothing else may be put.
+
+    Every ancestor of ``path`` (symbolic links and ``..`` resolved) that holds an
+    archive marker is asked (:meth:`Layout.managed_part`).
+
+    Parameters
+    ----------
+    path : str or Path
+        Any path (it need not exist).
+
+    Returns
+    -------
+    tuple or None
+        ``(archive root, what)``, e.g. ``(Path("A"), "run files (runs/)")``.
+    """
+    target = resolved(path)
+    for parent in target.parents:
+        try:
+            is_archive = (parent / MARKER).is_file()
+        except OSError:  # an unreadable or too long name: not an archive we can see
+            continue
+        if is_archive:
+            what = Layout(parent).managed_part(target)
+            if what is not None:
+                return parent, what
+    return None
 
 
 # ---------------------------------------------------------------------------- formats
@@ -288,13 +370,13 @@ def write_marker(layout: Layout) -> None:
     atomic_write_bytes(layout.marker_path, json.dumps(doc).encode(), tmp=partial_path(layout.marker_path))
 
 
-def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+def read_parquet(path: Path | bytes, columns: list[str] | None = None) -> pa.Table:
     """Read a parquet file completely, verifying page checksums where the file has them.
 
     Parameters
     ----------
-    path : Path
-        The file.
+    path : Path or bytes
+        The file, or its content.
     columns : list of str, optional
         Only these columns.
 
@@ -305,10 +387,14 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
     Raises
     ------
     OSError, pyarrow.ArrowException, ValueError
-        When the file is missing, truncated, corrupt or fails a checksum.
+        When the file is missing, truncated, corrupt, fails a checksum or lacks one of ``columns``.
     """
     # ParquetFile, not pq.read_table: that would import pyarrow.dataset and pandas
-    with pq.ParquetFile(path, page_checksum_verification=True) as f:
+    with pq.ParquetFile(io.BytesIO(path) if isinstance(path, bytes) else path, page_checksum_verification=True) as f:
+        if columns is not None:  # ParquetFile.read silently leaves out the columns a file lacks
+            missing = [c for c in columns if c not in f.schema_arrow.names]
+            if missing:
+                raise ValueError(f"no column {', '.join(missing)} in the file")
         return f.read(columns=columns)
 
 
@@ -328,14 +414,76 @@ def write_parquet(table: pa.Table, path: Path, column_encoding: Mapping[str, str
         Parquet encodings by column (those columns are not dictionary-encoded),
         e.g. :data:`SAMPLES_ENCODING`.
     """
-    enc = dict(column_encoding or {})
-    options: dict = {"column_encoding": enc, "use_dictionary": [c for c in table.column_names if c not in enc]} if enc else {}
-
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
-            pq.write_table(table, f, compression="zstd", write_page_checksum=True, **options)
+            _encode(table, f, column_encoding)
 
     atomic_write(path, write, tmp=partial_path(path))
+
+
+def _encode(table: pa.Table, sink: Any, column_encoding: Mapping[str, str] | None = None, checksums: bool = True) -> None:
+    """Encode ``table`` as parquet into ``sink`` the way the archive writes its files: the one home of the options."""
+    enc = {c: e for c, e in (column_encoding or {}).items() if c in table.column_names}
+    options: dict = {"column_encoding": enc, "use_dictionary": [c for c in table.column_names if c not in enc]} if enc else {}
+    pq.write_table(table, sink, compression="zstd", write_page_checksum=checksums, **options)
+
+
+_WRITER: list[str] = []  # this pyarrow's parquet ``created_by``, found once
+
+
+def _writer() -> str:
+    """The ``created_by`` this pyarrow writes into a parquet footer."""
+    if not _WRITER:
+        buf = io.BytesIO()
+        pq.write_table(pa.table({"x": pa.array([0])}), buf)
+        _WRITER.append(str(pq.ParquetFile(io.BytesIO(buf.getvalue())).metadata.created_by))
+    return _WRITER[0]
+
+
+def encoding_problem(data: bytes, table: pa.Table, column_encodings: tuple[Mapping[str, str] | None, ...] = (None,)) -> str | None:
+    """Check that a parquet file is exactly the archive's encoding of its content: its footer too.
+
+    A parquet footer (schema, statistics, offsets, the Arrow schema) carries no
+    checksum, and a reader does not need all of it: a damaged footer may read
+    back as the same table, and mislead a reader that filters by the statistics.
+    Encoding is deterministic, so a file written by the archive is byte for byte
+    the encoding of the table it reads back as, with the archive's options (with
+    or without page checksums).  A file written by another parquet writer
+    (another pyarrow version) or with another compression than the archive's
+    (rewritten by another program) cannot be judged so and passes: its content
+    is checked elsewhere.
+
+    Parameters
+    ----------
+    data : bytes
+        The file's content (read once: a file replaced meanwhile is not compared with another version).
+    table : pyarrow.Table
+        ``data`` read completely (:func:`read_parquet`).
+    column_encodings : tuple of mapping
+        The column encodings the archive writes (or wrote) such a file with, e.g.
+        ``(SAMPLES_ENCODING, None)``; the first is tried first.
+
+    Returns
+    -------
+    str or None
+        What is wrong, or None.
+
+    Raises
+    ------
+    OSError, pyarrow.ArrowException
+        If ``data`` is not parquet.
+    """
+    md = pq.ParquetFile(io.BytesIO(data)).metadata
+    codecs = {md.row_group(g).column(c).compression for g in range(md.num_row_groups) for c in range(md.num_columns)}
+    if md.created_by != _writer() or not codecs <= {"ZSTD"}:
+        return None
+    for enc in column_encodings:
+        for checksums in (True, False):
+            buf = io.BytesIO()
+            _encode(table, buf, enc, checksums)
+            if buf.getvalue() == data:
+                return None
+    return "its footer does not match its content (damaged, or rewritten by another program)"
 
 
 def samples_table(run_id: str, cols: Mapping[str, np.ndarray]) -> pa.Table:

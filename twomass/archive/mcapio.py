@@ -106,8 +106,9 @@ SAMPLE_CHANNEL, STATUS_CHANNEL = 1, 2
 _SAMPLE_SCHEMA_ID, _STATUS_SCHEMA_ID = 1, 2
 CHUNK_BYTES = 4 * 1024 * 1024
 """Uncompressed size at which a chunk is closed (about 45 000 samples)."""
-ZSTD_LEVEL = 3
-"""zstd level of the chunks: level 9 saves under 1 B/sample at four times the time (docs/design.md)."""
+ZSTD_LEVEL = 2
+"""zstd level of the chunks: level 3 gives the same size (within 0.7 B/sample) in 1.5 times the time,
+level 1 costs 2-4 B/sample more, level 9 saves under 1 B/sample at eight times the time (docs/design.md)."""
 
 _MSG_HEADER = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8")])
 _MSG_HEADER_BYTES = _MSG_HEADER.itemsize

@@ -11,7 +11,7 @@ import contextlib
 import errno
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,8 +31,11 @@ from .layout import (
     SAMPLE_COLUMNS,
     VERIFY_HINT,
     Layout,
+    enclosing_archive,
+    partial_path,
     read_parquet,
     reason,
+    resolved,
     write_marker,
     write_parquet,
 )
@@ -60,14 +63,25 @@ class Archive(Layout):
     Raises
     ------
     ArchiveError
-        If there is no archive at ``root`` (and ``create`` is false), it has
-        another format, its marker is unreadable, it cannot be created, or
-        (with ``create``) it is read-only or its index is damaged.
+        If ``root`` lies inside another archive's managed files (its ``runs/``,
+        ``samples/``, ``index/``, ...), there is no archive at ``root`` (and
+        ``create`` is false), it has another format, its marker is unreadable,
+        it cannot be created, or (with ``create``) it is read-only or its index
+        is damaged.
+
+    Notes
+    -----
+    Opened with ``create``, the archive first completes the commits that writers
+    killed between their index row and their MCAP's rename left
+    (:func:`twomass.archive.integrity.complete_commits`).
     """
 
     def __init__(self, root: str | Path, create: bool = False) -> None:
         super().__init__(Path(root).expanduser())
         marker = self.marker_path
+        outer = enclosing_archive(self.root)
+        if outer is not None:
+            raise ArchiveError(f"{self.root} is inside the {outer[1]} of the archive at {outer[0]}: an archive cannot be there")
         if self.root.exists() and not self.root.is_dir():
             raise ArchiveError(f"no archive at {self.root} (it is a file, not a directory)")
         if create:
@@ -85,6 +99,8 @@ class Archive(Layout):
             raise ArchiveError(f"{self.root}: archive format {fmt_!r} is not supported (expected one of {READABLE_FORMATS})")
         if create:  # opened for writing: refuse now if the index is damaged, before any run is made
             self.check_index()
+            with self._locked():
+                integrity.complete_commits(self)
         self.format: int = int(info["format"])
         """The archive's format (the marker's); the first run written raises it to :data:`FORMAT_VERSION`."""
 
@@ -115,11 +131,10 @@ class Archive(Layout):
             the marker file or the lock file.
         """
         out = Path(path).expanduser()
-        target = out.resolve(strict=False)
-        for managed, what in self.managed():
-            m = managed.resolve(strict=False)
-            if target == m or m in target.parents:
-                raise InputError(f"refusing to write {out}: it is inside the archive's {what} at {self.root}")
+        target = resolved(out)
+        what = self.managed_part(target)
+        if what is not None:
+            raise InputError(f"refusing to write {out}: it is inside the archive's {what} at {self.root}")
         if target.is_file():
             st = target.stat()
             if st.st_nlink > 1:
@@ -140,10 +155,11 @@ class Archive(Layout):
             if not self.marker_path.exists():
                 # A new archive starts with an empty run index, so that a missing index always
                 # means damage (never "no run finished yet"), and the marker comes last.
-                with self._locked():  # a concurrent creator may already have appended a row
+                with self._locked():  # a concurrent creator may have done both already (they share the temporary names)
                     if not self.index_path.exists():
                         write_parquet(INDEX_SCHEMA.empty_table(), self.index_path)
-                write_marker(self)
+                    if not self.marker_path.exists():
+                        write_marker(self)
         except PermissionError:
             raise ArchiveError(f"archive directory {self.root} is not writable") from None
         except OSError as exc:
@@ -213,7 +229,7 @@ class Archive(Layout):
         """
         if self.index_path.exists():
             return []
-        dead = [m for m in self.final_mcaps() if not writer_alive({"mcap": m})]
+        dead = [m for m in self.final_mcaps() if not writer_alive(m)]
         return dead if dead and not self.index_path.exists() else []
 
     def index(self) -> pd.DataFrame:
@@ -274,8 +290,14 @@ class Archive(Layout):
         return hit.iloc[0]
 
     def mcap_path(self, run_id: str) -> Path:
-        """The MCAP file of an indexed run (as its index row names it)."""
-        return self.root / str(self.row(run_id)["mcap"])
+        """The MCAP file of an indexed run (as its index row names it).
+
+        A run whose commit has not renamed its MCAP yet (or was killed just before
+        the rename) is read from its temporary file: its content is complete.
+        """
+        path = self.root / str(self.row(run_id)["mcap"])
+        temporary = partial_path(path)
+        return temporary if not path.exists() and temporary.is_file() else path
 
     def metadata(self, run_id: str) -> dict[str, Any]:
         """The run's metadata record, read from its MCAP file.
@@ -388,8 +410,15 @@ class Archive(Layout):
             self.format = FORMAT_VERSION
         return RunWriter(self, meta, attachments or {})
 
-    def _append_index(self, row: dict[str, Any]) -> None:
+    def _append_index(self, row: dict[str, Any], then: Callable[[], None] | None = None) -> None:
         """Append a finished run's row to the index under the lock: the run's commit.
+
+        Parameters
+        ----------
+        row : dict
+            The index row.
+        then : callable, optional
+            Called once the row is written, still under the lock (the writer renames its MCAP there).
 
         Raises
         ------
@@ -404,6 +433,8 @@ class Archive(Layout):
                     raise ArchiveError(f"run {row['run_id']} is already in the index")
                 new = pa.concat_tables([old, new])
             write_parquet(new, self.index_path)
+            if then is not None:
+                then()
 
     # ------------------------------------------------------------------ integrity
     def verify(self, deep: bool = False) -> VerifyReport:
@@ -426,8 +457,11 @@ class Archive(Layout):
         return integrity.verify(self, deep)
 
     def gc(self, dry_run: bool = False) -> list[str]:
-        """Remove the remains of killed writes: temporary files, and files of runs without an index
-        row and without a complete MCAP whose writer is gone.
+        """Remove the remains of killed writes: temporary files, files of runs without an index
+        row and without a complete MCAP whose writer is gone, and stale plan claims.
+
+        Works under the archive's lock, so that no writer commits meanwhile, and first
+        completes the commits killed writers left (their MCAP's rename).
 
         Parameters
         ----------
@@ -442,7 +476,8 @@ class Archive(Layout):
         Raises
         ------
         ArchiveError
-            Removing nothing, if the run index is unreadable, or missing while run files exist.
+            Removing nothing, if the run index is unreadable, or missing while run files exist;
+            if the archive is read-only or a file cannot be removed.
         """
         return integrity.gc(self, dry_run)
 

@@ -1,9 +1,11 @@
-"""Writing one run: its MCAP streamed to a locked temporary file, then its samples, then its index row.
+"""Writing one run: its MCAP streamed to a locked temporary file, then its samples, then its commit.
 
 The order is the archive's commit protocol (see :mod:`twomass.archive.layout`):
 the MCAP is written to ``runs/.<run_id>.mcap.partial`` under the writer's
-lock, the samples parquet is written whole, the MCAP is renamed into place,
-and the index row -- the commit -- comes last.
+lock (the file created under the archive's lock), the samples parquet is
+written whole, and then, under the archive's lock, the index row -- the
+commit -- is appended and the MCAP renamed into place.  The writer lets go of
+its lock last.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ArchiveError, InputError
 from ..files import fsync_dir, sha256_file
-from ..record import log_times_ns, status_message
+from ..record import log_times_ns, metadata_strings, status_message
 from ..status import RunStatus
 from .ids import check_name, check_run_id, new_run_id
 from .layout import SAMPLE_COLUMNS, SAMPLES_ENCODING, mcap_rel, parse_utc, partial_path, samples_rel, samples_table, utc_from_ns, write_parquet
@@ -77,7 +79,10 @@ class RunWriter:
         self._final = archive.run_file(self.run_id)
         self._partial = partial_path(self._final)
         try:
-            fd = create_held(self._partial)  # held until the index row exists: tells gc the writer is alive
+            # held until after the commit: tells gc the writer is alive.  Created under the archive's
+            # lock, so that gc (which works under it) never sees the file before it is locked.
+            with archive._locked():
+                fd = create_held(self._partial)
         except FileExistsError:
             raise ArchiveError(f"run {self.run_id} is already being written") from None
         except OSError as exc:
@@ -165,9 +170,7 @@ class RunWriter:
         cols = {c: (np.concatenate(v) if v else np.zeros(0, dtype=np.int64 if c == "k" else np.float64)) for c, v in self._cols.items()}
         n = cols["k"].size
         write_parquet(samples_table(self.run_id, cols), spath, SAMPLES_ENCODING)
-        # the writer holds its lock on this file, so it renames it itself rather than through files.atomic_write
-        os.replace(self._partial, self._final)
-        fsync_dir(a.runs_dir)
+        text = metadata_strings({k: meta.get(k, "") for k in ("driver", "config_digest", "plan_key", "software_version", "host")})
         row = {
             "run_id": self.run_id,
             "protocol": meta["protocol"],
@@ -176,7 +179,7 @@ class RunWriter:
             "tau_s": float(meta.get("tau_s", float("nan"))),
             "repetition": int(meta["repetition"]),
             "seed": int(meta.get("seed", -1)),
-            "driver": str(meta.get("driver", "")),
+            "driver": text["driver"],  # as the MCAP's metadata holds them (verify compares the two)
             "status": status,
             "reason": reason,
             "samples": int(n),
@@ -188,17 +191,22 @@ class RunWriter:
             "sha256": sha,
             "started_utc": parse_utc(meta["started_utc"]),
             "finished_utc": parse_utc(meta["finished_utc"]),
-            "config_digest": str(meta.get("config_digest", "")),
-            "plan_key": str(meta.get("plan_key", "")),
-            "software_version": str(meta["software_version"]),
-            "host": str(meta["host"]),
+            "config_digest": text["config_digest"],
+            "plan_key": text["plan_key"],
+            "software_version": text["software_version"],
+            "host": text["host"],
         }
         try:
-            a._append_index(row)
+            a._append_index(row, then=self._rename)  # the commit: the row, then (under the lock) the rename
         finally:
             self._file.close()  # releases the writer lock
         self.finished = row
         return row
+
+    def _rename(self) -> None:
+        """Rename the finished MCAP into place (the writer holds its lock on it, so not through files.atomic_write)."""
+        os.replace(self._partial, self._final)
+        fsync_dir(self.archive.runs_dir)
 
     def discard(self) -> None:
         """Drop an unfinished run entirely (nothing reaches the index)."""

@@ -14,6 +14,7 @@ from .base import (
     Runnable,
     SampleBatch,
     Stoppable,
+    Warmable,
 )
 
 __all__ = [
@@ -25,6 +26,7 @@ __all__ = [
     "Runnable",
     "SampleBatch",
     "Stoppable",
+    "Warmable",
     "check_driver",
     "make_driver",
     "preflight",

@@ -17,7 +17,7 @@ import numpy as np
 from ..experiments.plan import ExperimentPlan
 from ..status import RunStatus
 
-__all__ = ["Describable", "Driver", "Loadable", "RunEnd", "Runnable", "SampleBatch", "Stoppable"]
+__all__ = ["Describable", "Driver", "Loadable", "RunEnd", "Runnable", "SampleBatch", "Stoppable", "Warmable"]
 
 
 
@@ -73,6 +73,13 @@ class Stoppable(Protocol):
 class Describable(Protocol):
     def describe(self) -> dict[str, Any]:
         """What executes the run (driver, target, versions), recorded with every run."""
+
+
+@runtime_checkable
+class Warmable(Protocol):
+    def warm(self, plan: ExperimentPlan) -> None:
+        """Make ready what every run of ``plan``'s kind needs (compiled code), without running it; the
+        engine calls it before it forks workers, so that they share it instead of each preparing it."""
 
 
 @runtime_checkable

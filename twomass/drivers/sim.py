@@ -176,6 +176,10 @@ class SimDriver:
         self._end: RunEnd | None = None
         self._stop = False
 
+    def warm(self, plan: ExperimentPlan) -> None:
+        """Load the compiled kernel (numba's on-disk cache, 0.4 s) by stepping a throwaway session one sample."""
+        SimSession(plan, self.twin).step(1)
+
     def describe(self) -> dict:
         return {"driver": "sim", "realtime": self.realtime, "twin_plant": dict(vars(self.twin.plant)), "twin": {
             k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self.twin.sim).items() if k != "plant"}}
