@@ -1,0 +1,248 @@
+"""A corpus of bad inputs: every one ends with exit 2 and one ``error:`` line, never a traceback,
+and nothing is written into the archive it names."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from twomass.cli.main import main
+
+from .conftest import run_twomass
+
+# ---------------------------------------------------------------------------- configuration files
+# (name, TOML text): each must be refused by `twomass --config FILE ...` before anything runs
+BAD_CONFIGS: list[tuple[str, str]] = [
+    ("unknown key", "[plant]\nspring = 200.0\n"),
+    ("unknown table", "[plantt]\nk = 200.0\n"),
+    ("string for a float", '[plant]\nk = "200"\n'),
+    ("bool for a float", "[plant]\nk = true\n"),
+    ("array for a float", "[plant]\nk = [200.0]\n"),
+    ("table for a float", "[plant.k]\nv = 1\n"),
+    ("negative spring", "[plant]\nk = -200.0\n"),
+    ("zero spring", "[plant]\nk = 0.0\n"),
+    ("nan spring", "[plant]\nk = nan\n"),
+    ("inf spring", "[plant]\nk = inf\n"),
+    ("negative mass", "[plant]\nm = -0.6\n"),
+    ("tiny mass", "[plant]\nm = 1e-9\n"),
+    ("huge mass", "[plant]\nM = 1e9\n"),
+    ("tiny twin mass", "[sim.plant]\nm = 1e-6\n"),
+    ("huge twin spring", "[sim.plant]\nk = 1e12\n"),
+    ("spring under-resolved by Ts", "[plant]\nk = 1e7\nm = 0.001\n"),
+    ("zero gravity", "[plant]\ng = 0.0\n"),
+    ("negative damping", "[plant]\neta = -1.0\n"),
+    ("zero u_ss polynomial", "[actuator]\nu_ss_coeffs = [0.0, 0.0, 0.0]\n"),
+    ("u_ss negative in the stroke", "[actuator]\nu_ss_coeffs = [1.0, -1000.0, 0.0]\n"),
+    ("twin u_ss zero", "[sim]\nu_ss_coeffs = [0.0, 0.0, 0.0]\n"),
+    ("u_ss too short", "[actuator]\nu_ss_coeffs = [4.2, 0.0]\n"),
+    ("u_ss strings", '[actuator]\nu_ss_coeffs = ["a", "b", "c"]\n'),
+    ("zero k_m", "[actuator]\nk_m = 0.0\n"),
+    ("zero Ts", "[rig]\nTs_s = 0.0\n"),
+    ("negative Ts", "[rig]\nTs_s = -2e-4\n"),
+    ("Ts too long", "[rig]\nTs_s = 1.0\n"),
+    ("nan Ts", "[rig]\nTs_s = nan\n"),
+    ("empty delay list", "[protocol]\ndelay_factors = []\n"),
+    ("negative delay", "[protocol]\ndelay_factors = [-1.0]\n"),
+    ("delay longer than the run", "[protocol]\ndelay_factors = [1000.0]\n"),
+    ("zero repetitions", "[protocol]\nrepetitions = 0\n"),
+    ("too many repetitions", "[protocol]\nrepetitions = 100000\n"),
+    ("float repetitions", "[protocol]\nrepetitions = 2.5\n"),
+    ("negative seed", "[protocol]\nseed = -1\n"),
+    ("zero horizon", "[protocol.tracking]\nhorizon_s = 0.0\n"),
+    ("run too long", "[protocol.tracking]\nhorizon_s = 1e9\n"),
+    ("reference outside the stroke", "[protocol.tracking]\nr1_m = 1.0\n"),
+    ("negative noise", "[sim]\nsensor_noise_std_m = -1e-6\n"),
+    ("negative friction", "[sim]\nstatic_friction_N = -1.0\n"),
+    ("zero stick velocity", "[sim]\nstick_velocity_m_s = 0.0\n"),
+    ("sim.plant unknown key", "[sim.plant]\nspring = 1.0\n"),
+    ("sim.plant not a table", "[sim]\nplant = 3\n"),
+    ("pade order too high", "[design.hinf]\npade_order = 1000\n"),
+    ("oustaloup order too high", "[design.fo]\noustaloup_N = 1000\n"),
+    ("zero heartbeat", "[link]\nheartbeat_s = 0.0\n"),
+    ("ku grid of two entries", "[identify]\nku_grid_mm = [2.0, 18.0]\n"),
+    ("fit std above one", "[identify]\nfit_max_rel_std = 2.0\n"),
+    ("malformed TOML", "[plant\nk = 1\n"),
+    ("duplicate key", "[plant]\nk = 1.0\nk = 2.0\n"),
+    ("bare text", "this is not toml\n"),
+    ("deep nesting", "a = " + "[" * 5000 + "]" * 5000 + "\n"),
+]
+
+
+@pytest.fixture
+def archive_dir(tmp_path: Path) -> Path:
+    """An archive with one small run in it, whose files must not change."""
+    from twomass.archive import open_archive
+
+    a = open_archive(tmp_path / "arch", create=True)
+    import numpy as np
+
+    with a.begin_run({"protocol": "tracking", "controller": "fo", "delay_factor": 1.0, "repetition": 1, "Ts_s": 2e-4}) as w:
+        w.append({"k": np.arange(20), "t_s": np.arange(20) * 2e-4})
+    return a.root
+
+
+def _snapshot(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".lock"}
+
+
+def _refused(capsys: pytest.CaptureFixture[str], args: list[str]) -> str:
+    """Run the CLI in this process; it must exit 2 with exactly one line on stderr, starting ``error:``."""
+    code = main([str(a) for a in args])
+    _out, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2, (args, code, err)
+    assert len(lines) == 1 and lines[0].startswith("error: "), (args, err)
+    assert "Traceback" not in err and "internal error" not in err, err
+    return lines[0]
+
+
+@pytest.mark.parametrize(("name", "text"), BAD_CONFIGS, ids=[n for n, _ in BAD_CONFIGS])
+def test_bad_config_file(tmp_path, capsys, archive_dir, name, text):
+    before = _snapshot(archive_dir)
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    _refused(capsys, ["--config", p, "run", "tracking", "--archive", archive_dir])
+    assert _snapshot(archive_dir) == before
+
+
+def _special_files(tmp_path: Path) -> list[tuple[str, Path]]:
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    big = tmp_path / "big.toml"
+    big.write_text("# padding\n" * 200_000)
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe\x00k = 1\n")
+    unreadable = tmp_path / "unreadable.toml"
+    unreadable.write_text("[plant]\n")
+    unreadable.chmod(0)
+    return [("fifo", fifo), ("/dev/zero", Path("/dev/zero")), ("larger than 1 MB", big), ("not UTF-8", binary),
+            ("a directory", tmp_path), ("missing", tmp_path / "missing.toml"), ("unreadable", unreadable),
+            ("a name too long", tmp_path / ("x" * 300 + ".toml"))]
+
+
+def test_bad_config_paths(tmp_path, capsys):
+    """Special files are refused without reading them: a FIFO would block, /dev/zero never ends."""
+    for _name, path in _special_files(tmp_path):
+        if _name == "unreadable" and os.geteuid() == 0:
+            continue  # root reads any file
+        _refused(capsys, ["--config", path, "design"])
+
+
+# ---------------------------------------------------------------------------- command lines
+def _bad_args(tmp: Path, arch: Path) -> list[list[object]]:
+    toml = tmp / "ok.toml"
+    toml.write_text("[protocol.tracking]\nhorizon_s = 2.0\n")
+    afile = tmp / "a-file"
+    afile.write_text("x")
+    return [
+        ["no-such-command"],
+        ["run"],
+        ["run", "walking"],
+        ["run", "tracking", "--controller", "pid"],
+        ["run", "tracking", "--controller", ""],
+        ["run", "tracking", "--delay", "abc"],
+        ["run", "tracking", "--delay", "-1"],
+        ["run", "tracking", "--delay", "nan"],
+        ["run", "tracking", "--delay", "inf"],
+        ["run", "tracking", "--delay", "0"],
+        ["run", "tracking", "--delay", "500"],
+        ["run", "tracking", "--delay", ","],
+        ["run", "tracking", "--reps", "0"],
+        ["run", "tracking", "--reps", "-3"],
+        ["run", "tracking", "--reps", "100000"],
+        ["run", "tracking", "--reps", "two"],
+        ["run", "tracking", "--seed", "-1"],
+        ["run", "tracking", "--seed", str(2**70)],
+        ["run", "tracking", "--seed", "1.5"],
+        ["run", "tracking", "--workers", "0"],
+        ["run", "tracking", "--workers", "-2"],
+        ["run", "disturbance", "--amplitude", "-1"],
+        ["run", "disturbance", "--amplitude", "nan"],
+        ["run", "disturbance", "--amplitude", "1000"],
+        ["run", "tracking", "--driver", "plc"],
+        ["run", "tracking", "--driver", "rig"],
+        ["run", "tracking", "--driver", "rig", "--target", "nohost"],
+        ["run", "tracking", "--driver", "rig", "--target", "127.0.0.1:99999"],
+        ["run", "tracking", "--driver", "rig", "--target", "127.0.0.1:abc"],
+        ["run", "tracking", "--archive", afile],
+        ["run", "tracking", "--archive", arch / "runs"],
+        ["run", "tracking", "--archive", arch / "index"],
+        ["run", "tracking", "--archive", arch / "samples"],
+        ["run", "tracking", "--no-such-option"],
+        ["campaign", "--workers", "0"],
+        ["campaign", "--archive", afile],
+        ["campaign", "--driver", "plc"],
+        ["campaign", "--out", arch / "index", "--archive", arch],
+        ["campaign", "--out", arch / "runs" / "x", "--archive", arch],
+        ["design", "--plots", afile / "sub"],
+        ["design", "--controller", "pid"],
+        ["archive", "list", "--archive", tmp / "nothing-here"],
+        ["archive", "list", "--archive", afile],
+        ["archive", "show", "../../etc/passwd", "--archive", arch],
+        ["archive", "show", "20990101T000000000000Z-tracking-fo-d1.000-r1-000000", "--archive", arch],
+        ["archive", "show", "", "--archive", arch],
+        ["archive", "export", "nope", "--archive", arch],
+        ["archive", "export", "x", "--format", "xls", "--archive", arch],
+        ["archive", "import", tmp / "missing.csv", "--archive", arch],
+        ["archive", "import", afile, "--archive", arch],
+        ["archive", "verify", "--archive", tmp / "nothing-here"],
+        ["archive", "gc", "--archive", afile],
+        ["report", "--archive", tmp / "nothing-here"],
+        ["report", "--out", arch / "index", "--archive", arch],
+        ["report", "--out", arch / "samples", "--archive", arch],
+        ["report", "--compare-archive", tmp / "nothing-here", "--archive", arch],
+        ["identify", "ku", "--grid", "1:2", "--archive", arch],
+        ["identify", "ku", "--grid", "a:b:c", "--archive", arch],
+        ["identify", "ku", "--grid", "18:2:4", "--archive", arch],
+        ["identify", "ku", "--grid", "2:18:0", "--archive", arch],
+        ["identify", "ku", "--grid", "2:18:-4", "--archive", arch],
+        ["identify", "ku", "--out", arch / "index" / "x.toml", "--archive", arch],
+        ["identify", "all", "--out", arch / "index" / "x.toml", "--archive", arch],
+        ["identify", "walk"],
+        ["sweep", tmp / "missing.toml"],
+        ["sweep", afile],
+        ["sweep", toml],
+        ["bench", "--calibration", "--rig", "Z"],
+        ["rig", "ping", "--target", "nohost:1"],
+        ["--config", toml, "run", "tracking", "--delay", "9"],
+    ]
+
+
+def test_bad_command_lines(tmp_path, capsys, archive_dir):
+    before = _snapshot(archive_dir)
+    cases = _bad_args(tmp_path, archive_dir)
+    refused = [_refused(capsys, args) for args in cases]
+    assert len(refused) == len(cases)
+    assert _snapshot(archive_dir) == before
+
+
+def test_the_corpus_is_large():
+    """The issue asks for at least 100 bad inputs."""
+    assert len(BAD_CONFIGS) + 8 + len(_bad_args(Path("/tmp"), Path("/tmp/a"))) >= 100
+
+
+@pytest.mark.parametrize("args", [["--config", "/dev/zero", "design"], ["run", "tracking", "--reps", "0"], ["archive", "list", "--archive", "/nonexistent"]])
+def test_bad_input_in_a_real_process(args):
+    """The same, through the installed console entry point in its own process."""
+    res = run_twomass(*args)
+    assert res.returncode == 2 and res.stderr.startswith("error: ") and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_hinf_synthesis_is_bounded_in_time(monkeypatch):
+    """Weights decades apart made slycot's gamma iteration run for minutes: it is killed and named."""
+    import time
+
+    import twomass.design.hinf as hinf
+    from twomass.config import load_config
+    from twomass.errors import DesignError
+
+    monkeypatch.setattr(hinf, "HINFSYN_TIMEOUT_S", 2.0)
+    cfg = load_config(overrides={"design": {"hinf": {"w1_gain": 1e10}}})
+    t0 = time.monotonic()
+    with pytest.raises(DesignError, match=r"did not finish within 2 s.*w1_gain = 1e\+10"):
+        hinf.design_hinf(cfg)
+    assert time.monotonic() - t0 < 30
+    assert hinf.design_hinf(load_config()).gamma > 0  # the defaults still synthesise through the same path
