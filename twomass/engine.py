@@ -3,7 +3,13 @@
 Plans are data (:mod:`twomass.experiments`), drivers reach the hardware
 (:mod:`twomass.drivers`), the archive stores (:mod:`twomass.archive`); the
 engine only connects them, like bluesky's RunEngine.  Every run is archived,
-also when it is aborted or fails; Ctrl-C stops the driver safely first.
+also when it is aborted or fails; Ctrl-C and SIGTERM (:class:`~twomass.errors.Terminated`,
+raised by the CLI's handler) stop the driver safely first.
+
+Pool workers end with the campaign: a terminated parent forwards SIGTERM to
+them, and on Linux they get SIGTERM from the kernel when the parent dies
+(``PR_SET_PDEATHSIG``), also by SIGKILL.  A terminated worker archives its
+in-flight run as aborted and exits; it takes no more work.
 
 A resuming :func:`run_plans` (the campaign) claims each plan before it runs
 it (:mod:`twomass.archive.claims`), so that campaigns started on one archive
@@ -13,7 +19,11 @@ at the same time split the plans and every plan gets one complete run.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
+import os
+import signal
+import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -28,13 +38,13 @@ from .archive import Archive, open_archive
 from .archive.claims import PlanClaims
 from .config import Config
 from .drivers import Driver, Stoppable, Warmable, make_driver
-from .errors import DriverError, RunAborted, TwomassError
+from .errors import DriverError, RunAborted, Terminated, TwomassError
 from .evaluate.metrics import run_metrics
 from .experiments.plan import ExperimentPlan
 from .record import RunObserver, log_times_ns
 from .status import RunStatus
 
-__all__ = ["RunFailure", "RunResult", "RunSummary", "completed_keys", "execute", "run_meta", "run_plans"]
+__all__ = ["RunFailure", "RunResult", "RunSummary", "completed_keys", "execute", "pool_size", "run_meta", "run_plans"]
 
 
 @dataclass(frozen=True)
@@ -127,7 +137,8 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
     RunAborted
         If the driver reported an abort or failed (the partial run is archived first).
     KeyboardInterrupt
-        After stopping the driver safely and archiving the partial run as aborted.
+        After stopping the driver safely and archiving the partial run as aborted
+        (:class:`~twomass.errors.Terminated` too, with its reason).
     """
     info = driver.describe()
     writer = archive.begin_run(run_meta(plan, cfg, driver.name, info), _attachments(plan, cfg, controller_doc))
@@ -162,9 +173,9 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
         end = driver.end
         status, reason = (end.status, end.reason) if end else (RunStatus.FAILED, "driver reported no end")
         extra = {"driver_end": end.info if end else {}}
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         _safe_stop(driver)
-        finish(RunStatus.ABORTED, "interrupted (Ctrl-C)")
+        finish(RunStatus.ABORTED, exc.reason if isinstance(exc, Terminated) else "interrupted (Ctrl-C)")
         raise
     except DriverError as exc:
         _safe_stop(driver)
@@ -173,6 +184,9 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
         raise RunAborted(f"run {row['run_id']} {st}: {exc}", status=st) from None
     except BaseException as exc:
         _safe_stop(driver)
+        if Terminated.signalled:  # SIGTERM's Terminated was swallowed (a C callback) and became this error
+            finish(RunStatus.ABORTED, Terminated().reason)
+            raise Terminated() from exc
         finish(RunStatus.FAILED, f"{type(exc).__name__}: {exc}")
         raise
     row = finish(status, reason, extra)
@@ -234,7 +248,81 @@ def _claimed(plan: ExperimentPlan, archive: Archive, cfg: Config, claims: PlanCl
         return _summary_from_archive(archive, plan, run_id) if run_id else run()
 
 
+PR_SET_PDEATHSIG = 1
+"""``prctl`` option (linux/prctl.h): the signal a process gets when its parent dies."""
+
+TERMINATED_EXIT = 128 + signal.SIGTERM
+"""Exit status of a worker (and of the CLI) ended by SIGTERM."""
+
+
+class _Worker:
+    """A pool worker's state: whether it is running a plan (SIGTERM then raises :class:`Terminated`, else it exits)."""
+
+    busy = False
+
+
+def pool_size(workers: int, n_plans: int) -> int:
+    """How many worker processes to start: ``workers``, capped at the plans and the cores.
+
+    Parameters
+    ----------
+    workers : int
+        The requested number (``--workers``).
+    n_plans : int
+        The plans left to run.
+
+    Returns
+    -------
+    int
+        ``min(workers, n_plans, os.cpu_count())``, at least 1.
+    """
+    return max(1, min(workers, n_plans, os.cpu_count() or 1))
+
+
+def _on_worker_signal(signum: int, frame: object) -> None:
+    """A pool worker's SIGTERM/SIGINT handler: interrupt the running plan (archived as aborted), or exit at once when idle."""
+    if not _Worker.busy:
+        os._exit(TERMINATED_EXIT)
+    _Worker.busy = False
+    Terminated.signalled = signum == signal.SIGTERM
+    for sig in (signal.SIGTERM, signal.SIGINT):  # a second signal while the partial run is archived: ignored
+        signal.signal(sig, signal.SIG_IGN)
+    raise Terminated("interrupted (Ctrl-C)" if signum == signal.SIGINT else "terminated (SIGTERM)")
+
+
+def _init_worker(parent_pid: int) -> None:
+    """Pool initializer: end with the parent (``PR_SET_PDEATHSIG`` on Linux) and handle SIGTERM.
+
+    Parameters
+    ----------
+    parent_pid : int
+        The campaign's process; if it is already gone (it died before the
+        death signal was set), the worker exits at once.
+    """
+    for sig in (signal.SIGTERM, signal.SIGINT):  # Ctrl-C on a terminal reaches the whole process group
+        signal.signal(sig, _on_worker_signal)
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before prctl: no signal will come
+        os._exit(TERMINATED_EXIT)
+
+
 def _worker(args: tuple) -> RunResult | None:
+    """Run one plan in a pool worker; a terminated worker exits once its partial run is archived."""
+    _Worker.busy = True
+    try:
+        return _work(args)
+    except Terminated:  # the partial run is archived; this process takes no more work
+        sys.stderr.flush()
+        os._exit(TERMINATED_EXIT)
+    finally:
+        _Worker.busy = False
+
+
+def _work(args: tuple) -> RunResult | None:
+    """Run one plan in a pool worker (:func:`_worker`)."""
     plan, cfg, root, driver_name, driver_opts, controller_doc, claims, wait = args
     archive = open_archive(root)
 
@@ -251,6 +339,14 @@ def _worker(args: tuple) -> RunResult | None:
         return RunFailure(plan.key, RunStatus.FAILED, str(exc))
 
 
+def _terminate_workers(pool: ProcessPoolExecutor) -> None:
+    """Send SIGTERM to the pool's worker processes (each archives its in-flight run as aborted)."""
+    procs = dict(getattr(pool, "_processes", None) or {})  # ProcessPoolExecutor keeps no public list
+    for pid in procs:
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGTERM)
+
+
 def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, driver_name: str = "sim",
               driver_opts: dict | None = None, workers: int = 1, resume: bool = True,
               controller_docs: dict[str, bytes] | None = None,
@@ -258,8 +354,9 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
               observers: Sequence[RunObserver] = ()) -> list[RunResult]:
     """Run many plans, skipping those already complete in the archive (``resume``).
 
-    With ``workers > 1`` the plans run in that many processes, each writing its
-    own runs into the shared archive; with ``observers`` (which live in this
+    With ``workers > 1`` the plans run in that many processes (at most one per
+    plan left and per core: :func:`pool_size`), each writing its own runs into
+    the shared archive; with ``observers`` (which live in this
     process) they run here, one after the other.  Results come back in plan
     order; a run that did not complete yields a :class:`RunFailure`.
 
@@ -291,24 +388,28 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
         if on_result:
             on_result(res)
 
-    if workers > 1 and len(todo) > 1 and not observers:
+    workers = pool_size(workers, len(todo))
+    if workers > 1 and not observers:
         ctx = get_context("fork") if "fork" in get_all_start_methods() else get_context("spawn")
         warming: Driver = make_driver(driver_name, cfg, **driver_opts)
         if isinstance(warming, Warmable):  # once here, not once per forked worker (the twin's kernel: 0.4 s)
             warming.warm(plans[todo[0]])
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            for wait in (False, True):
-                left: list[int] = []
-                futs = {pool.submit(_worker, (plans[i], cfg, str(archive.root), driver_name, driver_opts,
-                                              docs.get(plans[i].controller_name), claims, wait)): i for i in todo}
-                try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(os.getpid(),)) as pool:
+            futs: dict = {}
+            try:
+                for wait in (False, True):
+                    left: list[int] = []
+                    futs = {pool.submit(_worker, (plans[i], cfg, str(archive.root), driver_name, driver_opts,
+                                                  docs.get(plans[i].controller_name), claims, wait)): i for i in todo}
                     for fut in as_completed(futs):
                         arrived(futs[fut], fut.result(), left)
-                except KeyboardInterrupt:
-                    for f in futs:
-                        f.cancel()
-                    raise
-                todo = sorted(left)
+                    todo = sorted(left)
+            except KeyboardInterrupt:  # also Terminated: the workers archive their runs as aborted and exit
+                for f in futs:
+                    f.cancel()
+                _terminate_workers(pool)
+                raise
     else:
         driver = make_driver(driver_name, cfg, **driver_opts)
         for wait in (False, True):

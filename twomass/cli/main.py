@@ -2,19 +2,24 @@
 
 The CLI only parses, shows progress and prints; every command calls a library
 function (see each command's module).  Errors a user can cause end with a
-one-line ``error: ...`` on stderr and exit code 2.
+one-line ``error: ...`` on stderr and exit code 2.  SIGTERM is handled like
+Ctrl-C (the running plan is stopped safely and archived as aborted), then the
+command exits 143 (Ctrl-C: 130).
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
+from types import FrameType
 
 import typer
 
 from .. import __version__
-from ..errors import TwomassError
+from ..errors import Terminated, TwomassError
 from . import common
 from .common import state
 
@@ -93,24 +98,60 @@ def _printable(line: str) -> str:
     return line.encode(enc, "backslashreplace").decode(enc, "replace")
 
 
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    """SIGTERM handler: raise :class:`Terminated` where the command is, once (a repeated SIGTERM is ignored)."""
+    if Terminated.signalled:
+        return
+    Terminated.signalled = True
+    raise Terminated()
+
+
+def _interrupted() -> int:
+    """Print the one line of an interrupted or terminated command; return its exit code."""
+    if Terminated.signalled:
+        print("error: terminated (SIGTERM)", file=sys.stderr)
+        return Terminated.exit_code
+    print("error: interrupted", file=sys.stderr)
+    return 130
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``twomass`` console script; returns the exit code."""
+    """Entry point of the ``twomass`` console script; returns the exit code.
+
+    Exit codes: 0 ok, 1 some runs did not complete (or ``verify`` found
+    problems), 2 bad input or environment, 130 interrupted (Ctrl-C),
+    143 terminated (SIGTERM).
+    """
     args = sys.argv[1:] if argv is None else list(argv)
+    Terminated.signalled = False
+    old = None
+    if threading.current_thread() is threading.main_thread():  # signal handlers can only be set there
+        old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _main(args)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+
+
+def _main(args: list[str]) -> int:
+    """:func:`main` without the SIGTERM handler."""
     try:
         rv = app(args=args, prog_name="twomass", standalone_mode=False)
         code = int(rv) if isinstance(rv, int) else 0
-        if code == 130:  # typer turns Ctrl-C into a bare exit code
-            print("error: interrupted", file=sys.stderr)
+        if code == 130:  # typer turns Ctrl-C (and Terminated, a KeyboardInterrupt) into a bare exit code
+            return _interrupted()
         return code
     except TwomassError as exc:
         print(_printable(f"error: {exc}"), file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted()
     except BrokenPipeError:
         return 1
     except Exception as exc:
+        if Terminated.signalled:  # the handler's Terminated was swallowed and turned into another error
+            return _interrupted()
         msg = _usage_message(exc)
         if msg is not None:
             print(_printable(f"error: {msg}"), file=sys.stderr)
