@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
 import subprocess
 import sys
@@ -84,3 +86,105 @@ def assert_one_line_error(stderr: str) -> None:
     assert len(lines) == 1, stderr
     assert lines[0].startswith("error: "), stderr
     assert "Traceback" not in stderr
+
+
+# --------------------------------------------------------------------------
+# After every test: no archived complete run holds a non-finite or out-of-limits command (issue 14)
+
+_CHECKED_ARCHIVES: set[Path] = set()
+
+
+def _archive_roots(base: Path) -> list[Path]:
+    """The archives under ``base`` (directories holding the marker); an archive's own tree is not searched."""
+    from twomass.archive.layout import MARKER
+
+    roots = []
+    for d, dirs, files in os.walk(base):
+        if MARKER in files:
+            roots.append(Path(d))
+            dirs[:] = []
+    return roots
+
+
+def _run_u_limits(root: Path, run_id: str, default: tuple[float, float]) -> tuple[float, float]:
+    """The ``[rig]`` command limits [V] of the run's ``config.toml`` attachment (``default`` if it has none)."""
+    import tomllib
+
+    from twomass.archive import open_archive
+
+    toml = open_archive(root).attachments(run_id).get("config.toml")
+    if toml is None:
+        return default
+    rig = tomllib.loads(toml.decode()).get("rig", {})
+    return float(rig.get("u_min_V", default[0])), float(rig.get("u_max_V", default[1]))
+
+
+def complete_runs_with_bad_u(root: Path, default: tuple[float, float]) -> list[str]:
+    """The complete runs of the archive at ``root`` whose ``u_V`` is not finite or leaves their ``[rig]`` limits.
+
+    Reads the index and, per complete run, only the ``u_V`` column; the run's own limits (its
+    ``config.toml``) only when the default ones [V] fail.  A damaged archive (a test's doing) is skipped, and so
+    is a run without a driver (written straight through ``begin_run`` by a test, its ``u`` not recorded).
+    """
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from twomass.archive.layout import Layout
+
+    index = Layout(root).index_path
+    try:
+        t = pq.read_table(index, columns=["run_id", "status", "driver", "samples_file"]).to_pydict()
+    except Exception:  # no index yet, or one a test damaged on purpose
+        return []
+    bad = []
+    for run_id, status, driver, rel in zip(t["run_id"], t["status"], t["driver"], t["samples_file"], strict=True):
+        if status != "complete" or not rel or not driver:  # no driver: a test's hand-made run of a few columns, not a measurement
+            continue
+        try:
+            u = pq.read_table(root / rel, columns=["u_V"]).column("u_V").to_numpy()
+        except Exception:
+            continue
+        lo, hi = default
+        if np.isfinite(u).all() and u.min(initial=lo) >= lo and u.max(initial=hi) <= hi:
+            continue
+        with contextlib.suppress(Exception):  # no readable config: the default limits stand
+            lo, hi = _run_u_limits(root, run_id, default)
+        if not (np.isfinite(u).all() and u.min(initial=lo) >= lo and u.max(initial=hi) <= hi):
+            bad.append(f"{root}: complete run {run_id} has u outside [{lo:g}, {hi:g}] V or non-finite")
+    return bad
+
+
+@functools.cache
+def _default_u_limits() -> tuple[float, float]:
+    rig = load_config().rig
+    return rig.u_min_V, rig.u_max_V
+
+
+def _check_archives_under(base: Path) -> list[str]:
+    default = _default_u_limits()
+    bad = []
+    for root in _archive_roots(base):
+        if root not in _CHECKED_ARCHIVES:
+            _CHECKED_ARCHIVES.add(root)
+            bad += complete_runs_with_bad_u(root, default)
+    return bad
+
+
+@pytest.fixture(autouse=True)
+def _no_bad_complete_runs(request: pytest.FixtureRequest):
+    """After a test that used ``tmp_path``: its archives hold no complete run with a bad ``u`` (see above)."""
+    if "tmp_path" not in request.fixturenames:
+        yield
+        return
+    tmp_path = request.getfixturevalue("tmp_path")  # set up here: torn down (and perhaps removed) after this check
+    yield
+    bad = _check_archives_under(tmp_path)
+    assert not bad, "\n".join(bad)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _no_bad_complete_runs_anywhere(tmp_path_factory: pytest.TempPathFactory):
+    """At the end of the session: the same for every archive of the session (module fixtures' too)."""
+    yield
+    bad = _check_archives_under(tmp_path_factory.getbasetemp())
+    assert not bad, "\n".join(bad)

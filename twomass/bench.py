@@ -88,6 +88,7 @@ int step_block(long k0, long k1, double *xp, double *xc, double *dbuf, long nd, 
             if (ph < 0) ph += two_pi;
             u += (ph < M_PI) ? jit_amp : -jit_amp;
         }
+        if (!isfinite(u + y)) { out_y[k] = y; out_u[k] = u; out_x1[k] = xp[0]; return (int)(k + 1); }
         if (u < u_lo) u = u_lo; else if (u > u_hi) u = u_hi;
         out_y[k] = y; out_u[k] = u; out_x1[k] = xp[0];
         if (y < y_lo || y > y_hi) return (int)(k + 1);

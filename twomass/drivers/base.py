@@ -17,7 +17,7 @@ import numpy as np
 from ..experiments.plan import ExperimentPlan
 from ..status import RunStatus
 
-__all__ = ["Describable", "Driver", "Loadable", "RunEnd", "Runnable", "SampleBatch", "Stoppable", "Warmable"]
+__all__ = ["Describable", "Driver", "Loadable", "RunEnd", "Runnable", "SampleBatch", "Stoppable", "Warmable", "check_batch"]
 
 
 
@@ -36,6 +36,14 @@ class SampleBatch:
 
     def __len__(self) -> int:
         return int(self.y_m.size)
+
+
+def check_batch(plan: ExperimentPlan, batch: SampleBatch) -> str | None:
+    """What in ``batch`` ``plan``'s limits forbid (a non-finite or out-of-limits ``u`` [V] or ``y`` [m]); None if nothing.
+
+    See :meth:`~twomass.experiments.plan.Limits.violation`, the check ``archive import`` uses too.
+    """
+    return plan.limits.violation(batch.u_V, batch.y_m, batch.k0)
 
 
 @dataclass(frozen=True)

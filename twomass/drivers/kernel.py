@@ -38,10 +38,13 @@ def _cache_dir() -> None:
 
 _cache_dir()
 
-__all__ = ["PARAM_NAMES", "STATUS_RUNNING", "STATUS_WATCHDOG", "pack_params", "step_block"]
+__all__ = ["PARAM_NAMES", "STATUS_NONFINITE", "STATUS_RUNNING", "STATUS_WATCHDOG", "pack_params", "step_block"]
 
 STATUS_RUNNING = 0
 STATUS_WATCHDOG = 1
+STATUS_NONFINITE = 2
+"""The command (before the limits) or the measurement of the last recorded sample is NaN or infinite:
+the loop diverged.  That sample is recorded as computed, its command is never applied."""
 
 # scalar parameters, packed into one float64 array (order matters)
 PARAM_NAMES = (
@@ -65,6 +68,11 @@ def pack_params(**kw: float) -> np.ndarray:
 def step_block(k0, k1, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc,
                r, uff, d, noise, par, out_y, out_u, out_x1):  # pragma: no cover - compiled
     """Advance samples ``k0 .. k1-1``; returns ``(status, k_next)``.
+
+    ``status`` is :data:`STATUS_RUNNING` (``k_next = k1``), or :data:`STATUS_WATCHDOG`
+    (the measurement left ``[y_min, y_max]``) or :data:`STATUS_NONFINITE` (the raw
+    command or the measurement is not finite: the clamp would let a NaN through) at
+    sample ``k``, which is recorded and never applied, with ``k_next = k + 1``.
 
     Parameters (arrays are modified in place)
     ----------
@@ -131,6 +139,11 @@ def step_block(k0, k1, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc,
                 u += jit_amp
             else:
                 u -= jit_amp
+        if not np.isfinite(u + y):  # one test for both: the sum is finite iff both are (|u|, |y| << 1e308)
+            out_y[k] = y
+            out_u[k] = u
+            out_x1[k] = xp[0]
+            return STATUS_NONFINITE, k + 1
         if u < u_lo:
             u = u_lo
         elif u > u_hi:

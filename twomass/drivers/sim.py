@@ -28,7 +28,7 @@ from ..config import Config, PlantParams, SimParams
 from ..experiments.plan import ExperimentPlan
 from ..status import RunStatus
 from .base import RunEnd, SampleBatch
-from .kernel import STATUS_WATCHDOG, pack_params, step_block
+from .kernel import STATUS_NONFINITE, STATUS_WATCHDOG, pack_params, step_block
 
 __all__ = ["SimDriver", "SimSession", "Twin", "controller_matrices", "kernel_params", "noise_generator", "twin_from_config", "zoh"]
 
@@ -141,6 +141,10 @@ class SimSession:
             self.status = RunStatus.ABORTED
             self.reason = (f"stroke watchdog: y = {self.y[kn - 1] * 1e3:.3f} mm outside "
                            f"[{p.limits.y_min_m * 1e3:g}, {p.limits.y_max_m * 1e3:g}] mm at t = {(kn - 1) * p.Ts_s:.4f} s")
+        elif status == STATUS_NONFINITE:
+            self.status = RunStatus.ABORTED
+            self.reason = (f"diverged: non-finite command or measurement at sample {kn - 1} (t = {(kn - 1) * p.Ts_s:.4f} s): "
+                           f"u = {self.u[kn - 1]:g} V, y = {self.y[kn - 1]:g} m; the command was not applied")
         elif kn >= p.n_samples:
             self.status = RunStatus.COMPLETE
         return k0, kn

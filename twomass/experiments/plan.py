@@ -237,6 +237,38 @@ class Limits:
         """The table's checks these limits fail (e.g. ``"u_min_V must be < u_max_V"``); empty: consistent."""
         return check_problems(self.to_dict(), (f for f in PLAN_FIELDS if f.group == "limits"))
 
+    def violation(self, u_V: np.ndarray, y_m: np.ndarray, k0: int = 0) -> str | None:
+        """The first recorded sample these limits forbid, as a one-line reason; None if all are allowed.
+
+        A command [V] must be finite and inside ``[u_min_V, u_max_V]`` (the limits
+        clamp it); a measurement [m] must be finite and inside ``[y_min_m, y_max_m]``
+        (the stroke watchdog ends the run at the first one outside).  The one check
+        of recorded samples, shared by the drivers' hosts and ``archive import``.
+
+        Parameters
+        ----------
+        u_V : numpy.ndarray
+            Commands of samples ``k0, k0 + 1, ...`` [V].
+        y_m : numpy.ndarray
+            Measured load positions of the same samples [m].
+        k0 : int
+            Index of the first sample (for the reason).
+
+        Returns
+        -------
+        str or None
+            E.g. ``"u = 50 V at sample 1234 is outside [0, 10] V"``.
+        """
+        for name, v, lo, hi, unit in (("u", u_V, self.u_min_V, self.u_max_V, "V"), ("y", y_m, self.y_min_m, self.y_max_m, "m")):
+            a = np.asarray(v, dtype=float)
+            with np.errstate(invalid="ignore"):
+                ok = (a >= lo) & (a <= hi)  # False for NaN
+            if not ok.all():
+                i = int(np.argmin(ok))
+                what = "is not finite" if not np.isfinite(a[i]) else f"is outside [{lo:g}, {hi:g}] {unit}"
+                return f"{name} = {a[i]:g} {unit} at sample {k0 + i} {what}"
+        return None
+
 
 _GROUPS: dict[str, type] = {"limits": Limits}
 

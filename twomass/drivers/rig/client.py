@@ -33,7 +33,7 @@ from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError
 from ...experiments.plan import PLAN_FIELDS, ExperimentPlan
 from ...status import RunStatus
-from ..base import RunEnd, SampleBatch
+from ..base import RunEnd, SampleBatch, check_batch
 from . import protocol as P
 
 __all__ = ["RigDriver", "load_message", "measure_stream", "parse_target", "ping"]
@@ -380,6 +380,12 @@ class RigDriver:
                 except DriverError as exc:
                     failure = exc
                 batch = st.take()
+                bad = check_batch(plan, batch) if batch is not None and failure is None else None
+                if bad is not None:
+                    assert batch is not None
+                    done = self._target_ended(link, done, batch, st)
+                    if done is None:
+                        failure = DriverError(f"target {self.target} reported {bad}, which the plan's limits forbid")
                 if batch is not None:
                     yield batch
                 if failure is not None:
@@ -419,6 +425,18 @@ class RigDriver:
         if done is None and now - st.last_data > lp.reply_timeout_s:
             raise DriverError(f"target {self.target} stalled: no samples for {lp.reply_timeout_s:g} s")
         return done
+
+    def _target_ended(self, link: _Link, done: P.Done | None, batch: SampleBatch, st: _Stream) -> P.Done | None:
+        """The DONE of a target that ended the run itself on the last sample of ``batch``, which broke
+        the plan's limits (its stroke watchdog or its non-finite check fired); None if it did not."""
+        lim = st.plan.limits
+        if lim.violation(batch.u_V[:-1], batch.y_m[:-1]) is not None:
+            return None  # the target ran on past a bad sample
+        if done is None:  # the DONE follows the bad sample at once
+            done = link.wait_done(min(_ABORT_GRACE_S, self.lp.reply_timeout_s))
+        if done is not None and done.status != int(P.RunStatus.COMPLETE) and done.n_samples == st.k:
+            return done
+        return None
 
     def _finish(self, done: P.Done, st: _Stream) -> None:
         if done.n_samples != st.k:

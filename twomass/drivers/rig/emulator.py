@@ -698,7 +698,10 @@ class _Session:
             if late > self.emu.block_samples * p.Ts_s:
                 rec.deadline_misses += 1
         if s.done:
-            run.end = (P.Cause.COMPLETE if s.status == RunStatus.COMPLETE else P.Cause.WATCHDOG, s.reason)
+            cause = P.Cause.COMPLETE if s.status == RunStatus.COMPLETE else P.Cause.WATCHDOG
+            if s.reason.startswith("diverged"):  # the kernel's non-finite check: the target's own fault, not the stroke
+                cause = P.Cause.TARGET_FAULT
+            run.end = (cause, s.reason)
 
     def _sample_fault(self) -> Fault | None:
         """The next unfired sample-count fault (drop, stall, corrupt) this run can reach."""
