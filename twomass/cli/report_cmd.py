@@ -85,9 +85,11 @@ def register(app: typer.Typer) -> None:
 
         --compare-archive DIR puts a second archive's cells beside these (same --config and --any-config, its driver
         chosen by auto) with rel_diff = (this - other) / other, in every format, and overlays its runs in the figures.
+
+        A figure is drawn again only when what it shows changed since the last report into the same directory (its runs,
+        the configuration, the drawing code; recorded in .figures.json there).
         """
         from ..archive import open as open_archive
-        from ..campaign import fill_missing
         from ..outputs import ensure_out_dir
         from ..report.build import build_report, open_compare_archive
 
@@ -98,6 +100,8 @@ def register(app: typer.Typer) -> None:
             arch.check_output_path(out)  # never into runs/, samples/ or index/
             ensure_out_dir(out, "--out")
         if run_missing:
+            from ..campaign import fill_missing  # the campaign designs controllers: only load it to run
+
             fill_missing(cfg, arch, driver="sim")
         rep = build_report(cfg, arch, out, compare_paper=compare_paper, driver=driver, any_config=any_config,
                            compare_archive=other)

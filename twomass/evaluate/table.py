@@ -21,7 +21,6 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import pandas as pd
 
-from ..paper import PAPER_TABLE2, PAPER_TABLE2_DELAY_FACTORS
 from .metrics import METRICS
 
 __all__ = [
@@ -86,6 +85,8 @@ class Cell:
 
 def paper_value(experiment: str, controller: str, metric: str, delay_factor: float) -> float | None:
     """The paper's measured value (Table 2) for a cell, if the paper has that delay."""
+    from ..paper import PAPER_TABLE2, PAPER_TABLE2_DELAY_FACTORS  # here, not at import: twomass.paper loads the control toolbox
+
     for i, f in enumerate(PAPER_TABLE2_DELAY_FACTORS):
         if np.isclose(f, delay_factor):
             return PAPER_TABLE2.get(experiment, {}).get(controller, {}).get(metric, (None,) * 3)[i]
@@ -98,24 +99,32 @@ def comparison_table(metrics: pd.DataFrame, delay_factors: Sequence[float], cont
 
     ``metrics`` has columns protocol, controller, delay_factor, run_id and the metric columns.
     """
+    experiments, controllers, delay_factors = list(experiments), list(controllers), list(delay_factors)
     cells: list[Cell] = []
+    if metrics.empty:
+        rows: dict[tuple[str, str, float], np.ndarray] = {}
+    else:  # the rows of each (experiment, controller, delay), found once for all metrics
+        proto = metrics["protocol"].to_numpy(dtype=object)
+        ctrl_of = metrics["controller"].to_numpy(dtype=object)
+        delay = metrics["delay_factor"].to_numpy(dtype=float)
+        run_id = metrics["run_id"].to_numpy(dtype=object)
+        values = {m: metrics[m].to_numpy(dtype=float) for m in METRICS}
+        rows = {(exp, ctrl, f): (proto == exp) & (ctrl_of == ctrl) & np.isclose(delay, f, rtol=0, atol=1e-9)
+                for exp in experiments for ctrl in controllers for f in delay_factors}
     for exp in experiments:
         for ctrl in controllers:
             for metric in METRICS:
                 for f in delay_factors:
                     if metrics.empty:
-                        sel = metrics
+                        vals, ids = np.zeros(0), []
                     else:
-                        sel = metrics[(metrics["protocol"] == exp) & (metrics["controller"] == ctrl)
-                                      & np.isclose(metrics["delay_factor"].to_numpy(dtype=float), f, rtol=0, atol=1e-9)]
-                        sel = sel[np.isfinite(sel[metric].to_numpy(dtype=float))]
-                    vals = sel[metric].to_numpy(dtype=float) if len(sel) else np.zeros(0)
+                        keep = rows[(exp, ctrl, f)] & np.isfinite(values[metric])
+                        vals, ids = values[metric][keep], sorted(run_id[keep].tolist())
                     cells.append(Cell(
                         experiment=exp, controller=ctrl, metric=metric, delay_factor=float(f),
                         mean=float(vals.mean()) if vals.size else None, n=int(vals.size),
                         std=float(vals.std(ddof=1)) if vals.size > 1 else (0.0 if vals.size == 1 else None),
-                        run_ids=sorted(sel["run_id"].tolist()) if len(sel) else [],
-                        paper=paper_value(exp, ctrl, metric, f)))
+                        run_ids=ids, paper=paper_value(exp, ctrl, metric, f)))
     _mark(cells)
     return cells
 

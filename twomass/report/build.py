@@ -36,7 +36,6 @@ import pandas as pd
 from .. import __version__
 from ..archive import Archive, open_archive
 from ..config import Config
-from ..design import CONTROLLERS, build_controller
 from ..errors import ArchiveError, InputError
 from ..evaluate.evaluation import Evaluation, evaluate_archive
 from ..evaluate.table import (
@@ -47,8 +46,8 @@ from ..evaluate.table import (
     fill_commands,
     missing_cells,
 )
-from ..status import RunStatus
 from . import render
+from .figcache import FigureJob, Produced, figure_key, produce
 
 __all__ = [
     "COMPARE_PREFIX",
@@ -87,6 +86,12 @@ class Report:
     compare_missing: list[tuple[str, str, float]] = field(default_factory=list)
     compare_problems: list[dict[str, str]] = field(default_factory=list)
     compare_evaluation: Evaluation | None = None
+    drawn: Produced | None = None
+
+    @property
+    def figures(self) -> Produced:
+        """Which figures this report drew now, found up to date in ``out_dir``, or wrote from memory (stems)."""
+        return self.drawn if self.drawn is not None else Produced()
 
     def to_dict(self) -> dict:
         """The report as plain data.  ``compare_archive`` is the compare archive's path or None; with one,
@@ -182,47 +187,109 @@ def open_compare_archive(archive: Archive, compare: Archive | str | Path, out_di
 
 
 def _evaluated_metrics(archive: Archive) -> tuple[Evaluation, pd.DataFrame]:
-    """Evaluate what is missing or stale; the metrics of complete runs that were not skipped as damaged."""
-    from ..evaluate.evaluation import metrics_table
-
+    """Evaluate what is missing or stale; the metrics of complete runs that were not skipped as damaged
+    (``Evaluation.rows``: the evaluated and the up-to-date runs, in the stored table's order)."""
     ev = evaluate_archive(archive)
-    all_metrics = metrics_table(archive)
-    if not all_metrics.empty:
-        ok = set(archive.runs(status=RunStatus.COMPLETE)["run_id"]) - {p["run_id"] for p in ev.skipped}
-        all_metrics = all_metrics[all_metrics["run_id"].isin(ok)]
-    return ev, all_metrics
+    return ev, ev.rows
 
 
 def _png_data_uri(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
 
 
-def _series(archive: Archive, rows: pd.DataFrame, label: str, style: str, color: str | None, panel: int, title: str | None = None) -> dict | None:
+SAMPLE_COLUMNS = ["t_s", "r_m", "y_m", "u_V"]
+"""The columns the time-response figures draw."""
+FIGURE_CONTROLLERS = ("fo", "hinf")
+"""The controllers drawn, in their legend order (:data:`twomass.design.CONTROLLERS`; not imported: it loads the control toolbox)."""
+DESIGN_CODE = ("report/figures.py", "design", "model", "paper.py", "config")
+"""The parts of twomass whose source enters the design figures' cache keys (they compute or draw them)."""
+
+
+@dataclass
+class _Samples:
+    """Samples of the runs shown in the time-response figures, read once when a figure has to be drawn."""
+
+    loaded: dict[tuple[str, str], dict[str, np.ndarray] | None] = field(default_factory=dict)
+
+    def load(self, archive: Archive, run_id: str) -> dict[str, np.ndarray] | None:
+        """The run's :data:`SAMPLE_COLUMNS` as arrays, None if they cannot be read."""
+        k = (str(archive.root), run_id)
+        if k not in self.loaded:
+            try:
+                s = archive.samples(run_id, columns=SAMPLE_COLUMNS)
+                self.loaded[k] = {c: s[c].to_numpy() for c in SAMPLE_COLUMNS}
+            except ArchiveError:
+                self.loaded[k] = None
+        return self.loaded[k]
+
+
+@dataclass
+class _Series:
+    """One line of a time-response figure: which run, and how it is drawn."""
+
+    archive: Archive
+    run_id: str
+    sha256: str
+    style: dict[str, Any]
+
+    def describe(self) -> dict[str, Any]:
+        """What enters the figure's key: the run, its file's checksum and the drawing style."""
+        return {"run_id": self.run_id, "sha256": self.sha256, **self.style}
+
+
+def _series(archive: Archive, rows: pd.DataFrame, label: str, style: str, color: str | None, panel: int,
+            title: str | None = None) -> _Series | None:
+    """The line of the first repetition among ``rows`` (None if there are none)."""
     if rows.empty:
         return None
     r = rows.sort_values("repetition").iloc[0]
-    try:
-        s = archive.samples(r["run_id"], columns=["t_s", "r_m", "y_m", "u_V"])
-    except ArchiveError:
-        return None
-    d = {"t_s": s["t_s"].to_numpy(), "r_m": s["r_m"].to_numpy(), "y_m": s["y_m"].to_numpy(), "u_V": s["u_V"].to_numpy(),
-         "label": label, "style": style, "color": color, "panel": panel, "run_id": r["run_id"]}
+    d: dict[str, Any] = {"label": label, "style": style, "color": color, "panel": panel}
     if title:
         d["panel_title"] = title
-    return d
+    return _Series(archive, str(r["run_id"]), str(r.get("sha256", "")), d)
 
 
-def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drivers: tuple[str, ...] | None, out: Path,
-                 compare: tuple[Archive, pd.DataFrame, tuple[str, ...] | None] | None = None) -> tuple[list[Path], list[str]]:
-    """Time-response figures from archived runs; returns files and the run ids they show.
+class _TimeFigure:
+    """A time-response figure as a :class:`~twomass.report.figcache.FigureJob`: keyed by its lines, drawn from their samples."""
 
-    ``compare``: (archive, its metrics, its drivers) of a compare archive, whose runs are drawn
-    dash-dotted with the prefix 'P.' beside this archive's ('M.'/'S.').
-    """
-    from .figures import COLORS, time_responses
+    def __init__(self, stem: str, series: list[_Series], samples: _Samples, draw: dict[str, Any]) -> None:
+        from .figures import _row_key
 
-    files: list[Path] = []
-    shown: list[str] = []
+        self.series = series
+        self.samples = samples
+        self.draw = draw
+        self.drawn: list[dict[str, Any]] = []
+        key = figure_key(stem, {"series": [s.describe() for s in series], **draw})
+        axes = len({(s.style["panel"], _row_key(s.style) if draw.get("signal") == "u" else "") for s in series})
+        self.job = FigureJob(stem, key, self.render, self.prepare, cost=0.2 + 0.15 * axes + 0.03 * len(series))
+
+    def prepare(self) -> None:
+        self.drawn = []
+        for s in self.series:
+            data = self.samples.load(s.archive, s.run_id)
+            if data is not None:
+                self.drawn.append({**data, **s.style, "run_id": s.run_id})
+        if len(self.drawn) < len(self.series):
+            self.job.cacheable = False  # a run's samples are unreadable: never reuse this figure as complete
+
+    def render(self, out: Path) -> list[Path]:
+        from .figures import time_responses
+
+        if not self.drawn:
+            return []
+        return time_responses(self.drawn, out, self.job.stem, **self.draw)
+
+    def shown(self) -> list[str]:
+        """The runs the figure shows (all its lines unless some could not be read)."""
+        if self.drawn or not self.job.cacheable:
+            return [s["run_id"] for s in self.drawn]
+        return [s.run_id for s in self.series]
+
+
+def _run_figure_jobs(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drivers: tuple[str, ...] | None,
+                     compare: tuple[Archive, pd.DataFrame, tuple[str, ...] | None] | None = None) -> list[_TimeFigure]:
+    """The time-response figures of the archived runs (see :func:`_run_figures`), not drawn yet."""
+    from .figures import COLORS
 
     def current(df: pd.DataFrame) -> pd.DataFrame:
         return df[(df["config_digest"] == cfg.digest()) | (df["driver"] == "import")]
@@ -247,9 +314,11 @@ def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drive
             cm = cm[cm["driver"].isin(c_drivers)]
         sources.append((c_arch, COMPARE_PREFIX, COMPARE_STYLE, cm))
     if not sources:
-        return files, shown
+        return []
     note = f"\n({COMPARE_PREFIX.strip()}: compare archive {compare[0].root.name})" if compare is not None else ""
     names = {"fo": "C_FO", "hinf": "C∞"}
+    samples = _Samples()
+    figs: list[_TimeFigure] = []
 
     def pick(df, proto, ctrl, f):
         return df[(df["protocol"] == proto) & (df["controller"] == ctrl) & np.isclose(df["delay_factor"], f)]
@@ -257,15 +326,15 @@ def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drive
     # disturbance responses at tau_n, both controllers
     series = []
     for src, prefix, style, df in sources:
-        for ctrl in CONTROLLERS:
+        for ctrl in FIGURE_CONTROLLERS:
             s = _series(src, pick(df, "disturbance", ctrl, 1.0), f"{prefix}{names[ctrl]}", style, COLORS[ctrl], 0)
             if s:
                 series.append(s)
     if series:
         dp = cfg.protocol.disturbance
-        files += time_responses(series, out, "disturbance_response", "Input disturbance responses at τ = τn" + note, "y",
-                                (max(0.0, dp.start_s - 1.0), min(dp.start_s + 10.0, dp.start_s + dp.horizon_s)))
-        shown += [s["run_id"] for s in series]
+        figs.append(_TimeFigure("disturbance_response", series, samples, {
+            "title": "Input disturbance responses at τ = τn" + note, "signal": "y",
+            "window_s": (max(0.0, dp.start_s - 1.0), min(dp.start_s + 10.0, dp.start_s + dp.horizon_s))}))
     # set-point responses and control signals: top C_inf, bottom C_FO; one line per delay
     series = []
     palette = ["tab:green", "tab:blue", "tab:purple", "tab:brown", "tab:olive"]
@@ -279,19 +348,72 @@ def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drive
     if series:
         tp = cfg.protocol.tracking
         window = (max(0.0, tp.start_s - 0.5), tp.start_s + tp.transition_s + 4.0)
-        files += time_responses(series, out, "setpoint_response", "Set-point responses (top: C∞, bottom: C_FO)" + note, "y", window)
+        figs.append(_TimeFigure("setpoint_response", series, samples, {
+            "title": "Set-point responses (top: C∞, bottom: C_FO)" + note, "signal": "y", "window_s": window}))
         jitter_period_s = 2 * np.pi / cfg.rig.jitter_freq_rad_s if cfg.rig.jitter_amplitude_V > 0 else None
-        files += time_responses(series, out, "setpoint_control", "Control signals of the set-point responses" + note, "u", window,
-                                jitter_period_s=jitter_period_s)
-        shown += [s["run_id"] for s in series]
-    return files, sorted(set(shown))
+        figs.append(_TimeFigure("setpoint_control", series, samples, {
+            "title": "Control signals of the set-point responses" + note, "signal": "u", "window_s": window,
+            "jitter_period_s": jitter_period_s}))
+    return figs
+
+
+def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drivers: tuple[str, ...] | None, out: Path,
+                 compare: tuple[Archive, pd.DataFrame, tuple[str, ...] | None] | None = None,
+                 workers: int | None = None) -> tuple[list[Path], list[str]]:
+    """Time-response figures from archived runs; returns files and the run ids they show.
+
+    ``compare``: (archive, its metrics, its drivers) of a compare archive, whose runs are drawn
+    dash-dotted with the prefix 'P.' beside this archive's ('M.'/'S.').  Figures whose runs
+    and drawing did not change since the last report into ``out`` are not drawn again.
+    """
+    figs = _run_figure_jobs(cfg, archive, all_metrics, drivers, compare)
+    done = produce([f.job for f in figs], out, workers)
+    return done.files, sorted({r for f in figs for r in f.shown()})
+
+
+def _design_figure_jobs(cfg: Config) -> list[FigureJob]:
+    """The design figures (Bode plot of the open loops, feedforward magnitudes, disturbance sensitivity), keyed by the
+    configuration's digest and the design and drawing code; the controllers are designed only if one has to be drawn."""
+    made: dict[str, Any] = {}
+
+    def prepare() -> None:
+        if not made:
+            from ..design import CONTROLLERS, build_controller
+            from ..paper import printed_c_fo, printed_c_inf
+
+            made["ctrls"] = {n: build_controller(cfg, n) for n in CONTROLLERS}
+            made["printed"] = {"fo": printed_c_fo(), "hinf": -printed_c_inf()[1]}
+
+    def bode(out: Path) -> list[Path]:
+        from .figures import bode_open_loops
+
+        return bode_open_loops(cfg, made["ctrls"], out, made["printed"])
+
+    def feedforward(out: Path) -> list[Path]:
+        from .figures import feedforward_magnitudes
+
+        return feedforward_magnitudes(cfg, made["ctrls"], out)
+
+    def sensitivity(out: Path) -> list[Path]:
+        from .figures import sensitivity_magnitudes
+
+        return sensitivity_magnitudes(cfg, made["ctrls"], out)
+
+    inputs = {"config_digest": cfg.digest(), "printed": True}
+    return [FigureJob(stem, figure_key(stem, inputs, DESIGN_CODE), fn, prepare, cost=cost)
+            for stem, fn, cost in (("bode_open_loop", bode, 1.0), ("feedforward_magnitude", feedforward, 0.6),
+                                   ("disturbance_sensitivity", sensitivity, 1.0))]
 
 
 def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, compare_paper: bool = False,
                  driver: str = "auto", any_config: bool = False, figures: bool = True,
-                 compare_archive: Archive | str | Path | None = None) -> Report:
+                 compare_archive: Archive | str | Path | None = None, workers: int | None = None) -> Report:
     """Evaluate missing/stale runs, then write the table (terminal-ready cells, Markdown, LaTeX, CSV, JSON),
     the figures and ``index.md`` / ``index.html`` into ``out_dir`` (default ``<archive>/report``).
+
+    A figure is drawn only when what it shows changed since the last report into ``out_dir``
+    (its runs and their files, the configuration, the drawing code; see :mod:`twomass.report.figcache`),
+    in up to ``workers`` processes (default: up to 2); ``Report.figures`` says which were drawn now.
 
     ``compare_archive``: a second archive (path or :class:`Archive`) whose table is put beside this one.
     Its runs follow the same rules (``cfg``'s digest, ``any_config``) with the driver source "auto"
@@ -360,20 +482,17 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
         files.append(p)
     figs: list[Path] = []
     shown: list[str] = []
+    drawn: Produced | None = None
     if figures:
-        from ..paper import printed_c_fo, printed_c_inf
-        from .figures import design_figures
-
-        ctrls = {n: build_controller(cfg, n) for n in CONTROLLERS}
-        figs += design_figures(cfg, ctrls, out, {"fo": printed_c_fo(), "hinf": -printed_c_inf()[1]})
-        rf, shown = _run_figures(cfg, archive, all_metrics, drivers, out, cmp_fig)
-        figs += rf
-        figs += _identification_figure(cfg, archive, out)
+        time_figs = _run_figure_jobs(cfg, archive, all_metrics, drivers, cmp_fig)
+        drawn = produce(_design_figure_jobs(cfg) + [f.job for f in time_figs] + _identification_jobs(cfg, archive), out, workers)
+        figs = drawn.files
+        shown = sorted({r for f in time_figs for r in f.shown()})
     files += figs
     rep = Report(cells=cells, files=[], source=source, missing=missing, commands=commands, problems=problems,
                  evaluation=ev, out_dir=out, archive=archive.root, config_digest=cfg.digest(), notes=notes,
                  compare_paper=compare_paper, compare_archive=None if cmp_arch is None else cmp_arch.root, compare_source=cmp_source,
-                 compare_missing=cmp_missing, compare_problems=cmp_problems, compare_evaluation=cmp_ev)
+                 compare_missing=cmp_missing, compare_problems=cmp_problems, compare_evaluation=cmp_ev, drawn=drawn)
     cmp_ids = set(cmp_sel["run_id"]) if not cmp_sel.empty else set()
     if cmp_fig is not None and not cmp_fig[1].empty:
         cmp_ids |= set(cmp_fig[1]["run_id"])
@@ -388,22 +507,28 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
     return rep
 
 
-def _identification_figure(cfg: Config, archive: Archive, out: Path) -> list[Path]:
-    """The u_ss fit, once identification results are in the archive (table ``identify-ku``)."""
+def _identification_jobs(cfg: Config, archive: Archive) -> list[FigureJob]:
+    """The u_ss fit, once identification results are in the archive (table ``identify-ku``); none before."""
     try:
         t = archive.read_table("identify-ku")
     except ArchiveError:
         return []
     if t.empty:
         return []
-    from .figures import uss_fit
-
     last = t.sort_values("identified_utc").iloc[-1] if "identified_utc" in t.columns else t.iloc[-1]
     points = json.loads(last["points"]) if isinstance(last.get("points"), str) else []
     coeffs = json.loads(last["u_ss_coeffs"]) if isinstance(last.get("u_ss_coeffs"), str) else None
     if not points or coeffs is None:
         return []
-    return uss_fit(points, coeffs, (cfg.rig.x1_min_m, cfg.rig.x1_max_m), out)
+    x1_range_m = (cfg.rig.x1_min_m, cfg.rig.x1_max_m)
+
+    def render(out: Path) -> list[Path]:
+        from .figures import uss_fit
+
+        return uss_fit(points, coeffs, x1_range_m, out)
+
+    key = figure_key("u_ss_fit", {"points": points, "coeffs": coeffs, "x1_range_m": x1_range_m}, ("report/figures.py", "model"))
+    return [FigureJob("u_ss_fit", key, render)]
 
 
 def _figure_captions() -> dict[str, str]:

@@ -2,33 +2,55 @@
 
 Design figures come from the model and the controllers; time-response figures
 from archived runs.
+
+Drawing is the report's most expensive step, so:
+
+* every figure is a bare :class:`matplotlib.figure.Figure` on the Agg canvas
+  (no pyplot, no global backend switch), and matplotlib, the model and the
+  design stage are imported at the first figure drawn, not with this module:
+  a report whose figures are all up to date (:mod:`twomass.report.figcache`)
+  imports none of them;
+* :func:`save` solves the (constrained) layout once, for the PNG, and the PDF
+  reuses it;
+* long time series are drawn through :func:`envelope` (the smallest and the
+  largest sample of each of :data:`DRAW_BINS` bins): what is drawn is thinned,
+  never a number that is computed;
+* log-axis tick labels are plain text with superscripts (:func:`plain_log_ticks`):
+  the same labels as matplotlib's, without its mathtext parser.
+
+:data:`FIGURES_VERSION` is part of every figure's cache key: bump it when what
+a figure shows changes without this module's source changing.
 """
 
 from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Mapping, Sequence
+from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-import matplotlib
-import matplotlib.pyplot as plt
 import numpy as np
 
-from .. import model
-from ..config import Config
-from ..design.controller import Controller
-from ..design.feedforward import inverse_plant_response
-from ..design.margins import frequency_response
-from ..design.sensitivity import syd_response
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # files only; pyplot picks its backend at the first figure, so this may follow the import
+    from ..config import Config
+    from ..design.controller import Controller
 
 __all__ = [
+    "DRAW_BINS",
+    "FIGURES_VERSION",
+    "PNG_DPI",
     "bode_open_loops",
     "design_figures",
+    "envelope",
     "feedforward_magnitudes",
+    "new_figure",
     "overlay",
     "period_mean",
+    "plain_log_ticks",
+    "plain_power",
     "save",
     "sensitivity_magnitudes",
     "time_responses",
@@ -37,19 +59,128 @@ __all__ = [
 
 LABELS = {"fo": r"$C_\mathrm{FO}$", "hinf": r"$C_\infty$"}
 COLORS = {"fo": "tab:blue", "hinf": "tab:red"}
+FIGURES_VERSION = 2
+"""Part of every figure's cache key (2: layout solved once, time series drawn as their envelope, plain log tick labels)."""
+PNG_DPI = 150
+"""Resolution of the PNGs [dots per inch]."""
+DRAW_BINS = 2000
+"""Bins per drawn time series (at most two points each): more than twice the widest panel's width in PNG pixels."""
 
 
-def save(fig, out_dir: Path, stem: str) -> list[Path]:
-    """Write ``stem.png`` and ``stem.pdf``; returns both paths."""
+def new_figure(**kwargs: Any) -> Figure:
+    """A :class:`matplotlib.figure.Figure` (``kwargs`` as for it, e.g. ``figsize``, ``layout``) on the Agg canvas."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+_SUPERSCRIPT = str.maketrans("0123456789-", "⁰¹²³⁴⁵⁶⁷⁸⁹⁻")
+_MATH_POWER = re.compile(r"\$\\mathdefault\{(-?)(?:([0-9.]+)\\times)?([0-9.]+)\^\{(-?\d+)\}\}\$")
+_MATH_NUMBER = re.compile(r"\$\\mathdefault\{(-?[0-9.e+]+)\}\$")
+
+
+def plain_power(label: str) -> str:
+    """A log-axis tick label of matplotlib's mathtext form as plain text: ``$\\mathdefault{2\\times10^{-3}}$`` -> ``2×10⁻³``.
+
+    The same label without the mathtext parser (about 10 ms a label, parsed anew for
+    every figure and file).  Labels of another form are returned unchanged.
+    """
+    m = _MATH_POWER.fullmatch(label)
+    if m:
+        sign, coeff, base, exponent = m.groups()
+        return ("−" if sign else "") + (f"{coeff}×" if coeff else "") + base + exponent.translate(_SUPERSCRIPT)
+    m = _MATH_NUMBER.fullmatch(label)
+    return m.group(1).replace("-", "−") if m else label
+
+
+@cache
+def _plain_log_formatter() -> type:
+    from matplotlib.ticker import LogFormatterSciNotation
+
+    class PlainLogFormatter(LogFormatterSciNotation):
+        """matplotlib's log-axis labels (which ticks, which coefficients), written by :func:`plain_power`."""
+
+        def __call__(self, x: float, pos: int | None = None) -> str:
+            return plain_power(super().__call__(x, pos))
+
+    return PlainLogFormatter
+
+
+def plain_log_ticks(ax: Any, axis: str = "both") -> None:
+    """Label the log-scaled ``axis`` (``"x"``, ``"y"`` or ``"both"``) of ``ax`` with :func:`plain_power` labels (major and minor ticks)."""
+    cls = _plain_log_formatter()
+    for name in ("x", "y") if axis == "both" else (axis,):
+        a = ax.xaxis if name == "x" else ax.yaxis
+        a.set_major_formatter(cls())
+        a.set_minor_formatter(cls(labelOnlyBase=False))  # as matplotlib's log scale sets them
+
+
+def save(fig: Figure, out_dir: Path, stem: str) -> list[Path]:
+    """Write ``stem.png`` (:data:`PNG_DPI`) and ``stem.pdf``; returns both paths.
+
+    The layout engine runs once, in a draw without output, and is then switched off:
+    matplotlib would otherwise solve the layout twice per file (once in a dry draw
+    before each ``savefig``, once in the draw itself); the PNG and the PDF are each
+    drawn once, with the same layout.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for ext in ("png", "pdf"):
-        p = out_dir / f"{stem}.{ext}"
-        fig.savefig(p, dpi=150 if ext == "png" else None)
-        paths.append(p)
-    plt.close(fig)
-    return paths
+    png, pdf = out_dir / f"{stem}.png", out_dir / f"{stem}.pdf"
+    fig.set_dpi(PNG_DPI)  # the layout is solved at the PNG's resolution
+    if fig.get_layout_engine() is not None:
+        fig.draw_without_rendering()  # the layout, solved once
+        fig.set_layout_engine(None)  # frozen: the axes and titles keep their places, and no file draws twice
+    fig.savefig(png, dpi=PNG_DPI)
+    fig.savefig(pdf)
+    if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+    return [png, pdf]
+
+
+def envelope(x: np.ndarray, y: np.ndarray, bins: int = DRAW_BINS) -> tuple[np.ndarray, np.ndarray]:
+    """The samples of ``y(x)`` worth drawing: in each of ``bins`` runs of consecutive samples its smallest and its largest.
+
+    A line through them has the same extent, pixel column by pixel column, as the line
+    through all samples whenever ``bins`` is at least the width in pixels; a bin with a
+    non-finite sample keeps its first one, so a gap stays a gap.  For drawing only.
+
+    Parameters
+    ----------
+    x, y : numpy.ndarray
+        The abscissa (e.g. time [s]) and the signal, of one length.
+    bins : int
+        How many runs of samples; series of at most ``3 * bins`` samples are returned as they are.
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+        The chosen samples of ``x`` and ``y``, in their order (always with the first and the last).
+    """
+    x = np.asarray(x)
+    y = np.asarray(y, dtype=float)
+    n = y.size
+    if bins < 1 or n <= 3 * bins:
+        return x, y
+    width = -(-n // bins)  # samples per bin
+    nb = -(-n // width)
+    pad = nb * width - n
+    finite = np.isfinite(y)
+    lo = np.concatenate([np.where(finite, y, np.inf), np.full(pad, np.inf)]).reshape(nb, width)
+    hi = np.concatenate([np.where(finite, y, -np.inf), np.full(pad, -np.inf)]).reshape(nb, width)
+    bad = np.concatenate([~finite, np.zeros(pad, dtype=bool)]).reshape(nb, width)
+    start = np.arange(nb) * width
+    keep = np.zeros(n, dtype=bool)
+    keep[[0, n - 1]] = True
+    keep[start + lo.argmin(axis=1)] = True  # a bin without finite samples gives its start
+    keep[start + hi.argmax(axis=1)] = True
+    has_bad = bad.any(axis=1)
+    keep[(start + bad.argmax(axis=1))[has_bad]] = True
+    return x[keep], y[keep]
 
 
 def _w() -> np.ndarray:
@@ -58,10 +189,14 @@ def _w() -> np.ndarray:
 
 def bode_open_loops(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path, printed: Mapping[str, object] | None = None) -> list[Path]:
     """Bode plot of ``L = C_fb G_yu exp(-tau_n s)`` for each controller (paper Fig. 'Bode plot of the open loop')."""
+    from .. import model
+    from ..design.margins import frequency_response
+
     w = _w()
     G = model.g_yu(cfg.plant)
     tau = model.nominal_delay(cfg.plant)
-    fig, (ax_m, ax_p) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 5.2), layout="constrained")
+    fig = new_figure(figsize=(6.4, 5.2), layout="constrained")
+    ax_m, ax_p = fig.subplots(2, 1, sharex=True)
     for name, c in ctrls.items():
         L = frequency_response(c.C_fb * G, w, tau)
         ax_m.semilogx(w, 20 * np.log10(np.abs(L)), color=COLORS.get(name), label=f"$L$ with {LABELS.get(name, name)}")
@@ -82,14 +217,20 @@ def bode_open_loops(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path,
     ax_m.grid(True, which="both", alpha=0.3)
     ax_p.grid(True, which="both", alpha=0.3)
     ax_m.set_title(r"Open loop $L = C\,G_\mathrm{yu}\,e^{-\tau_n s}$")
+    plain_log_ticks(ax_p, "x")
     return save(fig, out_dir, "bode_open_loop")
 
 
 def feedforward_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path) -> list[Path]:
     """``|F_FO| = |C_FO + G_yu^-1 e^{j w tau_n}|`` (the feedforward issued tau_n early) and ``|F_inf| = |C_inf,1|``."""
+    from .. import model
+    from ..design.feedforward import inverse_plant_response
+    from ..design.margins import frequency_response
+
     w = _w()
     tau = model.nominal_delay(cfg.plant)
-    fig, ax = plt.subplots(figsize=(6.4, 3.6), layout="constrained")
+    fig = new_figure(figsize=(6.4, 3.6), layout="constrained")
+    ax = fig.subplots()
     for name, c in ctrls.items():
         F = frequency_response(c.C_r, w)
         if c.flatness_feedforward:
@@ -100,15 +241,20 @@ def feedforward_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Feedforward paths from r to u")
+    plain_log_ticks(ax)
     return save(fig, out_dir, "feedforward_magnitude")
 
 
 def sensitivity_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path) -> list[Path]:
     """``|S_yd(j w)|`` at ``tau = tau_n`` for each controller (paper Fig. 'disturbance sensitivity')."""
+    from .. import model
+    from ..design.sensitivity import syd_response
+
     w = _w()
     G = model.g_yu(cfg.plant)
     tau = model.nominal_delay(cfg.plant)
-    fig, ax = plt.subplots(figsize=(6.4, 3.6), layout="constrained")
+    fig = new_figure(figsize=(6.4, 3.6), layout="constrained")
+    ax = fig.subplots()
     for name, c in ctrls.items():
         S = syd_response(c.C_fb, G, tau, w)
         ax.loglog(w, np.abs(S), color=COLORS.get(name), label=f"$S_{{yd}}$ with {LABELS.get(name, name)}")
@@ -117,6 +263,7 @@ def sensitivity_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(r"Disturbance sensitivity at $\tau = \tau_n$")
+    plain_log_ticks(ax)
     return save(fig, out_dir, "disturbance_sensitivity")
 
 
@@ -175,8 +322,8 @@ def _control_signals(series: Sequence[dict], out_dir: Path, stem: str, title: st
     """Control signals: one row per delay (series group), one column per panel; jitter-period means over the faint raw signal."""
     panels = sorted({s.get("panel", 0) for s in series}) or [0]
     rows = list(dict.fromkeys(_row_key(s) for s in series)) or [""]
-    fig, axes = plt.subplots(len(rows), len(panels), sharex=True, sharey=True, squeeze=False, layout="constrained",
-                             figsize=(4.2 * len(panels) + 1.0, 1.9 * len(rows) + 1.0))
+    fig = new_figure(layout="constrained", figsize=(4.2 * len(panels) + 1.0, 1.9 * len(rows) + 1.0))
+    axes = fig.subplots(len(rows), len(panels), sharex=True, sharey=True, squeeze=False)
     for s in series:
         i, j = rows.index(_row_key(s)), panels.index(s.get("panel", 0))
         ax = axes[i, j]
@@ -186,8 +333,8 @@ def _control_signals(series: Sequence[dict], out_dir: Path, stem: str, title: st
         m = slice(None) if window_s is None else (t >= window_s[0]) & (t <= window_s[1])
         style = s.get("style", "-")
         if jitter_period_s is not None:
-            ax.plot(t[m], u[m], style, color=s.get("color"), lw=0.4, alpha=0.25)
-        ax.plot(t[m], mean[m], style, color=s.get("color"), lw=1.3, label=s["label"])
+            ax.plot(*envelope(t[m], u[m]), style, color=s.get("color"), lw=0.4, alpha=0.25)
+        ax.plot(*envelope(t[m], mean[m]), style, color=s.get("color"), lw=1.3, label=s["label"])
         if i == 0 and "panel_title" in s:
             ax.set_title(s["panel_title"], fontsize=9)
     for i, key in enumerate(rows):
@@ -237,7 +384,8 @@ def time_responses(series: Sequence[dict], out_dir: Path, stem: str, title: str,
     if signal == "u":
         return _control_signals(series, out_dir, stem, title, window_s, jitter_period_s)
     panels = sorted({s.get("panel", 0) for s in series}) or [0]
-    fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(6.4, 2.4 + 1.8 * len(panels)), squeeze=False, layout="constrained")
+    fig = new_figure(figsize=(6.4, 2.4 + 1.8 * len(panels)), layout="constrained")
+    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)
     axes = axes[:, 0]
     drawn_ref = set()
     for s in series:
@@ -245,9 +393,9 @@ def time_responses(series: Sequence[dict], out_dir: Path, stem: str, title: str,
         t = np.asarray(s["t_s"])
         m = slice(None) if window_s is None else (t >= window_s[0]) & (t <= window_s[1])
         if s.get("panel", 0) not in drawn_ref and "r_m" in s:
-            ax.plot(t[m], np.asarray(s["r_m"])[m] * 1e3, "k:", lw=1.0, label="r")
+            ax.plot(*envelope(t[m], np.asarray(s["r_m"])[m] * 1e3), "k:", lw=1.0, label="r")
             drawn_ref.add(s.get("panel", 0))
-        ax.plot(t[m], np.asarray(s["y_m"])[m] * 1e3, s.get("style", "-"), color=s.get("color"), lw=1.0, label=s["label"])
+        ax.plot(*envelope(t[m], np.asarray(s["y_m"])[m] * 1e3), s.get("style", "-"), color=s.get("color"), lw=1.0, label=s["label"])
         ax.set_ylabel("position [mm]")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7, loc="best")
@@ -261,8 +409,11 @@ def time_responses(series: Sequence[dict], out_dir: Path, stem: str, title: str,
 def uss_fit(points: Iterable[dict], coeffs: Sequence[float], x1_range_m: tuple[float, float], out_dir: Path,
             true_coeffs: Sequence[float] | None = None) -> list[Path]:
     """``u_ss(x1)``: data points from both initial conditions and the least-squares fit (paper Fig. u_ss)."""
+    from .. import model
+
     pts = list(points)
-    fig, ax = plt.subplots(figsize=(6.4, 3.6), layout="constrained")
+    fig = new_figure(figsize=(6.4, 3.6), layout="constrained")
+    ax = fig.subplots()
     for side, marker, color in (("low", "^", "tab:blue"), ("high", "v", "tab:red")):
         xs = [p["x1_m"] * 1e3 for p in pts if p["from"] == side]
         us = [p["u_ss_V"] for p in pts if p["from"] == side]
@@ -283,13 +434,14 @@ def uss_fit(points: Iterable[dict], coeffs: Sequence[float], x1_range_m: tuple[f
 def overlay(t_s: np.ndarray, measured: Mapping[str, np.ndarray], simulated: Mapping[str, np.ndarray], out_dir: Path,
             stem: str, title: str) -> list[Path]:
     """Measured ('M.') against re-simulated ('S.') y and u of one run."""
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, sharex=True, figsize=(6.4, 4.8), layout="constrained")
-    ax_y.plot(t_s, measured["y_m"] * 1e3, "-", lw=1.0, label="M. y")
-    ax_y.plot(t_s, simulated["y_m"] * 1e3, "--", lw=1.0, label="S. y")
+    fig = new_figure(figsize=(6.4, 4.8), layout="constrained")
+    ax_y, ax_u = fig.subplots(2, 1, sharex=True)
+    ax_y.plot(*envelope(t_s, np.asarray(measured["y_m"]) * 1e3), "-", lw=1.0, label="M. y")
+    ax_y.plot(*envelope(t_s, np.asarray(simulated["y_m"]) * 1e3), "--", lw=1.0, label="S. y")
     if "r_m" in measured:
-        ax_y.plot(t_s, measured["r_m"] * 1e3, "k:", lw=0.8, label="r")
-    ax_u.plot(t_s, measured["u_V"], "-", lw=0.6, label="M. u")
-    ax_u.plot(t_s, simulated["u_V"], "--", lw=0.6, label="S. u")
+        ax_y.plot(*envelope(t_s, np.asarray(measured["r_m"]) * 1e3), "k:", lw=0.8, label="r")
+    ax_u.plot(*envelope(t_s, measured["u_V"]), "-", lw=0.6, label="M. u")
+    ax_u.plot(*envelope(t_s, simulated["u_V"]), "--", lw=0.6, label="S. u")
     ax_y.set_ylabel("position [mm]")
     ax_u.set_ylabel("u [V]")
     ax_u.set_xlabel("time t [s]")

@@ -1,0 +1,235 @@
+"""Figures drawn once per content (the figure cache), thinned for drawing only, and the evaluation's stale check."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from twomass.archive import open_archive
+from twomass.config import load_config
+from twomass.evaluate.evaluation import evaluate_archive, metrics_table, stale_runs
+from twomass.evaluate.metrics import METRICS_VERSION
+from twomass.report import figcache
+from twomass.report.build import build_report
+from twomass.report.figcache import MANIFEST, FigureJob, figure_key, produce
+from twomass.report.figures import envelope, plain_power
+
+TIME_FIGURES = ("disturbance_response", "setpoint_response", "setpoint_control")
+DESIGN_FIGURES = ("bode_open_loop", "feedforward_magnitude", "disturbance_sensitivity")
+
+
+# ------------------------------------------------------------------ thinning for drawing
+def test_envelope_keeps_every_bins_extremes_and_the_ends():
+    rng = np.random.default_rng(1)
+    n, bins = 100_003, 1000
+    t = np.arange(n) * 2e-4
+    y = np.sin(t * 40) + 0.1 * rng.standard_normal(n)
+    tx, yx = envelope(t, y, bins)
+    width = -(-n // bins)  # samples per bin
+    nb = -(-n // width)  # bins (at most ``bins``)
+    assert nb <= bins and len(tx) == len(yx) and nb <= len(yx) <= 2 * nb + 2
+    assert (tx[0], tx[-1]) == (t[0], t[-1]) and np.all(np.diff(tx) > 0)  # in order, the ends kept
+    for b in (0, 17, 500, nb - 1):  # the first, inner and the last (short) bins
+        lo, hi = b * width, min(n, (b + 1) * width)
+        kept = yx[(tx >= t[lo]) & (tx <= t[hi - 1])]
+        assert kept.min() == y[lo:hi].min() and kept.max() == y[lo:hi].max()
+    assert set(yx) <= set(y)  # samples only, nothing interpolated
+    assert yx.max() == y.max() and yx.min() == y.min()
+
+
+def test_envelope_leaves_short_series_and_keeps_gaps():
+    t = np.arange(30.0)
+    x, y = envelope(t, np.ones(30), bins=10)
+    assert x is t and np.array_equal(y, np.ones(30))
+    y = np.ones(10_000)
+    y[5000:5100] = np.nan
+    tx, yx = envelope(np.arange(10_000.0), y, bins=100)
+    assert np.isnan(yx).any() and tx[np.isnan(yx)][0] == 5000.0  # the gap's first sample stays: the line breaks there
+
+
+def test_plain_log_labels():
+    assert plain_power(r"$\mathdefault{10^{-2}}$") == "10⁻²"
+    assert plain_power(r"$\mathdefault{10^{3}}$") == "10³"
+    assert plain_power(r"$\mathdefault{2\times10^{1}}$") == "2×10¹"
+    assert plain_power(r"$\mathdefault{-10^{12}}$") == "−10¹²"
+    assert plain_power(r"$\mathdefault{1}$") == "1"
+    assert plain_power("") == "" and plain_power(r"$C_\infty$") == r"$C_\infty$"  # anything else unchanged
+
+
+# ------------------------------------------------------------------ the cache itself
+class _Fig:
+    """A fake figure: counts its renders, writes a PNG and a PDF that hold its content."""
+
+    def __init__(self, stem: str, content: str) -> None:
+        self.stem, self.content, self.calls = stem, content, 0
+
+    def job(self, **kw) -> FigureJob:
+        return FigureJob(self.stem, figure_key(self.stem, {"content": self.content}), self.render, **kw)
+
+    def render(self, out: Path) -> list[Path]:
+        self.calls += 1
+        paths = [out / f"{self.stem}.png", out / f"{self.stem}.pdf"]
+        for p in paths:
+            p.write_text(f"{self.content} {self.calls}")
+        return paths
+
+
+def test_cache_skips_what_did_not_change_and_redraws_what_did(tmp_path):
+    figcache.forget()
+    a, b = _Fig("a", "one"), _Fig("b", "two")
+    first = produce([a.job(), b.job()], tmp_path, workers=1)
+    assert first.rendered == ["a", "b"] and (a.calls, b.calls) == (1, 1)
+    assert [p.name for p in first.files] == ["a.png", "a.pdf", "b.png", "b.pdf"]
+    doc = json.loads((tmp_path / MANIFEST).read_text())
+    assert set(doc["figures"]) == {"a", "b"} and doc["figures"]["a"]["key"] == a.job().key
+
+    again = produce([a.job(), b.job()], tmp_path, workers=1)
+    assert again.rendered == [] and again.reused == ["a", "b"] and (a.calls, b.calls) == (1, 1)
+    assert again.files == first.files and (tmp_path / "a.png").read_text() == "one 1"
+
+    b.content = "two, changed"  # an input of b changed: b alone is drawn again
+    third = produce([a.job(), b.job()], tmp_path, workers=1)
+    assert third.rendered == ["b"] and third.reused == ["a"] and (a.calls, b.calls) == (1, 2)
+    assert (tmp_path / "b.pdf").read_text() == "two, changed 2"
+
+    (tmp_path / "a.pdf").write_text("edited by hand")  # a file that is not what was drawn is written again: from memory
+    fourth = produce([a.job(), b.job()], tmp_path, workers=1)
+    assert fourth.copied == ["a"] and fourth.reused == ["b"] and a.calls == 1 and (tmp_path / "a.pdf").read_text() == "one 1"
+    figcache.forget()  # a new process: drawn again
+    (tmp_path / "a.png").unlink()
+    assert produce([a.job()], tmp_path, workers=1).rendered == ["a"] and a.calls == 2
+
+
+def test_cache_writes_from_memory_into_another_directory(tmp_path):
+    figcache.forget()
+    a = _Fig("a", "memory")
+    produce([a.job()], tmp_path / "one", workers=1)
+    other = produce([a.job()], tmp_path / "two", workers=1)
+    assert other.copied == ["a"] and other.rendered == [] and a.calls == 1
+    assert (tmp_path / "two" / "a.png").read_bytes() == (tmp_path / "one" / "a.png").read_bytes()
+    assert produce([a.job()], tmp_path / "two", workers=1).reused == ["a"]  # and recorded there
+    figcache.forget()
+    assert produce([a.job()], tmp_path / "three", workers=1).rendered == ["a"] and a.calls == 2
+
+
+def test_a_figure_that_could_not_draw_everything_is_not_kept(tmp_path):
+    figcache.forget()
+    a = _Fig("a", "partial")
+    job = a.job()
+    job.prepare = lambda: setattr(job, "cacheable", False)
+    assert produce([job], tmp_path, workers=1).rendered == ["a"]
+    assert "a" not in json.loads((tmp_path / MANIFEST).read_text())["figures"]
+    assert produce([a.job()], tmp_path, workers=1).rendered == ["a"] and a.calls == 2
+
+
+def test_forked_workers_draw_the_same_files(tmp_path):
+    figcache.forget()
+    figs = [_Fig(s, s * 3) for s in "abc"]
+    done = produce([f.job() for f in figs], tmp_path, workers=2)
+    assert done.rendered == ["a", "b", "c"]
+    assert [p.name for p in done.files] == ["a.png", "a.pdf", "b.png", "b.pdf", "c.png", "c.pdf"]
+    assert (tmp_path / "c.pdf").read_text() == "ccc 1"  # drawn in a worker: the count there, not here
+    assert produce([f.job() for f in figs], tmp_path, workers=2).reused == ["a", "b", "c"]
+
+
+def test_the_key_covers_the_drawing_code():
+    k = figure_key("x", {"v": 1})
+    assert figure_key("x", {"v": 1}) == k and figure_key("x", {"v": 2}) != k and figure_key("y", {"v": 1}) != k
+    assert figure_key("x", {"v": 1}, ("report/figures.py", "design")) != k
+
+
+# ------------------------------------------------------------------ in the report
+def _archive(root: Path, cfg, delays=(0.9, 1.0, 1.1), samples: int = 400):
+    """Complete runs of both protocols and controllers at ``delays``, with the configuration's digest (one repetition)."""
+    a = open_archive(root, create=True)
+    _add_runs(a, cfg, delays, samples)
+    return a
+
+
+def _add_runs(a, cfg, delays, samples: int = 400) -> None:
+    k = np.arange(samples)
+    Ts = cfg.rig.Ts_s
+    for proto in ("tracking", "disturbance"):
+        for ctrl in ("fo", "hinf"):
+            for f in delays:
+                meta = {"protocol": proto, "controller": ctrl, "delay_factor": f, "repetition": 1, "seed": 1, "driver": "sim",
+                        "Ts_s": Ts, "eval_start_s": 0.0, "eval_stop_s": samples * Ts, "config_digest": cfg.digest()}
+                with a.begin_run(meta) as w:
+                    w.append({"k": k, "t_s": k * Ts, "r_m": np.full(samples, 0.01), "y_m": 0.01 + 1e-4 * f * np.sin(k / 9.0),
+                              "u_V": 4.2 + 0.1 * np.cos(k / 7.0), "u_ff_V": np.zeros(samples), "d_V": np.zeros(samples)})
+
+
+@pytest.mark.slow  # draws the six figures twice (measured >= 5 s on 2 cores); CI runs it
+def test_report_redraws_only_the_figures_whose_runs_changed(tmp_path):
+    cfg = load_config(overrides={"protocol": {"repetitions": 1}})
+    a = _archive(tmp_path / "a", cfg, delays=(0.9, 1.0))
+    out = tmp_path / "rep"
+    figcache.forget()
+    first = build_report(cfg, a, out, workers=2)
+    assert sorted(first.figures.rendered) == sorted(DESIGN_FIGURES + TIME_FIGURES)
+    stamps = {p: Path(p).stat().st_mtime_ns for p in first.files if p.endswith((".png", ".pdf"))}
+    assert len(stamps) == 12
+    table = (out / "table.json").read_text()
+
+    again = build_report(cfg, a, out)
+    assert again.figures.rendered == [] and sorted(again.figures.reused) == sorted(DESIGN_FIGURES + TIME_FIGURES)
+    assert {p: Path(p).stat().st_mtime_ns for p in stamps} == stamps  # not one file written again
+    assert again.files == first.files and (out / "table.json").read_text() == table
+    assert (out / "index.html").read_text().count("data:image/png;base64,") == 6
+
+    _add_runs(a, cfg, (1.1,))  # new runs at 1.1 tau_n: the set-point figures show them, the rest does not change
+    third = build_report(cfg, a, out)
+    assert sorted(third.figures.rendered) == ["setpoint_control", "setpoint_response"]
+    assert sorted(third.figures.reused) == sorted((*DESIGN_FIGURES, "disturbance_response"))
+    assert Path(out / "bode_open_loop.png").stat().st_mtime_ns == stamps[str(out / "bode_open_loop.png")]
+    new = set(a.runs(delay_factor=1.1)["run_id"])
+    shown = (out / "index.md").read_text()
+    assert all(r in shown for r in new if "tracking" in r)
+
+
+def test_report_figures_of_an_unreadable_run_are_not_kept(tmp_path):
+    from twomass.report.build import _run_figures
+
+    cfg = load_config(overrides={"protocol": {"repetitions": 1, "delay_factors": [1.0]}})
+    a = _archive(tmp_path / "a", cfg, delays=(1.0,), samples=200)
+    evaluate_archive(a)
+    m = metrics_table(a)
+    victim = a.runs(protocol="disturbance", controller="fo").iloc[0]
+    (a.root / victim["samples_file"]).write_bytes(b"not parquet")
+    figcache.forget()
+    files, shown = _run_figures(cfg, a, m, ("sim",), tmp_path / "figs", workers=1)
+    assert victim["run_id"] not in shown and len(shown) == 3  # the other disturbance run and both tracking runs
+    assert {p.name for p in files} >= {"disturbance_response.png", "setpoint_response.png"}
+    kept = json.loads((tmp_path / "figs" / MANIFEST).read_text())["figures"]
+    assert "disturbance_response" not in kept and "setpoint_response" in kept
+
+
+# ------------------------------------------------------------------ the evaluation's stale check
+def test_stale_runs_for_the_whole_index_at_once():
+    complete = pd.DataFrame({"run_id": ["a", "b", "c", "d", "e", "f"], "sha256": ["1", "2", "3", "4", "5", "6"],
+                             "eval_start_s": [1.0] * 6, "eval_stop_s": [21.0] * 6})
+    have = pd.DataFrame({"run_id": ["a", "b", "c", "d", "e", "a"], "sha256": ["x", "2", "3", "4", "5", "1"],
+                         "metrics_version": [METRICS_VERSION, METRICS_VERSION, METRICS_VERSION - 1, METRICS_VERSION, METRICS_VERSION,
+                                             METRICS_VERSION],
+                         "eval_start_s": [1.0, 1.0, 1.0, 1.5, 1.0, 1.0], "eval_stop_s": [21.0] * 6,
+                         "mcap_bytes": [10, 20, 30, 40, 51, 10]})
+    sizes = np.array([10, 20, 30, 40, 50, 60])
+    # a: its last row counts (the same file); b: up to date; c: old version; d: other window; e: other size; f: no row
+    assert stale_runs(complete, have, sizes).tolist() == [False, False, True, True, True, True]
+    assert stale_runs(complete, have.drop(columns="mcap_bytes"), sizes).all()  # no recorded size: stale
+    assert stale_runs(complete, pd.DataFrame(), sizes).all()
+    assert stale_runs(complete.iloc[:0], have, sizes[:0]).tolist() == []
+
+
+def test_evaluation_in_threads_keeps_the_index_order(tmp_path):
+    cfg = load_config()
+    a = _archive(tmp_path / "a", cfg, samples=300)
+    ev = evaluate_archive(a)
+    assert ev.evaluated == a.index()["run_id"].tolist() and ev.skipped == [] and len(ev.rows) == 12
+    again = evaluate_archive(a)
+    assert again.evaluated == [] and again.up_to_date == ev.evaluated
+    pd.testing.assert_frame_equal(again.rows, ev.rows)
