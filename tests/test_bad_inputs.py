@@ -245,4 +245,5 @@ def test_hinf_synthesis_is_bounded_in_time(monkeypatch):
     with pytest.raises(DesignError, match=r"did not finish within 2 s.*w1_gain = 1e\+10"):
         hinf.design_hinf(cfg)
     assert time.monotonic() - t0 < 30
+    monkeypatch.setattr(hinf, "HINFSYN_TIMEOUT_S", 120.0)  # a loaded machine may need more than 2 s for the defaults
     assert hinf.design_hinf(load_config()).gamma > 0  # the defaults still synthesise through the same path
