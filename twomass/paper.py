@@ -7,7 +7,10 @@ builds its own from their ingredients and reports both side by side.
 
 from __future__ import annotations
 
-import control as ct
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the control toolbox takes 1.4 s to import: only where a printed system is built
+    import control as ct
 
 __all__ = [
     "PAPER_ANALYSIS",
@@ -21,26 +24,34 @@ __all__ = [
 PRINTED_TAU_N_S = 0.3844
 """The nominal delay as printed [s]."""
 
-_s = ct.tf("s")
+
+def _s() -> ct.TransferFunction:
+    """The Laplace variable ``s``."""
+    import control as ct
+
+    return ct.tf("s")
 
 
 def printed_g_yu() -> ct.TransferFunction:
     """Paper eq. (2): ``0.14583 (s + 1e4) / (s (s + 332.4)(s^2 + 1.027 s + 267.4))`` [m/V]."""
-    return 0.14583 * (_s + 1e4) / (_s * (_s + 332.4) * (_s**2 + 1.027 * _s + 267.4))
+    s = _s()
+    return 0.14583 * (s + 1e4) / (s * (s + 332.4) * (s**2 + 1.027 * s + 267.4))
 
 
 def printed_c_fo() -> ct.TransferFunction:
     """Paper eq. for ``C_FO`` [V/m]."""
-    num = 120.2 * (_s + 14.09) * (_s + 6.092) * (_s + 5.292) * (_s + 2) * (_s + 0.6667) * (_s**2 + 1.027 * _s + 267.4)
-    den = _s * (_s + 6) * (_s + 5.484) * (_s + 5.203) * (_s + 8.015) * (_s + 9) * (_s + 33.32)
+    s = _s()
+    num = 120.2 * (s + 14.09) * (s + 6.092) * (s + 5.292) * (s + 2) * (s + 0.6667) * (s**2 + 1.027 * s + 267.4)
+    den = s * (s + 6) * (s + 5.484) * (s + 5.203) * (s + 8.015) * (s + 9) * (s + 33.32)
     return num / den
 
 
 def printed_c_inf() -> tuple[ct.TransferFunction, ct.TransferFunction]:
     """Paper eqs. for ``C_inf,1`` (reference channel) and ``C_inf,2`` (measurement channel) [V/m]."""
-    den = _s * (_s + 507.2) * (_s + 72.68) * (_s**2 + 9.086 * _s + 63.62) * (_s**2 + 307.9 * _s + 1.36e5)
-    n1 = -0.030643 * (_s - 538.6) * (_s + 31.93) * (_s + 8.538) * (_s**2 - 32.18 * _s + 1.846e4) * (_s**2 - 314 * _s + 1.923e5)
-    n2 = -3.3043 * (_s - 3.893e4) * (_s - 1534) * (_s + 62.69) * (_s + 7.822) * (_s + 0.6413) * (_s**2 + 0.5762 * _s + 257.6)
+    s = _s()
+    den = s * (s + 507.2) * (s + 72.68) * (s**2 + 9.086 * s + 63.62) * (s**2 + 307.9 * s + 1.36e5)
+    n1 = -0.030643 * (s - 538.6) * (s + 31.93) * (s + 8.538) * (s**2 - 32.18 * s + 1.846e4) * (s**2 - 314 * s + 1.923e5)
+    n2 = -3.3043 * (s - 3.893e4) * (s - 1534) * (s + 62.69) * (s + 7.822) * (s + 0.6413) * (s**2 + 0.5762 * s + 257.6)
     return n1 / den, n2 / den
 
 

@@ -194,15 +194,28 @@ class Archive(Layout):
         ArchiveError
             If ``index/runs.parquet`` is unreadable, fails its checksums or has another schema.
         """
-        if not self.index_path.exists():
-            return INDEX_SCHEMA.empty_table()
-        t = self._read_index_file(self.index_path, "the run index")
-        if t.schema.equals(INDEX_SCHEMA, check_metadata=False):
-            return t  # no cast: Table.cast would load pyarrow.compute (45 ms per command)
         try:
-            return t.cast(INDEX_SCHEMA)  # an index of format 1 (its timestamps were strings)
-        except PARQUET_ERRORS as exc:
-            raise ArchiveError(f"the run index {self.index_path} has an unexpected schema ({reason(exc)}); {VERIFY_HINT}") from None
+            st = self.index_path.stat()
+        except FileNotFoundError:
+            return INDEX_SCHEMA.empty_table()
+        except OSError as exc:
+            raise ArchiveError(f"the run index {self.index_path} is unreadable ({reason(exc)}); {VERIFY_HINT}") from None
+        key = (st.st_ino, st.st_size, st.st_mtime_ns)
+        cached = getattr(self, "_index_cache", None)
+        if cached is not None and cached[0] == key:  # every write replaces the file (a new inode): unchanged
+            return cached[1]
+        return self._read_index_cached_miss(key)
+
+    def _read_index_cached_miss(self, key: tuple[int, int, int]) -> pa.Table:
+        """Read (and cast, for format 1) the index, and keep it for the next call while the file is unchanged."""
+        t = self._read_index_file(self.index_path, "the run index")
+        if not t.schema.equals(INDEX_SCHEMA, check_metadata=False):  # else no cast: it would load pyarrow.compute (45 ms)
+            try:
+                t = t.cast(INDEX_SCHEMA)  # an index of format 1 (its timestamps were strings)
+            except PARQUET_ERRORS as exc:
+                raise ArchiveError(f"the run index {self.index_path} has an unexpected schema ({reason(exc)}); {VERIFY_HINT}") from None
+        self._index_cache = (key, t)
+        return t
 
     def check_index(self) -> None:
         """Refuse to work on an archive whose run index is unreadable, or missing while runs exist.
