@@ -14,12 +14,12 @@ from typing import TYPE_CHECKING, Any
 import typer
 from typer.core import TyperCommand
 
-from ..config import Config, load_config
-
 if TYPE_CHECKING:
     from rich.console import Console
     from rich.progress import Progress
     from typer import _click as click
+
+    from ..config import Config
 
 __all__ = [
     "config",
@@ -99,6 +99,8 @@ state = _State()
 def config() -> Config:
     """The configuration of this invocation (defaults, then every ``--config`` file in order)."""
     if state._cfg is None:
+        from ..config import load_config  # imported here: `archive list` and the like never load the configuration (50 ms)
+
         state._cfg = load_config(state.config_paths)
     return state._cfg
 
