@@ -180,6 +180,8 @@ def _bad_args(tmp: Path, arch: Path) -> list[list[object]]:
         ["design", "--controller", "pid"],
         ["archive", "list", "--archive", tmp / "nothing-here"],
         ["archive", "list", "--archive", afile],
+        ["archive", "list", "--archive", tmp / ("a" * 300)],
+        ["run", "tracking", "--archive", tmp / ("a" * 300)],
         ["archive", "show", "../../etc/passwd", "--archive", arch],
         ["archive", "show", "20990101T000000000000Z-tracking-fo-d1.000-r1-000000", "--archive", arch],
         ["archive", "show", "", "--archive", arch],
@@ -247,3 +249,34 @@ def test_hinf_synthesis_is_bounded_in_time(monkeypatch):
     assert time.monotonic() - t0 < 30
     monkeypatch.setattr(hinf, "HINFSYN_TIMEOUT_S", 120.0)  # a loaded machine may need more than 2 s for the defaults
     assert hinf.design_hinf(load_config()).gamma > 0  # the defaults still synthesise through the same path
+
+
+@pytest.mark.slow  # three CLI processes that run and report (about 15 s); CI runs it
+def test_a_file_size_limit_is_one_line_and_loses_nothing(tmp_path):
+    """EFBIG (``ulimit -f``) while a run and a report write: exit 2 with one line, the archived run intact."""
+    import resource
+    import subprocess
+    import sys
+
+    arch = tmp_path / "A"
+    ok = run_twomass("run", "tracking", "--controller", "fo", "--delay", "1", "--reps", "1", "--archive", arch, timeout=300)
+    assert ok.returncode == 0, ok.stderr
+    before = _snapshot(arch)
+
+    def limit(nbytes: int):
+        return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+
+    # 1 MB: less than one run's MCAP; 30 kB: less than a report's figures
+    for args, nbytes in ((["run", "tracking", "--controller", "fo", "--delay", "0.9", "--reps", "1", "--archive", arch], 1_000_000),
+                         (["report", "--archive", arch, "--out", tmp_path / "rep"], 30_000)):
+        res = subprocess.run([sys.executable, "-m", "twomass", *map(str, args)], capture_output=True, text=True, timeout=300,
+                             preexec_fn=limit(nbytes), check=False)
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert res.returncode == 2 and lines[-1].startswith("error: ") and "File too large" in lines[-1], res.stderr
+        assert "Traceback" not in res.stderr and "internal error" not in res.stderr
+    after = _snapshot(arch)
+    assert {k: v for k, v in after.items() if k in before and not k.startswith("index/")} == {k: v for k, v in before.items() if not k.startswith("index/")}
+    from twomass.archive import open_archive
+
+    rep = open_archive(arch).verify(deep=True)
+    assert rep.ok and rep.checked == 1, rep.problems

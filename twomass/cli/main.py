@@ -9,6 +9,7 @@ command exits 143 (Ctrl-C: 130).
 
 from __future__ import annotations
 
+import errno
 import os
 import signal
 import sys
@@ -22,6 +23,12 @@ from .. import __version__
 from ..errors import Terminated, TwomassError
 from . import common
 from .common import state
+
+ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.ENAMETOOLONG, errno.EROFS, errno.EACCES, errno.EPERM,
+                                errno.EDQUOT, errno.ENOTDIR, errno.ELOOP, errno.EMFILE, errno.ENFILE})
+"""What the machine refuses (a full disk, a file-size limit, a name too long, a read-only file system, no
+permission): an error of the environment, exit 2 with its one line.  The archive's writes are atomic, so
+nothing archived is lost; a half-written run stays a temporary file that ``archive gc`` removes."""
 
 app = typer.Typer(
     add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
@@ -152,6 +159,10 @@ def _main(args: list[str]) -> int:
     except Exception as exc:
         if Terminated.signalled:  # the handler's Terminated was swallowed and turned into another error
             return _interrupted()
+        if isinstance(exc, OSError) and exc.errno in ENVIRONMENT_ERRNOS:  # the machine refused: no space, a name too long, ...
+            where = f": {exc.filename}" if exc.filename else ""
+            print(_printable(f"error: {exc.strerror or os.strerror(exc.errno or 0)}{where}"), file=sys.stderr)
+            return 2
         msg = _usage_message(exc)
         if msg is not None:
             print(_printable(f"error: {msg}"), file=sys.stderr)
