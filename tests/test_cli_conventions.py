@@ -386,3 +386,27 @@ def test_exports_are_0644_under_umask_077(exported):
     assert len(files) == 4
     assert all(_mode(f) == 0o644 for f in files), {f.name: oct(_mode(f)) for f in files}
     assert sorted(p.name for p in files[0].parent.iterdir()) == sorted(f.name for f in files)  # no temporary files left
+
+
+def test_a_command_imports_only_its_own_module_and_help_lists_every_command(work, runs):
+    """``archive list`` builds the app with its group only (start-up time); ``--help`` still shows all commands."""
+    code = (f"import sys; from twomass.cli.main import main; rc = main(['archive', 'list', '--json', '--archive', {str(work['archive'])!r}]); "
+            "print(rc, sorted(m for m in sys.modules if m.startswith('twomass.cli.') and m.endswith('_cmd')))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=_env())
+    assert r.stdout.splitlines()[-1] == "0 ['twomass.cli.archive_cmd']"
+    from twomass.cli.main import COMMANDS, command_name
+
+    assert command_name(["-c", "x.toml", "archive", "list"]) == "archive"
+    assert command_name(["--config", "run", "design"]) == "design"  # "run" is the value of --config here
+    assert command_name(["--help"]) is None and command_name(["archiv", "list"]) is None
+    h = twomass("--help", env=_env(COLUMNS="120"))
+    listed = [line.split()[0] for line in h.stdout.split("Commands:")[1].splitlines() if line.strip()]
+    assert listed == list(COMMANDS)
+
+
+def test_json_is_one_line_when_piped_and_indented_on_a_terminal(work, runs):
+    """Programs read the one-line form (its encoder is C: 1000 runs in ms); a person at a terminal gets it indented."""
+    piped = twomass("archive", "list", "--json", "--archive", work["archive"]).stdout
+    assert piped.count("\n") == 1 and json.loads(piped)["runs"] == runs
+    rc, out, _ = on_terminal("archive", "list", "--json", "--archive", work["archive"], cols=100)
+    assert rc == 0 and out.count("\n") > 3 * len(runs) and json.loads(out)["runs"] == runs

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -85,8 +86,9 @@ def list_runs(
     t = a.runs_table(protocol=protocol, controller=controller, delay_factor=delay, status=status, driver=driver)
     keys = ("run_id", "protocol", "controller", "delay_factor", "repetition", "seed", "driver", "status", "samples", "mcap")
     rows = [dict(zip(keys, vals, strict=True)) for vals in zip(*(t.column(k).to_pylist() for k in keys), strict=True)]
+    root = str(a.root)
     for r in rows:
-        r["mcap"] = str(a.root / r["mcap"])
+        r["mcap"] = os.path.join(root, r["mcap"])
     if as_json:
         emit_json({"runs": rows})
         return

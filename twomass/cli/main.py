@@ -30,14 +30,24 @@ ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.ENAMETOOLONG, e
 permission): an error of the environment, exit 2 with its one line.  The archive's writes are atomic, so
 nothing archived is lost; a half-written run stays a temporary file that ``archive gc`` removes."""
 
-app = typer.Typer(
-    add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    rich_markup_mode=None,
-    help="Experiment manager and data archive for the non-collocated two-mass oscillator "
-         "(FO loop shaping vs. 2DOF H-infinity with a dominant input delay).",
-)
+COMMANDS: dict[str, tuple[str, str | None]] = {
+    "design": ("design_cmd", None),
+    "run": ("run_cmd", None),
+    "campaign": ("run_cmd", None),
+    "bench": ("bench_cmd", None),
+    "evaluate": ("report_cmd", None),
+    "report": ("report_cmd", None),
+    "sweep": ("sweep_cmd", None),
+    "archive": ("archive_cmd", "List, show, verify, export, import and clean up archived runs."),
+    "identify": ("identify_cmd", "Identify k_u, the eigenfrequency, k_m; validate the model."),
+    "rig": ("rig_cmd", "The real-time target: its emulator and a connectivity check."),
+}
+"""Every command (or command group, with its help) and the module under ``twomass.cli`` that defines it, in
+the order ``twomass --help`` lists them.  A module with ``register(app)`` adds its commands to the app; a
+group's module has its own ``app``."""
+
+ROOT_OPTIONS_WITH_VALUE = frozenset({"--config", "-c"})
+"""The root options that take a value (skipped when looking for the command's name)."""
 
 
 def _version(value: bool) -> None:
@@ -47,7 +57,6 @@ def _version(value: bool) -> None:
         raise typer.Exit(0)
 
 
-@app.callback()
 def _root(
     config: list[Path] | None = typer.Option(None, "--config", "-c", metavar="FILE",
                                              help="TOML file overriding the defaults (repeatable; later files win)."),
@@ -60,30 +69,44 @@ def _root(
         common.config()
 
 
-def _register() -> None:
-    """Add every command and command group to ``app``."""
-    from . import (
-        archive_cmd,
-        bench_cmd,
-        design_cmd,
-        identify_cmd,
-        report_cmd,
-        rig_cmd,
-        run_cmd,
-        sweep_cmd,
+def command_name(args: list[str]) -> str | None:
+    """The command that ``args`` invoke (``archive`` for ``-c x.toml archive list``), or None (help, a typo)."""
+    it = iter(args)
+    for a in it:
+        if a in ROOT_OPTIONS_WITH_VALUE:
+            next(it, None)
+        elif not a.startswith("-"):
+            return a if a in COMMANDS else None
+    return None
+
+
+def build_app(names: list[str] | None = None) -> typer.Typer:
+    """The ``twomass`` app with the commands ``names`` (default: all of them).
+
+    A command's module is imported only when the command is in the app: ``archive list``
+    does not import the design, run or report commands (about 25 ms of start-up)."""
+    import importlib
+
+    app = typer.Typer(
+        add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
+        no_args_is_help=True,
+        pretty_exceptions_enable=False,
+        rich_markup_mode=None,
+        help="Experiment manager and data archive for the non-collocated two-mass oscillator "
+             "(FO loop shaping vs. 2DOF H-infinity with a dominant input delay).",
     )
-
-    design_cmd.register(app)
-    run_cmd.register(app)
-    bench_cmd.register(app)
-    report_cmd.register(app)
-    sweep_cmd.register(app)
-    app.add_typer(archive_cmd.app, name="archive", help="List, show, verify, export, import and clean up archived runs.")
-    app.add_typer(identify_cmd.app, name="identify", help="Identify k_u, the eigenfrequency, k_m; validate the model.")
-    app.add_typer(rig_cmd.app, name="rig", help="The real-time target: its emulator and a connectivity check.")
-
-
-_register()
+    app.callback()(_root)
+    done: set[str] = set()
+    for name, (module, group_help) in COMMANDS.items():
+        if (names is not None and name not in names) or (group_help is None and module in done):
+            continue
+        mod = importlib.import_module(f"{__package__}.{module}")
+        if group_help is None:
+            mod.register(app)
+        else:
+            app.add_typer(mod.app, name=name, help=group_help)
+        done.add(module)
+    return app
 
 
 def _usage_message(exc: BaseException) -> str | None:
@@ -144,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
 def _main(args: list[str]) -> int:
     """:func:`main` without the SIGTERM handler."""
     try:
+        name = None if os.environ.get("_TWOMASS_COMPLETE") else command_name(args)  # shell completion needs them all
+        app = build_app(None if name is None else [name])
         rv = app(args=args, prog_name="twomass", standalone_mode=False)
         code = int(rv) if isinstance(rv, int) else 0
         if code == 130:  # typer turns Ctrl-C (and Terminated, a KeyboardInterrupt) into a bare exit code
