@@ -188,3 +188,20 @@ def _no_bad_complete_runs_anywhere(tmp_path_factory: pytest.TempPathFactory):
     yield
     bad = _check_archives_under(tmp_path_factory.getbasetemp())
     assert not bad, "\n".join(bad)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _figure_store(tmp_path_factory: pytest.TempPathFactory):
+    """The session's figure store (``TWOMASS_CACHE_DIR``, inherited by every twomass process the tests start):
+    never the user's ``~/.cache``; shared by the session's reports as a user's reports share theirs.  Tests of
+    the store itself give themselves an empty one (:func:`empty_store`)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TWOMASS_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+        yield
+
+
+@pytest.fixture()
+def empty_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """An empty figure store for this test; returns its directory (``figures/`` under ``TWOMASS_CACHE_DIR``)."""
+    monkeypatch.setenv("TWOMASS_CACHE_DIR", str(tmp_path / "cache"))
+    return tmp_path / "cache" / "figures"

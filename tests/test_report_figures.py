@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -78,7 +82,7 @@ class _Fig:
         return paths
 
 
-def test_cache_skips_what_did_not_change_and_redraws_what_did(tmp_path):
+def test_cache_skips_what_did_not_change_and_redraws_what_did(tmp_path, empty_store, monkeypatch):
     figcache.forget()
     a, b = _Fig("a", "one"), _Fig("b", "two")
     first = produce([a.job(), b.job()], tmp_path, workers=1)
@@ -99,12 +103,18 @@ def test_cache_skips_what_did_not_change_and_redraws_what_did(tmp_path):
     (tmp_path / "a.pdf").write_text("edited by hand")  # a file that is not what was drawn is written again: from memory
     fourth = produce([a.job(), b.job()], tmp_path, workers=1)
     assert fourth.copied == ["a"] and fourth.reused == ["b"] and a.calls == 1 and (tmp_path / "a.pdf").read_text() == "one 1"
-    figcache.forget()  # a new process: drawn again
+    figcache.forget()  # a new process: restored from the store, not drawn
     (tmp_path / "a.png").unlink()
+    assert produce([a.job()], tmp_path, workers=1).restored == ["a"] and a.calls == 1
+    assert (tmp_path / "a.png").read_text() == "one 1"
+    figcache.forget()  # a new process without a store: drawn again
+    monkeypatch.setenv(figcache.STORE_ENV, "")
+    (tmp_path / "a.png").unlink()
+    assert figcache.store_dir() is None
     assert produce([a.job()], tmp_path, workers=1).rendered == ["a"] and a.calls == 2
 
 
-def test_cache_writes_from_memory_into_another_directory(tmp_path):
+def test_cache_writes_from_memory_into_another_directory(tmp_path, empty_store):
     figcache.forget()
     a = _Fig("a", "memory")
     produce([a.job()], tmp_path / "one", workers=1)
@@ -113,7 +123,61 @@ def test_cache_writes_from_memory_into_another_directory(tmp_path):
     assert (tmp_path / "two" / "a.png").read_bytes() == (tmp_path / "one" / "a.png").read_bytes()
     assert produce([a.job()], tmp_path / "two", workers=1).reused == ["a"]  # and recorded there
     figcache.forget()
-    assert produce([a.job()], tmp_path / "three", workers=1).rendered == ["a"] and a.calls == 2
+    assert produce([a.job()], tmp_path / "three", workers=1).restored == ["a"] and a.calls == 1  # the store
+    assert (tmp_path / "three" / "a.png").read_bytes() == (tmp_path / "one" / "a.png").read_bytes()
+    assert produce([a.job()], tmp_path / "four", workers=1).copied == ["a"]  # restored once, then in memory again
+
+
+def test_the_store_is_used_only_where_every_file_is_as_recorded(tmp_path, empty_store):
+    """An entry with a changed, missing or extra-named file, a foreign format or another key is drawn anew
+    (and replaced); a store that cannot be written only means drawing again."""
+    a = _Fig("a", "stored")
+    key = a.job().key
+    figcache.forget()
+    produce([a.job()], tmp_path / "one", workers=1)
+    entry = empty_store / key
+    assert sorted(p.name for p in entry.iterdir()) == ["a.pdf", "a.png", "entry.json"]
+    assert json.loads((entry / "entry.json").read_text())["key"] == key
+    spoil = [lambda: (entry / "a.pdf").write_text("one 1 but edited"),
+             lambda: os.remove(entry / "a.png"),
+             lambda: (entry / "entry.json").write_text("{not json"),
+             lambda: (entry / "entry.json").write_text(json.dumps({"format": 99, "key": key, "files": []})),
+             lambda: (entry / "entry.json").write_text(json.dumps(
+                 {"format": figcache.STORE_FORMAT, "key": key, "files": [["../a.png", "x"]]}))]
+    for i, damage in enumerate(spoil):
+        damage()
+        figcache.forget()
+        done = produce([a.job()], tmp_path / f"d{i}", workers=1)
+        assert done.rendered == ["a"] and done.restored == [], i
+        assert a.calls == i + 2 and (tmp_path / f"d{i}" / "a.pdf").read_text() == f"stored {i + 2}"
+        figcache.forget()  # the entry was replaced by what was just drawn: good again
+        assert produce([a.job()], tmp_path / f"r{i}", workers=1).restored == ["a"], i
+    figcache.forget()
+    shutil.rmtree(empty_store)
+    empty_store.parent.mkdir(parents=True, exist_ok=True)
+    empty_store.write_text("a file where the store's directory should be")  # cannot be written
+    b = _Fig("b", "nowhere")
+    assert produce([b.job()], tmp_path / "b", workers=1).rendered == ["b"]
+    figcache.forget()
+    assert produce([b.job()], tmp_path / "b2", workers=1).rendered == ["b"] and b.calls == 2
+
+
+def test_the_store_keeps_the_most_recently_used_entries_within_its_size(tmp_path, empty_store):
+    figs = [_Fig(s, s * 1000) for s in "abcd"]
+    figcache.forget()
+    for f in figs:
+        produce([f.job()], tmp_path / f.stem, workers=1)
+    entries = {f.stem: empty_store / f.job().key for f in figs}
+    size = sum(p.stat().st_size for p in entries["a"].iterdir())
+    for i, f in enumerate(figs):  # distinct mtimes; "a" is then used again: the most recent
+        os.utime(entries[f.stem], (1e9 + i, 1e9 + i))
+    figcache.forget()
+    assert produce([figs[0].job()], tmp_path / "again", workers=1).restored == ["a"]
+    stale = empty_store / ".tmp-deadbeef-1"
+    stale.mkdir()
+    os.utime(stale, (1e9, 1e9))
+    figcache._prune(empty_store, max_bytes=int(2.5 * size))
+    assert sorted(p.name for p in empty_store.iterdir()) == sorted(entries[s].name for s in ("a", "d"))  # b, c oldest
 
 
 def test_a_figure_that_could_not_draw_everything_is_not_kept(tmp_path):
@@ -164,7 +228,7 @@ def _add_runs(a, cfg, delays, samples: int = 400) -> None:
 
 
 @pytest.mark.slow  # draws the six figures twice (measured >= 5 s on 2 cores); CI runs it
-def test_report_redraws_only_the_figures_whose_runs_changed(tmp_path):
+def test_report_redraws_only_the_figures_whose_runs_changed(tmp_path, empty_store):
     cfg = load_config(overrides={"protocol": {"repetitions": 1}})
     a = _archive(tmp_path / "a", cfg, delays=(0.9, 1.0))
     out = tmp_path / "rep"
@@ -191,7 +255,30 @@ def test_report_redraws_only_the_figures_whose_runs_changed(tmp_path):
     assert all(r in shown for r in new if "tracking" in r)
 
 
-def test_report_figures_of_an_unreadable_run_are_not_kept(tmp_path):
+@pytest.mark.slow  # draws the six figures once, then a report process (measured ~5 s on 2 cores); CI runs it
+def test_a_report_into_a_new_directory_restores_every_figure_without_the_control_toolbox(tmp_path, empty_store):
+    """What made a cold report over 1000 runs take 4.5 s: the design figures were drawn again (importing
+    python-control, designing both controllers).  With the store they are restored, byte for byte."""
+    cfg = load_config(overrides={"protocol": {"repetitions": 1}})
+    a = _archive(tmp_path / "a", cfg, delays=(0.9, 1.0))
+    figcache.forget()
+    first = build_report(cfg, a, tmp_path / "one", workers=2)
+    assert sorted(first.figures.rendered) == sorted(DESIGN_FIGURES + TIME_FIGURES)
+    cfg_file = tmp_path / "cfg.toml"
+    cfg_file.write_text(cfg.to_toml())
+    code = ("import sys, json; from twomass.cli.main import main; "
+            f"rc = main(['--config', {str(cfg_file)!r}, 'report', '--archive', {str(a.root)!r}, '--out', {str(tmp_path / 'two')!r}]); "
+            "print(json.dumps([rc, sorted(m for m in ('control', 'scipy.signal', 'slycot') if m in sys.modules)]))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert json.loads(r.stdout.splitlines()[-1]) == [0, []]
+    for p in first.files:
+        if p.endswith((".png", ".pdf")):
+            assert (tmp_path / "two" / Path(p).name).read_bytes() == Path(p).read_bytes(), p
+    manifest = json.loads((tmp_path / "two" / MANIFEST).read_text())["figures"]
+    assert sorted(manifest) == sorted(DESIGN_FIGURES + TIME_FIGURES)
+
+
+def test_report_figures_of_an_unreadable_run_are_not_kept(tmp_path, empty_store):
     from twomass.report.build import _run_figures
 
     cfg = load_config(overrides={"protocol": {"repetitions": 1, "delay_factors": [1.0]}})

@@ -7,14 +7,22 @@
 * the 36-run campaign as a cold ``twomass campaign`` process (runs, evaluation and
   report; ``campaign_cold_s``) and the stored bytes per sample of its runs, MCAP and
   parquet together (``bytes_per_sample``); the same campaign in this process;
-* ``archive list`` and ``report`` over an archive of 1000 runs;
+* ``archive list`` and ``report`` over an archive of 1000 runs, in this process and as
+  ``twomass`` processes: ``report_1000_cli_s`` into a new directory with the figure store
+  holding this configuration's figures (a user's second report), ``report_1000_cold_s`` with an
+  empty store (the first report ever drawn of a configuration);
 * peak memory.
+
+The bench keeps its own figure store (``TWOMASS_CACHE_DIR`` in its temporary directory): it
+neither reads nor fills the user's.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
+import os
 import resource
 import shutil
 import subprocess
@@ -198,14 +206,51 @@ def _bytes_per_sample(archive, run_ids: Sequence[str] | None = None) -> float | 
     return size / n if n else None
 
 
+def _cli_s(args: Sequence[str], repeat: int = 1, cache_dir: Path | None = None) -> float | None:
+    """Best wall time of ``repeat`` ``twomass ARGS`` processes [s] (stdout discarded); None if one failed.
+    ``cache_dir``: their ``TWOMASS_CACHE_DIR`` (default: this process's)."""
+    from .report.figcache import STORE_ENV
+
+    env = dict(os.environ) if cache_dir is None else {**os.environ, STORE_ENV: str(cache_dir)}
+    best = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "twomass", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                           env=env, check=False)
+        wall = time.perf_counter() - t0
+        if r.returncode != 0:
+            return None
+        best = wall if best is None else min(best, wall)
+    return best
+
+
+@contextlib.contextmanager
+def _own_store(root: Path):
+    """The bench's figure store under ``root`` for the duration (this process and the processes it starts)."""
+    from .report.figcache import STORE_ENV
+
+    old = os.environ.get(STORE_ENV)
+    os.environ[STORE_ENV] = str(root / "cache")
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(STORE_ENV, None)
+        else:
+            os.environ[STORE_ENV] = old
+
+
 def _campaign_cold(cfg: Config, root: Path) -> dict:
     """``twomass campaign`` as a new process (imports, designs, 36 runs on 2 workers, evaluation, report)
     with this configuration: its wall time and the stored bytes per sample of its runs."""
     cfg_file = root.with_suffix(".toml")
     cfg_file.write_text(cfg.to_toml())
     t0 = time.perf_counter()
+    from .report.figcache import STORE_ENV
+
+    env = {**os.environ, STORE_ENV: str(root.with_name(root.name + "-cache"))}  # cold: an empty figure store
     r = subprocess.run([sys.executable, "-m", "twomass", "--config", str(cfg_file), "campaign", "--archive", str(root), "--json"],
-                       capture_output=True, check=False)
+                       capture_output=True, check=False, env=env)
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         return {"campaign_cold_error": r.stderr.decode(errors="replace").strip().splitlines()[-1:]}
@@ -246,7 +291,7 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
     out["kernel_vs_c"] = out["kernel_ns_per_step"] / c_ns if c_ns else None
     out["c_reference_max_abs_diff_y_m"] = c_diff
     out["steps_per_run"] = plan.n_samples
-    with tempfile.TemporaryDirectory(prefix="twomass-bench-") as td:
+    with tempfile.TemporaryDirectory(prefix="twomass-bench-") as td, _own_store(Path(td)):
         root = Path(td)
         say("one run")
         a = open_archive(root / "one", create=True)
@@ -283,13 +328,17 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
             out["fill_1000_runs_s"] = _many_runs(root / "many", 1000)
             big = open_archive(root / "many")
             out["list_1000_s"] = _best(big.runs, 3)
-            t0 = time.perf_counter()
-            r = subprocess.run([sys.executable, "-m", "twomass", "archive", "list", "--archive", str(big.root), "--json"],
-                               capture_output=True, check=False)
-            out["list_1000_cli_s"] = time.perf_counter() - t0 if r.returncode == 0 else None
+            out["list_1000_cli_s"] = _cli_s(["archive", "list", "--archive", str(big.root), "--json"], repeat=3)
             t0 = time.perf_counter()
             build_report(cfg, big, root / "many-report", any_config=True)
             out["report_1000_s"] = time.perf_counter() - t0
+            cfg_file = root / "bench.toml"
+            cfg_file.write_text(cfg.to_toml())
+            report = ["--config", str(cfg_file), "report", "--archive", str(big.root), "--any-config", "--json"]
+            out["report_1000_cli_s"] = min((t for t in (_cli_s([*report, "--out", str(root / f"many-report-{i}")])
+                                                       for i in range(3)) if t is not None), default=None)
+            out["report_1000_cold_s"] = _cli_s([*report, "--out", str(root / "many-report-cold")],
+                                               cache_dir=root / "cache-empty")
         else:
             out["campaign_s"] = None
     say("live view")

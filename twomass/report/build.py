@@ -412,8 +412,9 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
     the figures and ``index.md`` / ``index.html`` into ``out_dir`` (default ``<archive>/report``).
 
     A figure is drawn only when what it shows changed since the last report into ``out_dir``
-    (its runs and their files, the configuration, the drawing code; see :mod:`twomass.report.figcache`),
-    in up to ``workers`` processes (default: up to 2); ``Report.figures`` says which were drawn now.
+    (its runs and their files, the configuration, the drawing code; see :mod:`twomass.report.figcache`)
+    and the figure store does not hold it from another report, in up to ``workers`` processes (default:
+    up to 2); ``Report.figures`` says which were drawn, reused, copied or restored now.
 
     ``compare_archive``: a second archive (path or :class:`Archive`) whose table is put beside this one.
     Its runs follow the same rules (``cfg``'s digest, ``any_config``) with the driver source "auto"

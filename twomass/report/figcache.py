@@ -18,8 +18,20 @@ move.
 2. else, if this process drew the same key before (another report directory,
    e.g. the campaign's report and then another), its files are written from
    memory (*copied*; at most :data:`MEMORY_ENTRIES` keys are held);
-3. the rest is drawn (*rendered*), in up to ``workers`` forked processes when
+3. else, if the user's figure store (:func:`store_dir`) holds the key, with
+   every file as its entry recorded, its files are written from there
+   (*restored*): a report into a new directory, in a new process, does not draw
+   the design figures of a configuration drawn before (3-4 s with the import of
+   the control toolbox);
+4. the rest is drawn (*rendered*), in up to ``workers`` forked processes when
    there are several: drawing is CPU-bound Python, a second core halves it.
+   What is drawn is put into the store, which keeps the most recently used
+   entries up to :data:`STORE_MAX_BYTES`.
+
+The store is a cache, never a source of truth: an entry is written into a
+temporary directory and renamed whole, read back only when every file's sha256
+matches its entry (else it is drawn anew), and a store that cannot be written
+(read-only home, a full disk) only means the figure is drawn the next time.
 
 A job whose ``prepare`` (run in this process before drawing, e.g. to read
 samples) finds that it cannot draw everything its key promises sets
@@ -32,6 +44,10 @@ import hashlib
 import json
 import multiprocessing
 import os
+import re
+import shutil
+import tempfile
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -44,7 +60,8 @@ from typing import Any
 from .. import __version__
 from ..files import atomic_write_bytes
 
-__all__ = ["MANIFEST", "MEMORY_ENTRIES", "FigureJob", "Produced", "code_digest", "figure_key", "forget", "produce"]
+__all__ = ["MANIFEST", "MEMORY_ENTRIES", "STORE_ENV", "STORE_MAX_BYTES", "FigureJob", "Produced", "code_digest", "figure_key",
+           "forget", "produce", "store_dir"]
 
 MANIFEST = ".figures.json"
 """The file, in the report directory, that records each figure's key and the sha256 of its files."""
@@ -52,6 +69,15 @@ MANIFEST_FORMAT = 1
 """Version of the manifest's layout; a manifest of another version is ignored (everything is drawn anew)."""
 MEMORY_ENTRIES = 24
 """Figures (keys) whose files this process keeps in memory to write them again elsewhere (about 0.1-1 MB each)."""
+STORE_ENV = "TWOMASS_CACHE_DIR"
+"""Environment variable: the directory of twomass's cache (figures under ``figures/``); set but empty, no store."""
+STORE_MAX_BYTES = 64 * 2**20
+"""Size the figure store is pruned to (least recently used entries first): about 300 figures of 0.2 MB."""
+STORE_FORMAT = 1
+"""Version of a store entry's ``entry.json``; an entry of another version is not used."""
+_ENTRY = "entry.json"
+_KEY = re.compile(r"[0-9a-f]{64}")
+_TMP_MAX_AGE_S = 3600.0  # a temporary entry older than this was left by a writer that died: pruned
 
 _ROOT = Path(__file__).resolve().parents[1]  # the twomass package
 _MEMORY: OrderedDict[str, dict[str, bytes]] = OrderedDict()
@@ -88,12 +114,14 @@ class FigureJob:
 
 @dataclass
 class Produced:
-    """What :func:`produce` did: the files of all jobs (in job order) and the stems rendered, reused and copied."""
+    """What :func:`produce` did: the files of all jobs (in job order) and the stems rendered, reused, copied
+    (from this process's memory) and restored (from the figure store)."""
 
     files: list[Path] = field(default_factory=list)
     rendered: list[str] = field(default_factory=list)
     reused: list[str] = field(default_factory=list)
     copied: list[str] = field(default_factory=list)
+    restored: list[str] = field(default_factory=list)
 
 
 @cache
@@ -203,9 +231,8 @@ def _files_entry(data: Mapping[str, bytes]) -> list[list[str]]:
     return [[name, hashlib.sha256(b).hexdigest()] for name, b in data.items()]
 
 
-def _remember(key: str, paths: Sequence[Path]) -> list[list[str]]:
-    """Keep the files' bytes under ``key``; returns their manifest entry (see :func:`_files_entry`)."""
-    data = {p.name: p.read_bytes() for p in paths}
+def _remember(key: str, data: dict[str, bytes]) -> list[list[str]]:
+    """Keep ``data`` (file name -> bytes) under ``key``; returns its manifest entry (see :func:`_files_entry`)."""
     _MEMORY[key] = data
     _MEMORY.move_to_end(key)
     while len(_MEMORY) > MEMORY_ENTRIES:
@@ -214,8 +241,102 @@ def _remember(key: str, paths: Sequence[Path]) -> list[list[str]]:
 
 
 def forget() -> None:
-    """Drop the figures held in memory (the next report draws or reuses from its directory only)."""
+    """Drop the figures held in memory (the next report reuses them from its directory or the store, or draws them)."""
     _MEMORY.clear()
+
+
+def store_dir() -> Path | None:
+    """The figure store shared by all reports of this user: ``$TWOMASS_CACHE_DIR/figures``, else
+    ``$XDG_CACHE_HOME/twomass/figures``, else ``~/.cache/twomass/figures``; None when ``TWOMASS_CACHE_DIR``
+    is set but empty (no store) or there is no home directory."""
+    env = os.environ.get(STORE_ENV)
+    if env is not None:
+        return Path(env) / "figures" if env.strip() else None
+    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
+    if xdg and os.path.isabs(xdg):
+        return Path(xdg) / "twomass" / "figures"
+    try:
+        return Path.home() / ".cache" / "twomass" / "figures"
+    except RuntimeError:  # no home directory
+        return None
+
+
+def _stored(key: str) -> dict[str, bytes] | None:
+    """The files of ``key`` from the store, if its entry is there, of this format and every file as recorded."""
+    store = store_dir()
+    if store is None or not _KEY.fullmatch(key):
+        return None
+    entry = store / key
+    try:
+        doc = json.loads((entry / _ENTRY).read_bytes())
+        if not (isinstance(doc, dict) and doc.get("format") == STORE_FORMAT and doc.get("key") == key):
+            return None
+        data: dict[str, bytes] = {}
+        for name, sha in doc["files"]:
+            if not isinstance(name, str) or os.path.basename(name) != name or name in ("", ".", "..", _ENTRY):
+                return None
+            b = (entry / name).read_bytes()
+            if hashlib.sha256(b).hexdigest() != sha:
+                return None
+            data[name] = b
+        os.utime(entry)  # most recently used: pruned last
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+    return data or None
+
+
+def _store(key: str, data: Mapping[str, bytes]) -> None:
+    """Put the files of ``key`` into the store (whole or not at all), then prune it; a store that cannot be
+    written is left as it is."""
+    store = store_dir()
+    if store is None or not _KEY.fullmatch(key) or not data:
+        return
+    tmp: Path | None = None
+    try:
+        store.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{key[:12]}-", dir=store))
+        for name, b in data.items():
+            (tmp / name).write_bytes(b)
+        doc = {"format": STORE_FORMAT, "key": key, "files": _files_entry(data)}
+        (tmp / _ENTRY).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+        final = store / key
+        if final.exists():  # an entry that did not verify (or a twin written meanwhile): replaced
+            shutil.rmtree(final, ignore_errors=True)
+        os.rename(tmp, final)  # a reader sees the whole entry or none
+        tmp = None
+    except OSError:
+        return
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    _prune(store)
+
+
+def _prune(store: Path, max_bytes: int = STORE_MAX_BYTES) -> None:
+    """Remove the least recently used entries until the store holds at most ``max_bytes``, and temporary
+    entries left by writers that died."""
+    now = time.time()
+    entries: list[tuple[float, int, Path]] = []
+    try:
+        with os.scandir(store) as it:
+            for d in it:
+                if not d.is_dir(follow_symlinks=False):
+                    continue
+                st = d.stat(follow_symlinks=False)
+                if d.name.startswith(".tmp-"):
+                    if now - st.st_mtime > _TMP_MAX_AGE_S:
+                        shutil.rmtree(d.path, ignore_errors=True)
+                    continue
+                size = sum(f.stat(follow_symlinks=False).st_size for f in os.scandir(d.path))
+                entries.append((st.st_mtime, size, Path(d.path)))
+    except OSError:
+        return
+    total = sum(size for _, size, _ in entries)
+    for _, size, path in sorted(entries, key=lambda e: e[0]):
+        if total <= max_bytes:
+            break
+        shutil.rmtree(path, ignore_errors=True)
+        total -= size
 
 
 def _render_pending(i: int, out_dir: str) -> list[Path]:
@@ -285,6 +406,10 @@ def produce(jobs: Sequence[FigureJob], out_dir: Path, workers: int | None = None
             files[job.stem] = [atomic_write_bytes(out_dir / name, b) for name, b in data.items()]
             manifest[job.stem] = {"key": job.key, "files": _files_entry(data)}
             done.copied.append(job.stem)
+        elif (stored := _stored(job.key)) is not None:
+            files[job.stem] = [atomic_write_bytes(out_dir / name, b) for name, b in stored.items()]
+            manifest[job.stem] = {"key": job.key, "files": _remember(job.key, stored)}
+            done.restored.append(job.stem)
         else:
             todo.append(job)
     for job in todo:
@@ -296,10 +421,12 @@ def produce(jobs: Sequence[FigureJob], out_dir: Path, workers: int | None = None
             files[job.stem] = paths
             done.rendered.append(job.stem)
             if job.cacheable:
-                manifest[job.stem] = {"key": job.key, "files": _remember(job.key, paths)}
+                data = {p.name: p.read_bytes() for p in paths}
+                manifest[job.stem] = {"key": job.key, "files": _remember(job.key, data)}
+                _store(job.key, data)
             else:
                 manifest.pop(job.stem, None)
-    if todo or done.copied:
+    if todo or done.copied or done.restored:
         doc = {"format": MANIFEST_FORMAT, "figures": manifest}
         atomic_write_bytes(out_dir / MANIFEST, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
     done.files = [p for job in jobs for p in files[job.stem]]
