@@ -207,6 +207,49 @@ def test_lanes_reproduce_the_sim_driver(short_cfg, fo):
     assert watchdogs >= 1  # the watchdog path was exercised
 
 
+def test_a_diverging_lane_ends_diverged_and_leaves_the_healthy_lanes_bit_for_bit(short_cfg, fo):
+    """A lane whose numerics blow up ends at the sample where its command or measurement is not finite, as
+    SimSession's run does (kernel STATUS_NONFINITE, reason "diverged: ..."), with no metrics and the verdict
+    "diverged"; the healthy lanes of the same batch are those of a batch without it, bit for bit."""
+    from twomass.sweep.spec import VerdictCriterion
+    from twomass.sweep.verdict import classify
+
+    cfg = short_cfg[0]
+    base = twin_from_config(cfg)
+    tiny_mass = dataclasses.replace(base, plant=dataclasses.replace(base.plant, m=1e-300))  # what validation refuses, built directly
+    friction = dataclasses.replace(base, sim=dataclasses.replace(base.sim, static_friction_N=0.4, coulomb_friction_N=0.3))
+    plan = tracking_plan(cfg, fo, 1.0, 1, 21)
+    n = plan.n_samples
+    k_bad = 20_000  # inside the evaluation window
+    d_nan = np.array(plan.d_V, dtype=float)
+    d_nan[k_bad:] = np.nan  # a disturbance that went NaN: y is NaN from k_bad + 1 on, then the command
+    twins = [base, tiny_mass, friction, base, base]
+    seeds = [21, 22, 23, 24, 25]
+    dists = [plan.d_V, plan.d_V, plan.d_V, d_nan, plan.d_V]
+    w = 5000
+    windows = (n - 2 * w, n - w, n)
+    st = run_lanes(plan, twins, seeds, windows, disturbances=dists)
+    healthy = [0, 2, 4]
+    ref = run_lanes(plan, [twins[b] for b in healthy], [seeds[b] for b in healthy], windows, disturbances=[dists[b] for b in healthy])
+    _stable, verdict = classify(st, VerdictCriterion(window_s=w * plan.Ts_s), True)
+
+    for b, k_end in ((1, 2), (3, k_bad + 2)):  # as SimSession: the first non-finite sample is recorded, nothing after it
+        s = SimSession(dataclasses.replace(plan, seed=seeds[b], d_V=dists[b]), twins[b])
+        s.step(n)
+        assert str(s.status) == "aborted" and s.reason.startswith("diverged: non-finite") and s.k == k_end, s.reason
+        assert st.samples[b] == k_end and st.diverged[b] and not st.watchdog[b]
+        assert np.isnan([st.e_rms_mm[b], st.e_max_mm[b], st.u_max_V[b], st.sigma_last_mm[b], st.limit_fraction[b]]).all()
+        assert verdict[b] == "diverged"
+    for j, b in enumerate(healthy):
+        assert not st.diverged[b] and not st.watchdog[b] and st.samples[b] == n and verdict[b] == "stable"
+        for name in ("samples", "e_rms_mm", "e_max_mm", "u_max_V", "n_eval", "sigma_prev_mm", "sigma_last_mm", "limit_fraction"):
+            assert getattr(st, name)[b] == getattr(ref, name)[j], name  # bit for bit
+        s = SimSession(dataclasses.replace(plan, seed=seeds[b]), twins[b])
+        s.step(n)
+        m = run_metrics(np.arange(s.k) * plan.Ts_s, plan.r_m[:s.k], s.y[:s.k], s.u[:s.k], plan.eval_start_s, plan.eval_stop_s)
+        assert str(s.status) == "complete" and st.e_max_mm[b] == m.e_max_mm and st.u_max_V[b] == m.u_max_V
+
+
 # ----------------------------------------------------------------------------- verdict and store
 
 def test_verdict_rules():
@@ -215,7 +258,8 @@ def test_verdict_rules():
     from twomass.sweep.verdict import classify
 
     def stats(**kw):
-        base = {"samples": np.array([10]), "watchdog": np.array([False]), "e_rms_mm": np.array([1.0]), "e_max_mm": np.array([1.0]),
+        base = {"samples": np.array([10]), "watchdog": np.array([False]), "diverged": np.array([False]), "e_rms_mm": np.array([1.0]),
+                "e_max_mm": np.array([1.0]),
                 "u_max_V": np.array([5.0]), "n_eval": np.array([10]), "sigma_prev_mm": np.array([1.0]),
                 "sigma_last_mm": np.array([0.5]), "limit_fraction": np.array([0.0])}
         base.update({k: np.array([v]) for k, v in kw.items()})
@@ -228,6 +272,8 @@ def test_verdict_rules():
     assert classify(stats(sigma_prev_mm=0.003, sigma_last_mm=0.003), c, True)[1][0] == "stable"  # at the noise floor
     assert classify(stats(limit_fraction=0.02), c, False)[1][0] == "saturated"
     assert classify(stats(watchdog=True, limit_fraction=0.5), c, True)[1][0] == "watchdog"
+    stable, verdict = classify(stats(diverged=True, e_rms_mm=np.nan, sigma_last_mm=np.nan, limit_fraction=np.nan), c, True)
+    assert verdict.tolist() == ["diverged"] and stable.tolist() == [False]
 
 
 def test_store_refuses_another_spec_and_keeps_each_key_once(tmp_path, short_cfg):

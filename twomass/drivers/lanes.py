@@ -13,6 +13,12 @@ and the same noise stream (:func:`~twomass.drivers.sim.noise_generator`): a lane
 reproduces :class:`~twomass.drivers.sim.SimSession` bit for bit
 (``tests/test_sweep.py`` checks it).
 
+A lane ends like :class:`~twomass.drivers.sim.SimSession`'s run: at its last sample, at the sample whose
+measurement trips the stroke watchdog, or at the sample whose command (before the limits) or measurement is
+not finite (the kernel's ``STATUS_NONFINITE``: the loop *diverged*, the clamp would let a NaN through; that
+sample is recorded, its command never applied).  A diverged lane has no metrics (NaN): the run it stands for
+ends ``aborted`` with a reason starting ``"diverged:"``, and its last recorded sample is not finite.
+
 What is accumulated per lane (over the samples recorded until the run ends,
 the watchdog sample included, as the engine's metrics see them):
 
@@ -51,14 +57,15 @@ _NS = 11  # accumulators per lane, see LaneStats
 
 
 @njit(cache=True, nogil=True)
-def step_lanes(k0, k1, alive, kend, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc,
+def step_lanes(k0, k1, alive, kend, diverged, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc,
                r, uff, dch, zch, gp, lp, st):  # pragma: no cover - compiled
     """Advance all lanes over samples ``k0 .. k1-1``; returns the number of lanes still alive.
 
     Parameters (arrays are modified in place; ``b`` is the lane)
     ----------
-    alive : (B,) bool, False once the lane's stroke watchdog fired
-    kend : (B,) int, samples recorded by a lane whose watchdog fired
+    alive : (B,) bool, False once the lane's stroke watchdog fired or it diverged
+    kend : (B,) int, samples recorded by a lane whose watchdog fired or that diverged
+    diverged : (B,) bool, set when the lane's raw command or measurement was not finite (it ended there)
     xp : (4, B) plant states; xc : (nc, B) controller states; dbuf : (nd+1, B) delay rings
     Ap : (4, 4, B), Bp, Ep : (4, B) ZOH discretisation of each lane's twin
     Ac, Bc, Cc, Dc : the plan's discrete controller (shared)
@@ -110,6 +117,7 @@ def step_lanes(k0, k1, alive, kend, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc
     x1r = np.empty(B)
     ueff = np.empty(B)
     ff = np.zeros(B)
+    bad = np.zeros(B, dtype=np.bool_)
     x = np.empty((4, B))
     n_alive = 0
     for b in range(B):
@@ -153,6 +161,7 @@ def step_lanes(k0, k1, alive, kend, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc
             v = u_bias + u_gain * (u[b] + ufk)
             if jit_amp != 0.0:
                 v = v + jk
+            bad[b] = not np.isfinite(v + y[b])  # as step_block: the sum is finite iff both are (|u|, |y| << 1e308)
             u[b] = u_lo if v < u_lo else (u_hi if v > u_hi else v)
         # --- what the run records at sample k, then the stroke watchdog (branch-free per lane: selects)
         if e_lo <= k < e_hi:
@@ -182,9 +191,10 @@ def step_lanes(k0, k1, alive, kend, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc
                 st[9, b] += 1.0 if a else 0.0
                 st[10, b] += 1.0 if (a and at) else 0.0
         for b in range(B):
-            if alive[b] and (y[b] < y_lo or y[b] > y_hi):
+            if alive[b] and (bad[b] or y[b] < y_lo or y[b] > y_hi):  # diverged first: an infinite y is no watchdog trip
                 alive[b] = False
                 kend[b] = k + 1
+                diverged[b] = bad[b]
                 n_alive -= 1
         # --- input delay (to the sample) and the disturbance at the plant input
         w = k % L
@@ -240,9 +250,14 @@ class LaneStats:
     Attributes
     ----------
     samples : int array
-        Samples recorded: the plan's length, or up to and including the sample at which the watchdog fired.
+        Samples recorded: the plan's length, or up to and including the sample at which the watchdog fired or
+        the lane diverged.
     watchdog : bool array
         The stroke watchdog ended the run.
+    diverged : bool array
+        The run diverged: its command (before the limits) or measurement became NaN or infinite, which ended it
+        (as ``STATUS_NONFINITE`` ends :class:`~twomass.drivers.sim.SimSession`'s run, ``aborted``, reason ``"diverged: ..."``).
+        Its metrics and window statistics below are NaN.
     e_rms_mm, e_max_mm, u_max_V : float arrays
         The run's metrics over the evaluation window (as :func:`twomass.evaluate.metrics.run_metrics`).
     n_eval : int array
@@ -255,6 +270,7 @@ class LaneStats:
 
     samples: np.ndarray
     watchdog: np.ndarray
+    diverged: np.ndarray
     e_rms_mm: np.ndarray
     e_max_mm: np.ndarray
     u_max_V: np.ndarray
@@ -333,6 +349,7 @@ def run_lanes(plan: ExperimentPlan, twins: Sequence[Twin], seeds: Sequence[int],
     dbuf = np.full((nd + 1, B), plan.u_hold_V)
     alive = np.ones(B, dtype=np.bool_)
     kend = np.full(B, n, dtype=np.int64)
+    diverged = np.zeros(B, dtype=np.bool_)
     st = np.zeros((_NS, B))
     rngs = [noise_generator(s) if sd > 0 else None for s, sd in zip(seeds, std, strict=True)]
     CH = min(CHUNK_SAMPLES, max(n, 1))
@@ -354,21 +371,23 @@ def run_lanes(plan: ExperimentPlan, twins: Sequence[Twin], seeds: Sequence[int],
             dch[:m] = drow[:, :m].T
         if shared_d:
             dch[:m] = plan.d_V[k0:k1, None]
-        if step_lanes(k0, k1, alive, kend, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc,
+        if step_lanes(k0, k1, alive, kend, diverged, xp, xc, dbuf, nd, Ap, Bp, Ep, Ac, Bc, Cc, Dc,
                       plan.r_m, plan.u_ff_V, dch, zch, gp, lp, st) == 0:
             break
     n_eval = st[3].astype(np.int64)
+    ok = ~diverged  # a diverged lane's accumulators hold its non-finite last sample (or ignored it, in a max): no metrics
     with np.errstate(invalid="ignore", divide="ignore"):
-        e_rms = np.where(n_eval > 0, np.sqrt(st[0] / np.maximum(n_eval, 1)) * 1e3, np.nan)
-        lim = np.where(st[9] > 0, st[10] / np.maximum(st[9], 1.0), np.nan)
+        e_rms = np.where(ok & (n_eval > 0), np.sqrt(st[0] / np.maximum(n_eval, 1)) * 1e3, np.nan)
+        lim = np.where(ok & (st[9] > 0), st[10] / np.maximum(st[9], 1.0), np.nan)
     return LaneStats(
         samples=kend.copy(),
-        watchdog=~alive,
+        watchdog=~alive & ok,
+        diverged=diverged.copy(),
         e_rms_mm=e_rms,
-        e_max_mm=np.where(n_eval > 0, st[1] * 1e3, np.nan),
-        u_max_V=np.where(n_eval > 0, st[2], np.nan),
+        e_max_mm=np.where(ok & (n_eval > 0), st[1] * 1e3, np.nan),
+        u_max_V=np.where(ok & (n_eval > 0), st[2], np.nan),
         n_eval=n_eval,
-        sigma_prev_mm=_sigma_mm(st[4], st[5], st[6]),
-        sigma_last_mm=_sigma_mm(st[7], st[8], st[9]),
+        sigma_prev_mm=np.where(ok, _sigma_mm(st[4], st[5], st[6]), np.nan),
+        sigma_last_mm=np.where(ok, _sigma_mm(st[7], st[8], st[9]), np.nan),
         limit_fraction=lim,
     )

@@ -154,7 +154,7 @@ def run_batch(job: BatchJob) -> dict[str, Any]:
                 cols["e_max_mm"].append(float(st.e_max_mm[j]))
                 cols["u_max_V"].append(float(st.u_max_V[j]))
                 cols["samples"].append(int(st.samples[j]))
-                cols["status"].append("watchdog" if st.watchdog[j] else "complete")
+                cols["status"].append("diverged" if st.diverged[j] else ("watchdog" if st.watchdog[j] else "complete"))
                 cols["stable"].append(bool(stable[j]))
                 cols["verdict"].append(str(verdict[j]))
                 cols["sigma_prev_mm"].append(float(st.sigma_prev_mm[j]))

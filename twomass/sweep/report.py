@@ -39,6 +39,7 @@ def summary_table(points: pd.DataFrame) -> pd.DataFrame:
             "draws": len(g),
             "stable": int(g["stable"].sum()), "stable_share": float(g["stable"].mean()),
             "p_unstable": float(1.0 - g["stable"].mean()), "watchdog": int((g["status"] == "watchdog").sum()),
+            "diverged": int((g["status"] == "diverged").sum()),
             "e_rms_p5_mm": float(np.nanpercentile(er, 5)), "e_rms_median_mm": float(np.nanmedian(er)),
             "e_rms_p95_mm": float(np.nanpercentile(er, 95)),
             "e_max_p5_mm": float(np.nanpercentile(em, 5)), "e_max_median_mm": float(np.nanmedian(em)),

@@ -35,9 +35,10 @@ def criterion_text(spec: SweepSpec) -> str:
     """The stability criterion of ``spec`` in one paragraph."""
     c = spec.verdict
     return (f"Over two windows of {c.window_s:g} s at the end of each run (prev, last) a run is unstable if the stroke watchdog "
-            f"ended it (watchdog); or if in last the actuator is at a limit (command at u_min/u_max or the active mass at an end "
-            f"stop) in >= {c.limit_fraction:.3g} of the samples (saturated); or, for tracking (whose excitation is over before the "
-            f"windows), if std(e) over last is >= {c.decay_ratio:g} x std(e) over prev and >= {c.floor_mm:g} mm (not-decaying: a "
+            f"ended it (watchdog) or its command or measurement became non-finite (diverged); or if in last the actuator "
+            f"is at a limit (command at u_min/u_max or the active mass at an end stop) in >= {c.limit_fraction:.3g} of the samples "
+            f"(saturated); or, for tracking (whose excitation is over before the windows), if std(e) over last is "
+            f">= {c.decay_ratio:g} x std(e) over prev and >= {c.floor_mm:g} mm (not-decaying: a "
             f"growing or sustained oscillation). Otherwise it is stable.")
 
 

@@ -6,7 +6,9 @@ limits), inside the stroke watchdog, so such a run ends ``complete`` with a
 few mm of e_RMS.  The verdict looks at two windows of ``window_s`` at the end
 of the run, ``prev`` and ``last``:
 
-1. **watchdog** -- the stroke watchdog ended the run;
+1. **watchdog** -- the stroke watchdog ended the run; **diverged** -- its
+   command or measurement became NaN or infinite, which ended it (as it ends a
+   single run, ``aborted`` with a reason ``"diverged: ..."``): both before all else;
 2. **saturated** -- in ``last`` the actuator is at a limit (command at
    ``u_min``/``u_max`` or the active mass at an end stop) in at least
    ``limit_fraction`` of the samples: the loop rides on its limits;
@@ -33,10 +35,10 @@ from .spec import VerdictCriterion
 
 __all__ = ["VERDICTS", "VERDICT_VERSION", "classify", "verdict_windows"]
 
-VERDICT_VERSION = 1
+VERDICT_VERSION = 2
 """Bump when the criterion changes: a sweep's digest includes it."""
 
-VERDICTS = ("stable", "watchdog", "saturated", "not-decaying")
+VERDICTS = ("stable", "watchdog", "diverged", "saturated", "not-decaying")
 
 
 def verdict_windows(plan: ExperimentPlan, crit: VerdictCriterion, quiet_from_s: float | None) -> tuple[int, int, int]:
@@ -86,4 +88,5 @@ def classify(stats: LaneStats, crit: VerdictCriterion, growth_rule: bool) -> tup
         verdict[np.nan_to_num(grow, nan=0.0).astype(bool)] = "not-decaying"
     verdict[lim >= crit.limit_fraction] = "saturated"
     verdict[stats.watchdog] = "watchdog"
+    verdict[stats.diverged] = "diverged"
     return verdict == "stable", verdict
