@@ -29,7 +29,7 @@ from twomass.drivers.rig import protocol as P
 from twomass.drivers.rig.client import load_message, measure_stream, parse_target, ping
 from twomass.drivers.sim import SimDriver
 from twomass.engine import execute
-from twomass.errors import DriverError, InputError, RunAborted
+from twomass.errors import DriverError, InputError, RunAborted, Terminated
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
 
 from .conftest import ROOT, assert_one_line_error
@@ -561,10 +561,30 @@ def test_cli_ctrl_c_aborts_the_target_and_archives(tmp_path, short_cfg):
         assert errors == ["error: interrupted"] and "Traceback" not in err, err
         assert emu.wait_idle()
         rec = emu.runs[-1]
-        assert rec.cause == "host_abort" and "interrupted" in rec.reason and rec.safe_output
+        assert rec.cause == "host_abort" and rec.reason == "aborted by the host: host interrupted (Ctrl-C)" and rec.safe_output
     runs = open_archive(tmp_path / "arch").runs()
     assert list(runs["status"]) == ["aborted"] and "interrupted" in runs["reason"].iloc[0]
     assert 0 < runs["samples"].iloc[0] < 155_000
+
+
+@pytest.mark.parametrize(("exc", "said"), [(KeyboardInterrupt(), "host interrupted (Ctrl-C)"),
+                                           (Terminated(), "host terminated (SIGTERM)"),
+                                           (Terminated("interrupted (Ctrl-C)"), "host interrupted (Ctrl-C)")],  # a pool worker's SIGINT
+                         ids=["ctrl-c", "sigterm", "worker-ctrl-c"])
+def test_an_interrupted_host_tells_the_target_why(short_cfg, plan, exc, said):
+    """Ctrl-C and SIGTERM (Terminated, a KeyboardInterrupt) both ABORT the run on the target, each named as it is."""
+    with start_emulator(short_cfg, realtime=True) as emu:  # paced: the run is still going when the host is interrupted
+        drv = RigDriver(short_cfg, emu.target)
+        drv.load(plan)
+        batches = drv.run()
+        assert next(batches).k0 == 0
+        with pytest.raises(type(exc)):
+            batches.throw(exc)  # raised where the engine consumes the samples
+        assert emu.wait_idle()
+        rec = emu.runs[-1]
+    assert rec.status == "aborted" and rec.cause == "host_abort" and rec.safe_output
+    assert rec.reason == f"aborted by the host: {said}"
+    assert 0 < rec.n_samples < plan.n_samples
 
 
 def test_cli_ping(cli, emu):

@@ -159,7 +159,8 @@ def test_sigterm_stops_the_rig_target_at_once(tmp_path):
             assert proc.wait(timeout=30) == TERMINATED, _stderr(tmp_path)
         assert emu.wait_idle()
         rec = emu.runs[-1]
-        assert rec.cause == "host_abort" and rec.safe_output  # the rig driver's stop message names Ctrl-C (drivers.rig)
+        assert rec.cause == "host_abort" and rec.safe_output
+        assert rec.reason == "aborted by the host: host terminated (SIGTERM)"  # not "interrupted (Ctrl-C)"
         assert rec.n_samples < 150_000
     assert "Traceback" not in _stderr(tmp_path)
     runs = open_archive(arch).runs()

@@ -3,7 +3,7 @@
 :class:`RigDriver` uploads a plan to a real-time target (``load``), starts it
 and hands the streamed samples to the engine (``run``), sending heartbeats
 while it waits.  Every wait is bounded by ``[link]``; a lost link, a stall, a
-corrupt frame or Ctrl-C ends the run with ABORT (where the link still works)
+corrupt frame, Ctrl-C or SIGTERM ends the run with ABORT (where the link still works)
 and a :class:`~twomass.errors.DriverError` that the engine archives as
 ``aborted``.  ``x1`` is not measured on a rig: the batches carry NaN.
 
@@ -30,7 +30,7 @@ import numpy as np
 from ... import __version__
 from ...config import Config, LinkParams, load_config
 from ...design.controller import DiscreteController
-from ...errors import DriverError, InputError
+from ...errors import DriverError, InputError, Terminated
 from ...experiments.plan import PLAN_FIELDS, ExperimentPlan
 from ...status import RunStatus
 from ..base import RunEnd, SampleBatch, check_batch
@@ -307,6 +307,16 @@ class _Stream:
         return SampleBatch(k0=ms[0].k0, y_m=y, u_V=u, x1_m=np.full(y.size, np.nan))
 
 
+def _interrupt_reason(exc: KeyboardInterrupt) -> str:
+    """The ABORT reason for the target when the host is interrupted: Ctrl-C, or SIGTERM (:class:`Terminated`).
+
+    A :class:`Terminated` carries its own reason (a pool worker raises one for Ctrl-C too, ``"interrupted
+    (Ctrl-C)"``); a plain KeyboardInterrupt after the SIGTERM handler fired (its Terminated swallowed) is SIGTERM."""
+    if isinstance(exc, Terminated):
+        return f"host {exc.reason}"
+    return "host terminated (SIGTERM)" if Terminated.signalled else "host interrupted (Ctrl-C)"
+
+
 class RigDriver:
     """The ``rig`` driver: runs plans on a protocol-v1 target at ``target = "HOST:PORT"``.
 
@@ -392,8 +402,8 @@ class RigDriver:
                     self._fail(str(failure), st)
                 if done is not None:
                     self._finish(done, st)
-        except KeyboardInterrupt:
-            self._abort("host interrupted (Ctrl-C)")
+        except KeyboardInterrupt as exc:
+            self._abort(_interrupt_reason(exc))
             raise
         except GeneratorExit:
             self._abort("the host ended the run (interrupted or failed)")
