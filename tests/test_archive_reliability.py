@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 import signal
@@ -256,7 +257,8 @@ def test_a_dead_claimants_claim_is_released_and_gc_removes_what_it_left(A):
         holder.send_signal(signal.SIGKILL)
         holder.wait()
     rep = open_archive(A).verify()  # its file stays, stale
-    assert rep.ok and rep.leftovers == [{"file": f".claims/{claims.path(key).name}", "problem": "stale plan claim (its campaign is gone)"}]
+    assert rep.ok and rep.leftovers == [{"file": f".claims/{claims.path(key).name}", "problem": "stale plan claim (its campaign is gone)",
+                                               "removable": True}]
     with claims.hold(key, wait=True) as mine:  # free at once: the kernel let go with the process
         assert mine
     assert not claims.path(key).exists()  # a claimant removes its claim when done
@@ -488,3 +490,59 @@ def test_plots_into_another_archives_runs_are_refused(A, tmp_path):
         ensure_out_file(A / "twomass-archive.json")
     assert ensure_out_dir(tmp_path / "plots") == tmp_path / "plots"
     assert ensure_out_file(A / "beside.toml") == A / "beside.toml"  # beside the managed files is fine
+
+
+# ---------------------------------------------------------------------------- verify's gc hint is what gc does
+def test_verify_says_gc_removes_a_leftover_only_when_gc_does(A, cli):
+    """Each leftover line of ``archive verify`` says whether gc removes it or keeps it, and gc then removes
+    exactly the ones said to go: a killed write and a stale claim go; a live writer's file, a live campaign's
+    claim and the samples of a complete run that lost its index row stay."""
+    from twomass.archive.claims import PlanClaims
+
+    a = open_archive(A)
+    t = pq.ParquetFile(A / "index" / "runs.parquet").read()
+    lost = t.column("run_id")[1].as_py()
+    lost_samples = t.column("samples_file")[1].as_py()
+    _write_index(A, t.slice(0, 1))  # a complete run without its index row: its MCAP a problem, its samples kept
+    dead = a.begin_run(_meta("fo", 5))
+    dead.append(_samples())
+    dead._file.close()  # its writer died: a leftover of a killed write
+    live = a.begin_run(_meta("fo", 6))  # a writer still at work (in this process: its lock is held)
+    live.append(_samples())
+    claims = PlanClaims(A, DIGEST, "sim")
+    stale = claims.path("tracking/fo/1/7/7")
+    stale.parent.mkdir(exist_ok=True)
+    stale.write_text("{}\n")  # no process holds it
+    try:
+        with claims.hold("tracking/fo/1/8/8", wait=False) as mine:
+            assert mine
+            held = claims.path("tracking/fo/1/8/8")
+            code, out, err = cli("archive", "verify", "--archive", A)
+            assert code == 1 and err == "", out + err  # the lost row is a problem
+            hints = {}
+            for line in out.splitlines():
+                if line.startswith("  leftover "):
+                    f, _, rest = line.removeprefix("  leftover ").partition(": ")
+                    assert rest.endswith((" (twomass archive gc removes it)", " (twomass archive gc keeps it)")), line
+                    assert "(gc keeps it)" not in rest, line  # said once
+                    hints[f] = rest.endswith("removes it)")
+            code, doc, _ = cli("archive", "verify", "--json", "--archive", A)
+            assert {x["file"]: x["removable"] for x in json.loads(doc)["leftovers"]} == hints
+
+            def rel(p: Path) -> str:
+                return str(p.relative_to(A))
+
+            dead_files = {rel(p) for p in a.run_files()[dead.run_id].values()}
+            live_files = {rel(p) for p in a.run_files()[live.run_id].values()}
+            assert dead_files and live_files
+            expected = (dict.fromkeys(dead_files, True) | dict.fromkeys(live_files, False)
+                        | {rel(stale): True, rel(held): False, lost_samples: False})
+            assert hints == expected
+            code, out, err = cli("archive", "gc", "--archive", A)
+            assert code == 0, err
+            removed = {ln.removeprefix("removed ") for ln in out.splitlines() if ln.startswith("removed ")}
+            assert removed == {f for f, gone in hints.items() if gone}
+            assert all((A / f).exists() for f, gone in hints.items() if not gone)
+    finally:
+        live.__exit__(None, None, None)
+    assert (A / "runs" / f"{lost}.mcap").exists()

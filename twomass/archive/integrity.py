@@ -57,22 +57,27 @@ if TYPE_CHECKING:
     from .mcapio import FileCheck
     from .store import Archive
 
-__all__ = ["ARCHIVE_CHECKS", "INDEX_METADATA_FIELDS", "RUN_CHECKS", "IndexedRun", "Leftover", "VerifyReport", "complete_commits", "gc",
+__all__ = ["ARCHIVE_CHECKS", "INDEX_METADATA_FIELDS", "RUN_CHECKS", "IndexedRun", "Leftover", "LeftoverEntry", "VerifyReport", "complete_commits", "gc",
            "leftovers", "verify"]
 
 Problem = dict[str, str]
 """One finding: ``{"file": ..., "problem": ...}`` or ``{"run_id": ..., "problem": ...}``."""
+
+LeftoverEntry = dict[str, Any]
+"""One leftover of :attr:`VerifyReport.leftovers`: ``{"file": ..., "problem": ..., "removable": bool}``;
+``removable`` is :attr:`Leftover.removable`, the flag :func:`gc` removes by (False for a run being committed)."""
 
 
 @dataclass
 class VerifyReport:
     """What ``verify`` found: ``problems`` are damaged or inconsistent finished runs (and an
     unreadable index); ``leftovers`` are files of runs without an index row -- remains of killed
-    writes (partial files and orphans, removed by ``gc``) or runs still being written."""
+    writes (partial files and orphans, removed by ``gc``) or runs still being written (kept by ``gc``),
+    temporary files of indexed runs and plan claims; each says whether ``gc`` removes it (``removable``)."""
 
     checked: int = 0
     problems: list[Problem] = field(default_factory=list)
-    leftovers: list[Problem] = field(default_factory=list)
+    leftovers: list[LeftoverEntry] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -469,7 +474,7 @@ def leftovers(archive: Archive, indexed: set[str]) -> list[Leftover]:
             # so the row was deleted or lost.  A problem, never garbage: gc keeps the files
             mcap = files["mcap"]
             found.append(Leftover(mcap, _ORPHAN_COMPLETE, False, rid, damage=True))
-            found += [Leftover(p, f"belongs to {mcap.relative_to(archive.root)}, a complete run without an index row (gc keeps it)", False, rid)
+            found += [Leftover(p, f"belongs to {mcap.relative_to(archive.root)}, a complete run without an index row", False, rid)
                       for p in files.values() if p != mcap]
             continue
         # without an index row and without a complete MCAP a run never finished: its files are leftovers, not damage
@@ -584,7 +589,8 @@ def verify(archive: Archive, deep: bool = False) -> VerifyReport:
         rep.checked += 1
         run = IndexedRun(archive, {str(k): v for k, v in record.items()}, deep)
         if run.committing:  # its index row is written, the rename comes next
-            rep.leftovers.append({"file": str(partial_path(archive.run_file(run.run_id)).relative_to(archive.root)), "problem": "being committed"})
+            rep.leftovers.append({"file": str(partial_path(archive.run_file(run.run_id)).relative_to(archive.root)), "problem": "being committed",
+                                  "removable": False})  # its live writer renames it; gc neither completes nor removes it
             continue
         for check in RUN_CHECKS:
             problem = check(run)
@@ -598,8 +604,10 @@ def verify(archive: Archive, deep: bool = False) -> VerifyReport:
         for x in found:
             if x.run_id in late:  # committed while this ran (its row is written before its MCAP's rename)
                 continue
-            entry = {"file": str(x.path.relative_to(archive.root)), "problem": x.problem}
-            (rep.problems if x.damage else rep.leftovers).append(entry)
+            if x.damage:
+                rep.problems.append({"file": str(x.path.relative_to(archive.root)), "problem": x.problem})
+            else:
+                rep.leftovers.append({"file": str(x.path.relative_to(archive.root)), "problem": x.problem, "removable": x.removable})
     return rep
 
 

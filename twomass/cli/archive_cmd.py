@@ -121,6 +121,11 @@ def show(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (see 
         f"delay {plan.get('delay_samples')} samples, eval [{plan.get('eval_start_s')}, {plan.get('eval_stop_s')}] s")
 
 
+def gc_hint(leftover: dict[str, Any]) -> str:
+    """What ``gc`` does with a leftover of ``verify``: its ``removable`` flag, the one ``gc`` removes by."""
+    return "twomass archive gc removes it" if leftover.get("removable") else "twomass archive gc keeps it"
+
+
 @app.command("verify", cls=Command)
 def verify(archive: Path | None = ARCHIVE_OPT, deep: bool = typer.Option(False, "--deep", help="Also decode every message."),
            as_json: bool = JSON_OPT) -> None:
@@ -133,7 +138,7 @@ def verify(archive: Path | None = ARCHIVE_OPT, deep: bool = typer.Option(False, 
         for p in rep.problems:
             say(f"  problem  {p.get('run_id') or p.get('file')}: {p['problem']}")
         for p in rep.leftovers:
-            say(f"  leftover {p['file']}: {p['problem']} (twomass archive gc removes it)")
+            say(f"  leftover {p['file']}: {p['problem']} ({gc_hint(p)})")
     if not rep.ok:
         raise typer.Exit(1)
 
