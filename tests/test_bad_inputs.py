@@ -10,7 +10,7 @@ import pytest
 
 from twomass.cli.main import main
 
-from .conftest import run_twomass
+from .conftest import SMALL_TOML, run_twomass
 
 # ---------------------------------------------------------------------------- configuration files
 # (name, TOML text): each must be refused by `twomass --config FILE ...` before anything runs
@@ -280,3 +280,131 @@ def test_a_file_size_limit_is_one_line_and_loses_nothing(tmp_path):
 
     rep = open_archive(arch).verify(deep=True)
     assert rep.ok and rep.checked == 1, rep.problems
+
+
+# ---------------------------------------------------------------------------- a full disk, a file-size limit
+@pytest.fixture(scope="module")
+def small_archive(tmp_path_factory) -> tuple[Path, Path]:
+    """``(config, archive)``: the tests' short protocol (SMALL_TOML) and an archive with one 3 s run of it
+    (about 1.2 MB), made once; tests work on copies."""
+    base = tmp_path_factory.mktemp("small")
+    toml = base / "small.toml"
+    toml.write_text(SMALL_TOML)
+    arch = base / "A"
+    ok = run_twomass("--config", toml, "run", "tracking", "--controller", "fo", "--delay", "1", "--reps", "1", "--archive", arch, timeout=300)
+    assert ok.returncode == 0, ok.stderr
+    return toml, arch
+
+
+def _run_files(root: Path) -> dict[str, bytes]:
+    """The finished runs' files (MCAP and samples) by path: what must never change."""
+    return {k: v for k, v in _snapshot(root).items() if k.startswith(("runs/", "samples/")) and not Path(k).name.startswith(".")}
+
+
+def _verify_json(root: Path) -> dict:
+    import json
+
+    res = run_twomass("archive", "verify", "--deep", "--archive", root, "--json", timeout=120)
+    assert res.returncode == 0 and res.stderr == "", res.stdout + res.stderr
+    return json.loads(res.stdout)
+
+
+@pytest.mark.slow  # two CLI processes (campaign, evaluate) and a verify: measured 4.7 s, plus 3 s for small_archive; CI runs it
+def test_a_file_size_limit_during_campaign_and_evaluate_is_one_line_and_loses_nothing(tmp_path, small_archive):
+    """EFBIG (``ulimit -f``) while a campaign and an evaluation write: exit 2 with one line, the archived run intact."""
+    import resource
+    import shutil
+    import subprocess
+    import sys
+
+    toml, src = small_archive
+    arch = tmp_path / "A"
+    shutil.copytree(src, arch)
+    before = _run_files(arch)
+
+    def limit(nbytes: int):
+        return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+
+    # 300 kB: less than one short run's MCAP (~770 kB), so every new campaign run fails while it writes;
+    # 4 kB: less than the metrics table an evaluation writes (~11 kB), more than anything written before it
+    for args, nbytes in ((["campaign", "--archive", arch], 300_000), (["evaluate", "--all", "--archive", arch], 4_000)):
+        res = subprocess.run([sys.executable, "-m", "twomass", "--config", str(toml), *map(str, args)], capture_output=True, text=True,
+                             timeout=300, preexec_fn=limit(nbytes), check=False)
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert res.returncode == 2 and lines == ["error: File too large"], (args, res.stderr)
+        assert "Traceback" not in res.stdout + res.stderr and "internal error" not in res.stderr
+    assert not (arch / "index" / "metrics.parquet").exists()  # the evaluation's table was never put in place
+    assert _run_files(arch) == before
+    doc = _verify_json(arch)
+    assert doc["ok"] and doc["checked"] == 1 and doc["problems"] == [], doc
+    assert doc["leftovers"] and all(x["removable"] for x in doc["leftovers"]), doc  # the campaign's half-written runs: gc's
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path):
+    """A 6 MB tmpfs mounted at ``tmp_path / "disk"`` (unmounted after the test); skips where mounting is refused."""
+    import shutil
+    import subprocess
+
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    if shutil.which("mount") is None:
+        pytest.skip("no mount command: ENOSPC is not simulated here")
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m,mode=0755", "tmpfs", str(mnt)], capture_output=True, text=True, timeout=30)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (not root, or in a container that forbids it): {res.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        if subprocess.run(["umount", str(mnt)], capture_output=True, timeout=30).returncode != 0:
+            subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=30)
+
+
+def _fill(disk: Path, room: int) -> int:
+    """Grow or shrink ``disk/filler`` so that ``room`` bytes are left free on ``disk``; returns the room left."""
+    filler = disk / "filler"
+    filler.unlink(missing_ok=True)
+    st = os.statvfs(disk)
+    free = st.f_bavail * st.f_frsize
+    if free > room:
+        with filler.open("wb") as f:
+            os.posix_fallocate(f.fileno(), 0, free - room)
+    st = os.statvfs(disk)
+    return st.f_bavail * st.f_frsize
+
+
+@pytest.mark.slow  # four commands in this process, two verifies and a gc in others: measured 5.4 s, plus 3 s for small_archive; CI runs it
+def test_a_full_disk_is_one_line_and_loses_nothing(small_disk, small_archive, capsys):
+    """ENOSPC while run, campaign, report and evaluate write: exit 2 with one line naming it, no traceback;
+    the archived run intact and no half-written run counted; gc then removes what the failed writes left."""
+    import shutil
+
+    toml, src = small_archive
+    arch = small_disk / "A"
+    shutil.copytree(src, arch)
+    before = _run_files(arch)
+    # the room left for each: run and campaign fail in their first MCAP (~770 kB), evaluate in its metrics table
+    # (~11 kB), report after its own evaluation (which now fits) while it draws
+    for args, room in ((["run", "tracking", "--controller", "fo", "--delay", "0.9", "--reps", "1"], 400_000),
+                       (["campaign"], 400_000), (["evaluate", "--all"], 4_096), (["report"], 100_000)):
+        assert _fill(small_disk, room) <= room
+        line = _refused(capsys, ["--config", toml, *args, "--archive", arch])
+        assert "No space left on device" in line, (args, line)
+    assert (arch / "index" / "metrics.parquet").exists()  # the report's evaluation got written, then the disk was full
+    assert not [p.name for p in (arch / "report").iterdir() if p.name.endswith(".tmp")]  # its files whole or not there
+    doc = _verify_json(arch)  # verify writes nothing: on the full disk still
+    assert doc["ok"] and doc["checked"] == 1 and doc["problems"] == [], doc
+    assert _run_files(arch) == before
+    from twomass.archive import open_archive
+
+    assert list(open_archive(arch).runs()["run_id"]) == [Path(k).stem for k in before if k.startswith("runs/")]  # no stray run
+    assert doc["leftovers"] and all(x["removable"] for x in doc["leftovers"]), doc
+    (small_disk / "filler").unlink()
+    gc = run_twomass("archive", "gc", "--archive", arch, "--json", timeout=120)
+    assert gc.returncode == 0, gc.stderr
+    import json
+
+    assert sorted(json.loads(gc.stdout)["removed"]) == sorted(x["file"] for x in doc["leftovers"])
+    after = _verify_json(arch)
+    assert after["ok"] and after["checked"] == 1 and after["leftovers"] == [], after
+    assert _run_files(arch) == before
