@@ -327,7 +327,7 @@ def test_a_file_size_limit_during_campaign_and_evaluate_is_one_line_and_loses_no
 
     # 300 kB: less than one short run's MCAP (~770 kB), so every new campaign run fails while it writes;
     # 4 kB: less than the metrics table an evaluation writes (~11 kB), more than anything written before it
-    for args, nbytes in ((["campaign", "--archive", arch], 300_000), (["evaluate", "--all", "--archive", arch], 4_000)):
+    for args, nbytes in ((["campaign", "--workers", "2", "--archive", arch], 300_000), (["evaluate", "--all", "--archive", arch], 4_000)):
         res = subprocess.run([sys.executable, "-m", "twomass", "--config", str(toml), *map(str, args)], capture_output=True, text=True,
                              timeout=300, preexec_fn=limit(nbytes), check=False)
         lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
@@ -337,6 +337,8 @@ def test_a_file_size_limit_during_campaign_and_evaluate_is_one_line_and_loses_no
     assert _run_files(arch) == before
     doc = _verify_json(arch)
     assert doc["ok"] and doc["checked"] == 1 and doc["problems"] == [], doc
+    partial = [x for x in doc["leftovers"] if x["file"].endswith(".mcap.partial")]
+    assert 1 <= len(partial) <= 3, partial  # the 2 runs in flight and the 1 queued: no other plan started after the error
     assert doc["leftovers"] and all(x["removable"] for x in doc["leftovers"]), doc  # the campaign's half-written runs: gc's
 
 

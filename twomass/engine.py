@@ -26,7 +26,8 @@ import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor
+from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass
 from multiprocessing import get_all_start_methods, get_context
 from typing import Any
@@ -400,15 +401,26 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
             try:
                 for wait in (False, True):
                     left: list[int] = []
-                    futs = {pool.submit(_worker, (plans[i], cfg, str(archive.root), driver_name, driver_opts,
-                                                  docs.get(plans[i].controller_name), claims, wait)): i for i in todo}
-                    for fut in as_completed(futs):
-                        arrived(futs[fut], fut.result(), left)
+                    queue = list(todo)
+                    while queue or futs:
+                        # one plan queued beyond those running (no worker waits for work), never more: an error
+                        # (a full disk) stops the campaign after the runs in flight, not after every plan failed
+                        while queue and len(futs) <= workers:
+                            i = queue.pop(0)
+                            futs[pool.submit(_worker, (plans[i], cfg, str(archive.root), driver_name, driver_opts,
+                                                       docs.get(plans[i].controller_name), claims, wait))] = i
+                        finished, _ = futures_wait(futs, return_when=FIRST_COMPLETED)
+                        for fut in sorted(finished, key=futs.__getitem__):
+                            arrived(futs.pop(fut), fut.result(), left)
                     todo = sorted(left)
             except KeyboardInterrupt:  # also Terminated: the workers archive their runs as aborted and exit
                 for f in futs:
                     f.cancel()
                 _terminate_workers(pool)
+                raise
+            except BaseException:  # a worker's error that is not a run's (a full disk, a file-size limit): no queued
+                for f in futs:     # plan starts; the ones running end as they will, then the error is raised
+                    f.cancel()
                 raise
     else:
         driver = make_driver(driver_name, cfg, **driver_opts)
