@@ -399,9 +399,12 @@ def test_a_command_imports_only_its_own_module_and_help_lists_every_command(work
     assert command_name(["-c", "x.toml", "archive", "list"]) == "archive"
     assert command_name(["--config", "run", "design"]) == "design"  # "run" is the value of --config here
     assert command_name(["--help"]) is None and command_name(["archiv", "list"]) is None
-    h = twomass("--help", env=_env(COLUMNS="120"))
-    listed = [line.split()[0] for line in h.stdout.split("Commands:")[1].splitlines() if line.strip()]
-    assert listed == list(COMMANDS)
+    assert command_name(["--help", "archive"]) is None and command_name(["-c", "x", "--version", "run"]) is None
+    assert command_name(["archive", "--help"]) == "archive"
+    for args in (["--help"], ["--help", "run"]):  # the root's help lists every command
+        h = twomass(*args, env=_env(COLUMNS="120"))
+        listed = [line.split()[0] for line in h.stdout.split("Commands:")[1].splitlines() if line.strip()]
+        assert listed == list(COMMANDS), args
 
 
 def test_json_is_one_line_when_piped_and_indented_on_a_terminal(work, runs):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -173,11 +174,59 @@ def test_the_store_keeps_the_most_recently_used_entries_within_its_size(tmp_path
         os.utime(entries[f.stem], (1e9 + i, 1e9 + i))
     figcache.forget()
     assert produce([figs[0].job()], tmp_path / "again", workers=1).restored == ["a"]
-    stale = empty_store / ".tmp-deadbeef-1"
+    stale = empty_store / ".tmp-0123456789ab-x1y2"
     stale.mkdir()
     os.utime(stale, (1e9, 1e9))
     figcache._prune(empty_store, max_bytes=int(2.5 * size))
-    assert sorted(p.name for p in empty_store.iterdir()) == sorted(entries[s].name for s in ("a", "d"))  # b, c oldest
+    assert sorted(p.name for p in empty_store.iterdir()) == sorted([entries[s].name for s in ("a", "d")] + ["CACHEDIR.TAG"])  # b, c oldest
+
+
+def test_the_store_prunes_only_its_own_entries_and_only_where_it_is_marked(tmp_path, empty_store):
+    """TWOMASS_CACHE_DIR pointed at a directory that had a figures/ of the user's: nothing of theirs goes."""
+    theirs = [empty_store / "my_paper_plots", empty_store / ("0" * 64 + "-notes"), empty_store / ".tmp-old"]
+    for d in theirs:
+        d.mkdir(parents=True)
+        (d / "fig1.png").write_bytes(b"x" * 200_000)
+        os.utime(d, (1e9, 1e9))  # older than anything the store writes
+    (empty_store / "plot.png").write_bytes(b"y" * 100)
+    figcache.forget()
+    a = _Fig("a", "mine")
+    produce([a.job()], tmp_path / "one", workers=1)
+    assert (empty_store / "CACHEDIR.TAG").read_text().startswith("Signature: 8a477f597d28d172789f06886806bc55")
+    figcache._prune(empty_store, max_bytes=0)  # over the limit whatever it holds: every entry of the store goes
+    assert sorted(p.name for p in empty_store.iterdir()) == sorted([d.name for d in theirs] + ["plot.png", "CACHEDIR.TAG"])
+    produce([_Fig("b", "mine too").job()], tmp_path / "two", workers=1)
+    (empty_store / "CACHEDIR.TAG").unlink()  # not marked as the store: prune touches nothing
+    figcache._prune(empty_store, max_bytes=0)
+    assert len([p for p in empty_store.iterdir() if figcache._KEY.fullmatch(p.name)]) == 1
+
+
+class _Full(_Fig):
+    """A figure whose drawing finds the disk full."""
+
+    def render(self, out: Path) -> list[Path]:
+        self.calls += 1
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def test_a_drawing_that_fails_in_a_worker_is_raised_not_drawn_again_here(tmp_path, empty_store):
+    """Only a pool that cannot start (or dies) makes the figures be drawn in this process: a worker's own error
+    (a full disk) is raised at once; drawing everything again here would double the time for the same error."""
+    figcache.forget()
+    figs = [_Full("a", "x"), _Full("b", "y")]
+    with pytest.raises(OSError) as info:
+        produce([f.job() for f in figs], tmp_path, workers=2)
+    assert info.value.errno == errno.ENOSPC
+    assert [f.calls for f in figs] == [0, 0]  # drawn in the forked workers only: this process's counts never moved
+    assert not list(empty_store.glob("*/entry.json"))
+
+
+def test_dist_version_is_what_the_metadata_says():
+    from importlib.metadata import version
+
+    for name in ("matplotlib", "control", "slycot", "numpy", "scipy"):
+        assert figcache.dist_version(name) == version(name), name
+    assert figcache.dist_version("no_such_distribution_here") == "unknown"
 
 
 def test_a_figure_that_could_not_draw_everything_is_not_kept(tmp_path):

@@ -403,8 +403,8 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
                     left: list[int] = []
                     queue = list(todo)
                     while queue or futs:
-                        # one plan queued beyond those running (no worker waits for work), never more: an error
-                        # (a full disk) stops the campaign after the runs in flight, not after every plan failed
+                        # one plan queued beyond those running (no worker waits for work), never more: after an
+                        # error (a full disk) only the plans already handed to the pool run, not every plan left
                         while queue and len(futs) <= workers:
                             i = queue.pop(0)
                             futs[pool.submit(_worker, (plans[i], cfg, str(archive.root), driver_name, driver_opts,
@@ -418,8 +418,8 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
                     f.cancel()
                 _terminate_workers(pool)
                 raise
-            except BaseException:  # a worker's error that is not a run's (a full disk, a file-size limit): no queued
-                for f in futs:     # plan starts; the ones running end as they will, then the error is raised
+            except BaseException:  # a worker's error that is not a run's (a full disk, a file-size limit): nothing more
+                for f in futs:     # is submitted; what the pool holds (running, or the one queued) ends as it will
                     f.cancel()
                 raise
     else:

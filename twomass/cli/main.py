@@ -48,6 +48,9 @@ group's module has its own ``app``."""
 
 ROOT_OPTIONS_WITH_VALUE = frozenset({"--config", "-c"})
 """The root options that take a value (skipped when looking for the command's name)."""
+ROOT_OPTIONS_EAGER = frozenset({"--help", "--version", "--install-completion", "--show-completion"})
+"""The root options that answer before any command runs (``twomass --help run`` prints the root's help, which lists
+every command)."""
 
 
 def _version(value: bool) -> None:
@@ -75,6 +78,8 @@ def command_name(args: list[str]) -> str | None:
     for a in it:
         if a in ROOT_OPTIONS_WITH_VALUE:
             next(it, None)
+        elif a.split("=", 1)[0] in ROOT_OPTIONS_EAGER:
+            return None
         elif not a.startswith("-"):
             return a if a in COMMANDS else None
     return None

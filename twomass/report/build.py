@@ -203,6 +203,11 @@ FIGURE_CONTROLLERS = ("fo", "hinf")
 """The controllers drawn, in their legend order (:data:`twomass.design.CONTROLLERS`; not imported: it loads the control toolbox)."""
 DESIGN_CODE = ("report/figures.py", "design", "model", "paper.py", "config")
 """The parts of twomass whose source enters the design figures' cache keys (they compute or draw them)."""
+DESIGN_PACKAGES = ("control", "slycot", "scipy", "numpy")
+"""The distributions whose versions enter the design figures' cache keys (they design the controllers and
+compute the frequency responses)."""
+TIME_CODE = ("report/figures.py", "report/build.py", "archive/store.py", "archive/mcapio.py")
+"""The parts of twomass whose source enters the time-response figures' keys (they select, read and draw the samples)."""
 
 
 @dataclass
@@ -259,7 +264,7 @@ class _TimeFigure:
         self.samples = samples
         self.draw = draw
         self.drawn: list[dict[str, Any]] = []
-        key = figure_key(stem, {"series": [s.describe() for s in series], **draw})
+        key = figure_key(stem, {"series": [s.describe() for s in series], **draw}, TIME_CODE, ("numpy",))
         axes = len({(s.style["panel"], _row_key(s.style) if draw.get("signal") == "u" else "") for s in series})
         self.job = FigureJob(stem, key, self.render, self.prepare, cost=0.2 + 0.15 * axes + 0.03 * len(series))
 
@@ -400,7 +405,7 @@ def _design_figure_jobs(cfg: Config) -> list[FigureJob]:
         return sensitivity_magnitudes(cfg, made["ctrls"], out)
 
     inputs = {"config_digest": cfg.digest(), "printed": True}
-    return [FigureJob(stem, figure_key(stem, inputs, DESIGN_CODE), fn, prepare, cost=cost)
+    return [FigureJob(stem, figure_key(stem, inputs, DESIGN_CODE, DESIGN_PACKAGES), fn, prepare, cost=cost)
             for stem, fn, cost in (("bode_open_loop", bode, 1.0), ("feedforward_magnitude", feedforward, 0.6),
                                    ("disturbance_sensitivity", sensitivity, 1.0))]
 

@@ -5,8 +5,9 @@ and the function that draws it.  The key (:func:`figure_key`) is a sha256 over
 everything the figure is drawn from -- for a time response the run ids and
 their files' sha256, labels, styles, the window; for a design figure the
 configuration's digest -- and over the code that draws it: twomass's version,
-:data:`~twomass.report.figures.FIGURES_VERSION`, matplotlib's version and the
-source of the modules that compute and draw it (:func:`code_digest`), so a
+:data:`~twomass.report.figures.FIGURES_VERSION`, the versions of matplotlib and
+of what computes the figure (python-control, slycot, scipy for the design
+figures), and the source of the modules that compute and draw it (:func:`code_digest`), so a
 changed design or drawing routine redraws even where the version number did not
 move.
 
@@ -40,6 +41,7 @@ samples) finds that it cannot draw everything its key promises sets
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing
@@ -60,8 +62,8 @@ from typing import Any
 from .. import __version__
 from ..files import atomic_write_bytes
 
-__all__ = ["MANIFEST", "MEMORY_ENTRIES", "STORE_ENV", "STORE_MAX_BYTES", "FigureJob", "Produced", "code_digest", "figure_key",
-           "forget", "produce", "store_dir"]
+__all__ = ["MANIFEST", "MEMORY_ENTRIES", "STORE_ENV", "STORE_MAX_BYTES", "FigureJob", "Produced", "code_digest", "dist_version",
+           "figure_key", "forget", "produce", "store_dir"]
 
 MANIFEST = ".figures.json"
 """The file, in the report directory, that records each figure's key and the sha256 of its files."""
@@ -77,6 +79,10 @@ STORE_FORMAT = 1
 """Version of a store entry's ``entry.json``; an entry of another version is not used."""
 _ENTRY = "entry.json"
 _KEY = re.compile(r"[0-9a-f]{64}")
+_TMP = re.compile(r"\.tmp-[0-9a-f]{12}-\w+")  # what tempfile.mkdtemp(prefix=".tmp-<key[:12]>-") makes
+_TAG = "CACHEDIR.TAG"
+_TAG_TEXT = ("Signature: 8a477f597d28d172789f06886806bc55\n"
+             "# This directory is twomass's figure store, a cache (https://bford.info/cachedir/).\n")
 _TMP_MAX_AGE_S = 3600.0  # a temporary entry older than this was left by a writer that died: pruned
 
 _ROOT = Path(__file__).resolve().parents[1]  # the twomass package
@@ -125,22 +131,27 @@ class Produced:
 
 
 @cache
-def _matplotlib_version() -> str:
-    """What identifies the installed matplotlib: the sha256 of its ``_version.py``, found without importing
-    matplotlib (``importlib.metadata`` would take 50 ms), else its distribution's version."""
+def dist_version(name: str) -> str:
+    """The installed version of the distribution ``name`` (e.g. ``"matplotlib"``, ``"control"``), found
+    without importing it: from its ``<name>-<version>.dist-info`` beside the package (``importlib.metadata``
+    takes 50 ms), else from the metadata; ``"unknown"`` if it is not installed."""
     from importlib.util import find_spec
 
-    spec = find_spec("matplotlib")
+    spec = find_spec(name)
     if spec is not None and spec.origin:
+        site = Path(spec.origin).parent.parent
+        prefix = name.lower().replace("-", "_") + "-"  # dist-info names are normalised: name_with_underscores-version
         try:
-            return hashlib.sha256(Path(spec.origin).with_name("_version.py").read_bytes()).hexdigest()
+            for entry in os.listdir(site):
+                if entry.endswith(".dist-info") and entry.lower().startswith(prefix):
+                    return entry[len(prefix):-len(".dist-info")]
         except OSError:
             pass
     from importlib.metadata import PackageNotFoundError, version
 
     try:
-        return version("matplotlib")
-    except PackageNotFoundError:  # pragma: no cover - matplotlib is a dependency
+        return version(name)
+    except PackageNotFoundError:
         return "unknown"
 
 
@@ -171,7 +182,8 @@ def code_digest(*parts: str) -> str:
     return h.hexdigest()
 
 
-def figure_key(stem: str, inputs: Mapping[str, Any], code: Iterable[str] = ("report/figures.py",)) -> str:
+def figure_key(stem: str, inputs: Mapping[str, Any], code: Iterable[str] = ("report/figures.py",),
+               packages: Iterable[str] = ()) -> str:
     """The cache key of a figure: sha256 over its stem, ``inputs`` (as JSON), the drawing code and the versions.
 
     Parameters
@@ -182,6 +194,9 @@ def figure_key(stem: str, inputs: Mapping[str, Any], code: Iterable[str] = ("rep
         Everything the figure is drawn from (JSON-serialisable; other values by ``str``).
     code : iterable of str
         The parts of the package that compute and draw it (see :func:`code_digest`).
+    packages : iterable of str
+        Distributions besides matplotlib whose version enters the key (those that compute what is drawn,
+        e.g. ``"control"`` for a Bode plot), see :func:`dist_version`.
 
     Returns
     -------
@@ -191,7 +206,7 @@ def figure_key(stem: str, inputs: Mapping[str, Any], code: Iterable[str] = ("rep
     from .figures import FIGURES_VERSION
 
     doc = {"stem": stem, "inputs": inputs, "twomass": __version__, "figures_version": FIGURES_VERSION,
-           "matplotlib": _matplotlib_version(), "code": code_digest(*code)}
+           "versions": {name: dist_version(name) for name in sorted({"matplotlib", *packages})}, "code": code_digest(*code)}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -279,9 +294,10 @@ def _stored(key: str) -> dict[str, bytes] | None:
             if hashlib.sha256(b).hexdigest() != sha:
                 return None
             data[name] = b
-        os.utime(entry)  # most recently used: pruned last
     except (OSError, ValueError, TypeError, KeyError):
         return None
+    with contextlib.suppress(OSError):  # most recently used: pruned last (a read-only store is still read)
+        os.utime(entry)
     return data or None
 
 
@@ -294,6 +310,8 @@ def _store(key: str, data: Mapping[str, bytes]) -> None:
     tmp: Path | None = None
     try:
         store.mkdir(parents=True, exist_ok=True)
+        if not (store / _TAG).exists():  # backup tools skip it; prune works only in a directory that has it
+            (store / _TAG).write_text(_TAG_TEXT, encoding="ascii")
         tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{key[:12]}-", dir=store))
         for name, b in data.items():
             (tmp / name).write_bytes(b)
@@ -314,18 +332,26 @@ def _store(key: str, data: Mapping[str, bytes]) -> None:
 
 def _prune(store: Path, max_bytes: int = STORE_MAX_BYTES) -> None:
     """Remove the least recently used entries until the store holds at most ``max_bytes``, and temporary
-    entries left by writers that died."""
+    entries left by writers that died.
+
+    Only what the store itself names is touched (a directory named by a key, or a temporary one), and only in
+    a directory marked as the store (its ``CACHEDIR.TAG``): ``TWOMASS_CACHE_DIR`` pointed at a directory
+    that already had a ``figures/`` of the user's loses nothing."""
     now = time.time()
     entries: list[tuple[float, int, Path]] = []
     try:
+        if (store / _TAG).read_text(encoding="ascii", errors="replace") != _TAG_TEXT:
+            return
         with os.scandir(store) as it:
             for d in it:
                 if not d.is_dir(follow_symlinks=False):
                     continue
                 st = d.stat(follow_symlinks=False)
-                if d.name.startswith(".tmp-"):
+                if _TMP.fullmatch(d.name):
                     if now - st.st_mtime > _TMP_MAX_AGE_S:
                         shutil.rmtree(d.path, ignore_errors=True)
+                    continue
+                if not _KEY.fullmatch(d.name):
                     continue
                 size = sum(f.stat(follow_symlinks=False).st_size for f in os.scandir(d.path))
                 entries.append((st.st_mtime, size, Path(d.path)))
@@ -363,9 +389,12 @@ def _render(jobs: Sequence[FigureJob], out_dir: Path, workers: int) -> list[list
         try:
             with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork")) as pool:
                 order = sorted(range(len(jobs)), key=lambda i: -jobs[i].cost)  # longest first: the workers end together
-                futures = {i: pool.submit(_render_pending, i, str(out_dir)) for i in order}
-                return [futures[i].result() for i in range(len(jobs))]
-        except (BrokenProcessPool, OSError):  # no process could be forked (memory, limits) or one died: draw here
+                try:
+                    futures = {i: pool.submit(_render_pending, i, str(out_dir)) for i in order}
+                except OSError:  # no process could be forked (memory, limits): draw here
+                    raise BrokenProcessPool("cannot fork") from None
+                return [futures[i].result() for i in range(len(jobs))]  # a drawing's own error (a full disk) is raised
+        except BrokenProcessPool:  # no worker could be started, or one died: draw here
             pass
         finally:
             _PENDING.clear()
