@@ -205,3 +205,47 @@ def empty_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """An empty figure store for this test; returns its directory (``figures/`` under ``TWOMASS_CACHE_DIR``)."""
     monkeypatch.setenv("TWOMASS_CACHE_DIR", str(tmp_path / "cache"))
     return tmp_path / "cache" / "figures"
+
+
+def tree_digest(root: Path, skip: frozenset[str] = frozenset({".lock"})) -> dict[str, str]:
+    """sha256 of every file under ``root`` by relative path (file names in ``skip`` left out): what a test
+    compares before and after to show that nothing was lost or changed."""
+    import hashlib
+
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name not in skip}
+
+
+def read_only_command(root: Path, args: list[str]) -> list[str] | None:
+    """A command line that runs ``args`` with ``root`` mounted read-only (a private mount namespace),
+    or with its permission bits cleared when not root; None if neither is possible here."""
+    import shlex
+    import shutil
+
+    if os.geteuid() != 0:
+        for p in [root, *root.rglob("*")]:
+            if p.is_dir():
+                p.chmod(0o555)
+        return args
+    if shutil.which("unshare") is None:
+        return None
+    probe = subprocess.run(["unshare", "-rm", "true"], capture_output=True)
+    if probe.returncode != 0:
+        return None
+    q = shlex.quote(str(root))
+    script = f"mount --bind {q} {q} && mount -o remount,ro,bind {q} && exec {' '.join(map(shlex.quote, args))}"
+    return ["unshare", "-rm", "sh", "-c", script]
+
+
+def run_read_only(root: Path, args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run ``args`` with ``root`` read-only (:func:`read_only_command`; skips the test where that is not
+    possible), then make ``root``'s directories writable again."""
+    cmd = read_only_command(root, args)
+    if cmd is None:
+        pytest.skip("no way to make a directory read-only for this user here")
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    finally:
+        for p in [root, *root.rglob("*")]:
+            if p.is_dir():
+                p.chmod(0o755)

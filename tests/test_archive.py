@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -24,7 +23,7 @@ from twomass.engine import execute
 from twomass.errors import ArchiveError, InputError
 from twomass.experiments import disturbance_plan, tracking_plan
 
-from .conftest import assert_one_line_error, run_twomass
+from .conftest import assert_one_line_error, run_read_only, run_twomass
 
 SHORT = {"protocol": {"tracking": {"horizon_s": 2.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.5}}}
 
@@ -215,41 +214,12 @@ def test_missing_archive_one_line_exit_2(tmp_path):
         open_archive(tmp_path / "nowhere")
 
 
-def _read_only_command(root: Path, args: list[str]) -> list[str] | None:
-    """A command line that runs ``args`` with ``root`` mounted read-only (a private mount namespace),
-    or with its permission bits cleared when not root; None if neither is possible here."""
-    import shlex
-    import shutil
-
-    if os.geteuid() != 0:
-        for p in [root, *root.rglob("*")]:
-            if p.is_dir():
-                p.chmod(0o555)
-        return args
-    if shutil.which("unshare") is None:
-        return None
-    probe = subprocess.run(["unshare", "-rm", "true"], capture_output=True)
-    if probe.returncode != 0:
-        return None
-    q = shlex.quote(str(root))
-    script = f"mount --bind {q} {q} && mount -o remount,ro,bind {q} && exec {' '.join(map(shlex.quote, args))}"
-    return ["unshare", "-rm", "sh", "-c", script]
-
-
 @pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_read_only_archive_one_line_exit_2(tmp_path):
     ro = tmp_path / "arch"
     open_archive(ro, create=True)
     args = [sys.executable, "-m", "twomass", "run", "tracking", "--controller", "fo", "--reps", "1", "--delay", "1", "--archive", str(ro)]
-    cmd = _read_only_command(ro, args)
-    if cmd is None:
-        pytest.skip("no way to make a directory read-only for this user here")
-    try:
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    finally:
-        for p in [ro, *ro.rglob("*")]:
-            if p.is_dir():
-                p.chmod(0o755)
+    res = run_read_only(ro, args)
     assert res.returncode == 2, res.stderr
     assert_one_line_error(res.stderr)
     assert "read-only" in res.stderr or "not writable" in res.stderr

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -18,7 +17,7 @@ from twomass.archive import open_archive
 from twomass.config import MAX_REPETITIONS, load_config
 from twomass.errors import ArchiveError, InputError
 
-from .conftest import assert_one_line_error, run_twomass
+from .conftest import assert_one_line_error, run_twomass, tree_digest
 
 SHORT = {"protocol": {"tracking": {"horizon_s": 2.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.5}}}
 SHORT_TOML = "[protocol.tracking]\nhorizon_s = 2.0\n[protocol.disturbance]\nstart_s = 0.5\nhorizon_s = 1.5\n"
@@ -50,10 +49,6 @@ def A(good_archive, tmp_path):
     return root
 
 
-def _digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
-
-
 def _run_ids(root: Path) -> list[str]:
     return sorted(open_archive(root).index()["run_id"])
 
@@ -83,12 +78,12 @@ def test_export_refuses_the_archives_own_files(A, where):
     rid = _run_ids(A)[0]
     if where == "SAMPLES":
         where = str(open_archive(A).row(rid)["samples_file"])
-    before = _digest(A)
+    before = tree_digest(A)
     res = run_twomass("archive", "export", rid, "--format", "parquet", "--out", A / where.replace("RID", rid), "--archive", A)
     assert res.returncode == 2, res.stderr
     assert_one_line_error(res.stderr)
     assert "refusing to write" in res.stderr
-    assert _digest(A) == before
+    assert tree_digest(A) == before
     assert open_archive(A).verify().ok
 
 
@@ -96,13 +91,13 @@ def test_export_refuses_a_symlink_into_the_archive_and_allows_other_places(A, tm
     a = open_archive(A)
     rid = _run_ids(A)[0]
     (tmp_path / "link").symlink_to(A / "index")
-    before = _digest(A)
+    before = tree_digest(A)
     with pytest.raises(InputError, match="index tables"):
         a.check_output_path(tmp_path / "link" / "runs.parquet")
     with pytest.raises(InputError, match="same file"):
         (tmp_path / "hard.mcap").hardlink_to(A / a.row(rid)["mcap"])
         a.check_output_path(tmp_path / "hard.mcap")
-    assert _digest(A) == before
+    assert tree_digest(A) == before
     # beside the managed areas and outside the archive is fine
     assert a.check_output_path(A / "export.csv") == A / "export.csv"
     res = run_twomass("archive", "export", rid, "--format", "csv", "--out", A / "export.csv", "--archive", A)
@@ -123,7 +118,7 @@ def test_lost_or_damaged_index_fails_verify_and_gc_deletes_nothing(A, how):
         idx.write_bytes(idx.read_bytes()[: idx.stat().st_size // 2])
     else:
         idx.write_bytes(b"")
-    before = _digest(A)
+    before = tree_digest(A)
     res = run_twomass("archive", "verify", "--archive", A, "--json")
     assert res.returncode == 1, res.stdout + res.stderr
     doc = json.loads(res.stdout)
@@ -134,7 +129,7 @@ def test_lost_or_damaged_index_fails_verify_and_gc_deletes_nothing(A, how):
         assert res.returncode == 2, res.stdout + res.stderr
         assert_one_line_error(res.stderr)
         assert "removed nothing" in res.stderr
-    assert _digest(A) == before
+    assert tree_digest(A) == before
 
 
 def test_gc_still_removes_the_leftovers_of_a_killed_first_run(tmp_path):
@@ -247,13 +242,13 @@ def test_run_into_an_archive_with_a_damaged_index_refuses_before_simulating(A, t
     else:
         idx.unlink()
     (tmp_path / "short.toml").write_text(SHORT_TOML)
-    before = _digest(A)
+    before = tree_digest(A)
     res = run_twomass("-c", tmp_path / "short.toml", "run", "tracking", "--controller", "fo", "--delay", "1", "--reps", "1",
                       "--archive", A)
     assert res.returncode == 2, res.stderr
     assert_one_line_error(res.stderr)
     assert "runs.parquet" in res.stderr and "twomass archive verify" in res.stderr
-    assert _digest(A) == before  # nothing simulated into it, no orphan files
+    assert tree_digest(A) == before  # nothing simulated into it, no orphan files
 
 
 # ---------------------------------------------------------------------------- 5. imports are checked before writing
@@ -317,14 +312,14 @@ def test_bad_imports_are_refused_before_anything_is_written(A, tmp_path, cli, ch
     csv = _good_csv(tmp_path / "m.csv")
     if change:
         csv = _csv_variant(csv, change)
-    before = _digest(A)
+    before = tree_digest(A)
     for root in (A, tmp_path / "new-archive"):
         code, _, err = cli("archive", "import", csv, "--protocol", "tracking", "--controller", "fo", "--delay", "1", *args,
                            "--archive", root)
         assert code == 2, err
         assert_one_line_error(err)
         assert msg in err, err
-    assert _digest(A) == before
+    assert tree_digest(A) == before
     assert not (tmp_path / "new-archive").exists()  # not even created
 
 

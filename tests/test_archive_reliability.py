@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -31,8 +30,7 @@ from twomass.archive import INDEX_SCHEMA, open_archive
 from twomass.archive.integrity import INDEX_METADATA_FIELDS
 from twomass.errors import ArchiveError
 
-from .conftest import assert_one_line_error, run_twomass
-from .test_archive import _read_only_command
+from .conftest import assert_one_line_error, run_read_only, run_twomass, tree_digest
 
 DIGEST = "0123456789abcdef"
 
@@ -73,10 +71,6 @@ def A(small_archive, tmp_path):
     root = tmp_path / "A"
     shutil.copytree(small_archive, root)
     return root
-
-
-def _digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def _write_index(root: Path, table: pa.Table) -> None:
@@ -400,9 +394,9 @@ def test_a_deleted_index_row_is_a_problem_and_gc_keeps_the_run(A):
     rep = open_archive(A).verify()
     assert not rep.ok and [p["file"] for p in rep.problems] == [f"runs/{rid}.mcap"], rep
     assert "without an index row" in rep.problems[0]["problem"]
-    before = _digest(A)
+    before = tree_digest(A)
     assert open_archive(A).gc() == []
-    assert _digest(A) == before
+    assert tree_digest(A) == before
 
 
 def test_the_untouched_archives_still_verify(A):
@@ -435,49 +429,41 @@ def test_gc_on_a_read_only_archive_is_a_one_line_error(A):
     w = open_archive(A).begin_run(_meta("fo", 5))
     w.append(_samples())
     w._file.close()  # the writer dies: a leftover for gc
-    cmd = _read_only_command(A, [sys.executable, "-m", "twomass", "archive", "gc", "--archive", str(A)])
-    if cmd is None:
-        pytest.skip("no way to make a directory read-only for this user here")
-    before = _digest(A)
-    try:
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    finally:
-        for p in [A, *A.rglob("*")]:
-            if p.is_dir():
-                p.chmod(0o755)
+    before = tree_digest(A)
+    res = run_read_only(A, [sys.executable, "-m", "twomass", "archive", "gc", "--archive", str(A)], timeout=120)
     assert res.returncode == 2, res.stdout + res.stderr
     assert_one_line_error(res.stderr)
     assert "read-only" in res.stderr or "Permission denied" in res.stderr
-    assert _digest(A) == before
+    assert tree_digest(A) == before
 
 
 # ---------------------------------------------------------------------------- 10. misplaced archives and outputs
 @pytest.mark.parametrize("where", ["runs", "samples", "index", "samples/protocol=tracking", ".claims"])
 def test_an_archive_inside_another_archives_files_is_refused(A, where):
-    before = _digest(A)
+    before = tree_digest(A)
     with pytest.raises(ArchiveError, match="inside the"):
         open_archive(A / where / "B", create=True)
-    assert _digest(A) == before and not (A / where / "B").exists()
+    assert tree_digest(A) == before and not (A / where / "B").exists()
 
 
 def test_cli_refuses_an_archive_inside_another_archives_files(A):
-    before = _digest(A)
+    before = tree_digest(A)
     for args in (["archive", "list"], ["archive", "verify"], ["archive", "gc"]):
         res = run_twomass(*args, "--archive", A / "index" / "B")
         assert res.returncode == 2, res.stdout + res.stderr
         assert_one_line_error(res.stderr)
         assert "inside the index tables (index/)" in res.stderr, res.stderr
-    assert _digest(A) == before
+    assert tree_digest(A) == before
 
 
 @pytest.mark.parametrize("stage", ["ku", "eigen", "gain", "all"])
 def test_identify_out_into_an_archives_index_is_refused(A, stage):
-    before = _digest(A)
+    before = tree_digest(A)
     res = run_twomass("identify", stage, "--archive", A, "--out", A / "index" / "identified.toml")
     assert res.returncode == 2, res.stdout + res.stderr
     assert_one_line_error(res.stderr)
     assert "refusing to write" in res.stderr and "index tables" in res.stderr
-    assert _digest(A) == before  # nothing written, nothing run
+    assert tree_digest(A) == before  # nothing written, nothing run
 
 
 def test_plots_into_another_archives_runs_are_refused(A, tmp_path):

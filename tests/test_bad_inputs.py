@@ -10,7 +10,7 @@ import pytest
 
 from twomass.cli.main import main
 
-from .conftest import SMALL_TOML, run_twomass
+from .conftest import SMALL_TOML, run_twomass, tree_digest
 
 # ---------------------------------------------------------------------------- configuration files
 # (name, TOML text): each must be refused by `twomass --config FILE ...` before anything runs
@@ -83,10 +83,6 @@ def archive_dir(tmp_path: Path) -> Path:
     return a.root
 
 
-def _snapshot(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".lock"}
-
-
 def _refused(capsys: pytest.CaptureFixture[str], args: list[str]) -> str:
     """Run the CLI in this process; it must exit 2 with exactly one line on stderr, starting ``error:``."""
     code = main([str(a) for a in args])
@@ -100,11 +96,11 @@ def _refused(capsys: pytest.CaptureFixture[str], args: list[str]) -> str:
 
 @pytest.mark.parametrize(("name", "text"), BAD_CONFIGS, ids=[n for n, _ in BAD_CONFIGS])
 def test_bad_config_file(tmp_path, capsys, archive_dir, name, text):
-    before = _snapshot(archive_dir)
+    before = tree_digest(archive_dir)
     p = tmp_path / "bad.toml"
     p.write_text(text)
     _refused(capsys, ["--config", p, "run", "tracking", "--archive", archive_dir])
-    assert _snapshot(archive_dir) == before
+    assert tree_digest(archive_dir) == before
 
 
 def _special_files(tmp_path: Path) -> list[tuple[str, Path]]:
@@ -213,11 +209,11 @@ def _bad_args(tmp: Path, arch: Path) -> list[list[object]]:
 
 
 def test_bad_command_lines(tmp_path, capsys, archive_dir):
-    before = _snapshot(archive_dir)
+    before = tree_digest(archive_dir)
     cases = _bad_args(tmp_path, archive_dir)
     refused = [_refused(capsys, args) for args in cases]
     assert len(refused) == len(cases)
-    assert _snapshot(archive_dir) == before
+    assert tree_digest(archive_dir) == before
 
 
 def test_the_corpus_is_large():
@@ -261,7 +257,7 @@ def test_a_file_size_limit_is_one_line_and_loses_nothing(tmp_path):
     arch = tmp_path / "A"
     ok = run_twomass("run", "tracking", "--controller", "fo", "--delay", "1", "--reps", "1", "--archive", arch, timeout=300)
     assert ok.returncode == 0, ok.stderr
-    before = _snapshot(arch)
+    before = tree_digest(arch)
 
     def limit(nbytes: int):
         return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
@@ -274,7 +270,7 @@ def test_a_file_size_limit_is_one_line_and_loses_nothing(tmp_path):
         lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
         assert res.returncode == 2 and lines[-1].startswith("error: ") and "File too large" in lines[-1], res.stderr
         assert "Traceback" not in res.stderr and "internal error" not in res.stderr
-    after = _snapshot(arch)
+    after = tree_digest(arch)
     assert {k: v for k, v in after.items() if k in before and not k.startswith("index/")} == {k: v for k, v in before.items() if not k.startswith("index/")}
     from twomass.archive import open_archive
 
@@ -296,9 +292,9 @@ def small_archive(tmp_path_factory) -> tuple[Path, Path]:
     return toml, arch
 
 
-def _run_files(root: Path) -> dict[str, bytes]:
+def _run_files(root: Path) -> dict[str, str]:
     """The finished runs' files (MCAP and samples) by path: what must never change."""
-    return {k: v for k, v in _snapshot(root).items() if k.startswith(("runs/", "samples/")) and not Path(k).name.startswith(".")}
+    return {k: v for k, v in tree_digest(root).items() if k.startswith(("runs/", "samples/")) and not Path(k).name.startswith(".")}
 
 
 def _verify_json(root: Path) -> dict:

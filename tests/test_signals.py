@@ -189,13 +189,20 @@ def _campaign(tmp_path: Path) -> tuple[Path, Path]:
     return toml, tmp_path / "A"
 
 
-@pytest.mark.slow
-def test_sigterm_ends_the_campaign_and_its_workers(tmp_path):
+@contextmanager
+def _campaign_with_two_workers(tmp_path: Path) -> Iterator[tuple[subprocess.Popen, list, Path]]:
+    """A paced campaign on 2 workers, both running a plan: yields (process, its workers, archive)."""
     toml, arch = _campaign(tmp_path)
     with _twomass(tmp_path, "--config", toml, "campaign", "--workers", "2", "--realtime", "--archive", arch) as proc:
         _started(arch, 2, proc, 1.5)
         workers = _children(proc.pid)
         assert len(workers) == 2, workers
+        yield proc, workers, arch
+
+
+@pytest.mark.slow
+def test_sigterm_ends_the_campaign_and_its_workers(tmp_path):
+    with _campaign_with_two_workers(tmp_path) as (proc, workers, arch):
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=30) == TERMINATED, _stderr(tmp_path)
         _gone, alive = psutil.wait_procs(workers, timeout=5)
@@ -213,11 +220,7 @@ def test_sigterm_ends_the_campaign_and_its_workers(tmp_path):
 
 @pytest.mark.slow
 def test_sigkill_of_the_campaign_takes_its_workers_along(tmp_path):
-    toml, arch = _campaign(tmp_path)
-    with _twomass(tmp_path, "--config", toml, "campaign", "--workers", "2", "--realtime", "--archive", arch) as proc:
-        _started(arch, 2, proc, 1.5)
-        workers = _children(proc.pid)
-        assert len(workers) == 2, workers
+    with _campaign_with_two_workers(tmp_path) as (proc, workers, arch):
         proc.kill()
         proc.wait(timeout=10)
         _gone, alive = psutil.wait_procs(workers, timeout=5)

@@ -220,7 +220,7 @@ def test_kernel_runs_from_a_read_only_install(tmp_path):
 
     import twomass
 
-    from .test_archive import _read_only_command
+    from .conftest import read_only_command
 
     pkg = Path(twomass.__file__).parent
     script = ("from twomass.config import load_config; from twomass.design import build_controller; "
@@ -229,7 +229,7 @@ def test_kernel_runs_from_a_read_only_install(tmp_path):
               "d.load(tracking_plan(c, build_controller(c, 'hinf'), 1.0, 1, 1)); n = sum(len(b) for b in d.run()); "
               "print(n, d.end.status)")
     # only through a private read-only mount: never change the permissions of the installed package
-    cmd = _read_only_command(pkg, [sys.executable, "-c", script]) if os.geteuid() == 0 else None
+    cmd = read_only_command(pkg, [sys.executable, "-c", script]) if os.geteuid() == 0 else None
     if cmd is None:
         pytest.skip("needs a private mount namespace to make the installed package read-only")
     env = {**os.environ, "HOME": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")}

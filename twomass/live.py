@@ -47,6 +47,7 @@ from typing import TYPE_CHECKING, Any, Self
 import numpy as np
 
 from .errors import InputError
+from .processes import stop_process
 from .record import (
     SAMPLE_MESSAGE_BYTES,
     SAMPLE_SCHEMA_ENCODING,
@@ -507,10 +508,6 @@ def measure_overhead(cfg: Config, repeat: int = 3) -> dict[str, float]:
                             messages, busy_s = live.sent - sent, live.busy_s - busy0
         finally:
             live.stop()
-            try:
-                client.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                client.kill()
-                client.wait()
+            stop_process(client, terminate=False)  # it ends when the server goes
     return {"live_overhead": best["live"] / best["plain"] - 1.0, "live_run_s": best["live"], "live_plain_run_s": best["plain"],
             "live_messages": float(messages), "live_busy_s": busy_s}

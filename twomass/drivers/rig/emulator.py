@@ -43,6 +43,7 @@ from ...config import Config, load_config
 from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError
 from ...experiments.plan import ExperimentPlan, Limits
+from ...processes import stop_process
 from ...status import RunStatus
 from ..sim import SimSession, Twin, twin_from_config
 from . import protocol as P
@@ -857,8 +858,4 @@ def serve_process(config_paths: Sequence[str | Path] = (), realtime: bool = Fals
                 raise DriverError(f"the target emulator did not start: {lines[-1] if lines else 'no output'}")
             yield hit.group(1)
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_process(proc)
