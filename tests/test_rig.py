@@ -587,6 +587,31 @@ def test_an_interrupted_host_tells_the_target_why(short_cfg, plan, exc, said):
     assert 0 < rec.n_samples < plan.n_samples
 
 
+@pytest.mark.parametrize(("exc", "said"), [(KeyboardInterrupt(), "host interrupted (Ctrl-C)"),
+                                           (Terminated(), "host terminated (SIGTERM)")], ids=["ctrl-c", "sigterm"])
+def test_an_interrupt_in_the_engine_between_batches_names_itself_to_the_target(tmp_path, short_cfg, plan, exc, said):
+    """Ctrl-C lands in the engine (archiving a batch) more often than in the driver's wait on a loaded machine:
+    the target is still told what happened, not 'the host ended the run'."""
+    from twomass.engine import execute
+
+    calls = []
+
+    def progress(k: int, n: int) -> None:
+        calls.append(k)
+        if len(calls) == 2:
+            raise exc
+
+    with start_emulator(short_cfg, realtime=True) as emu:
+        with pytest.raises(type(exc)):
+            execute(plan, RigDriver(short_cfg, emu.target), open_archive(tmp_path / "a", create=True), short_cfg, progress=progress)
+        assert emu.wait_idle()
+        rec = emu.runs[-1]
+    assert rec.status == "aborted" and rec.cause == "host_abort" and rec.safe_output
+    assert rec.reason == f"aborted by the host: {said}"
+    runs = open_archive(tmp_path / "a").runs()
+    assert list(runs["status"]) == ["aborted"]
+
+
 def test_cli_ping(cli, emu):
     code, out, err = cli("rig", "ping", "--target", emu.target)
     assert code == 0, err

@@ -157,7 +157,8 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
 
     try:
         driver.load(plan)
-        for batch in driver.run():
+        batches = driver.run()  # held, not only iterated: an exception raised here would otherwise close it while
+        for batch in batches:   # unwinding, before the handlers below stop the driver with the reason
             published_ns = time.time_ns()
             k = np.arange(batch.k0, batch.k0 + len(batch), dtype=np.int64)
             cols = {"t_s": k * Ts, "r_m": plan.r_m[k], "y_m": batch.y_m, "u_V": batch.u_V,

@@ -18,6 +18,7 @@ import json
 import selectors
 import socket
 import statistics
+import sys
 import time
 import zlib
 from collections import deque
@@ -490,11 +491,14 @@ class RigDriver:
         return ""
 
     def stop(self, success: bool = False) -> None:
-        """End the run now: ``success=False`` sends ABORT, ``True`` STOP (both make the target safe)."""
+        """End the run now: ``success=False`` sends ABORT, ``True`` STOP (both make the target safe).
+
+        Called while Ctrl-C or SIGTERM is being handled (the engine's interrupt handler), the ABORT names it."""
         if self._link is None:
             return
         if not success:
-            self._abort("stopped by the host")
+            handling = sys.exc_info()[1]
+            self._abort(_interrupt_reason(handling) if isinstance(handling, KeyboardInterrupt) else "stopped by the host")
             return
         link = self._link
         try:
