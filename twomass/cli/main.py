@@ -16,6 +16,7 @@ import sys
 import threading
 from pathlib import Path
 from types import FrameType
+from typing import NoReturn
 
 import typer
 
@@ -169,6 +170,29 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, old)
 
 
+def run() -> NoReturn:
+    """The ``twomass`` console script and ``python -m twomass``: :func:`main`, then leave the process.
+
+    Once the command is done (its files closed, its pools joined, the ``atexit`` handlers run and the
+    output flushed) the process ends with ``os._exit``, without the interpreter's and the native
+    libraries' teardown: pyarrow's thread pools can abort in it now and then, after all the work, with
+    "terminate called without an active exception" and SIGABRT instead of the command's exit code
+    (apache/arrow#34314).  Where a non-daemon thread is still running, the process leaves the ordinary
+    way, which waits for it."""
+    import atexit
+
+    code = main()
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        sys.exit(code)
+    atexit._run_exitfuncs()  # what the interpreter would run at exit: temporary directories, multiprocessing, logging
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: the output is lost
+            code = code or 1
+    os._exit(code)
+
+
 def _main(args: list[str]) -> int:
     """:func:`main` without the SIGTERM handler."""
     try:
@@ -208,4 +232,4 @@ def _main(args: list[str]) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()
