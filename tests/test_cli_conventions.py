@@ -413,3 +413,24 @@ def test_json_is_one_line_when_piped_and_indented_on_a_terminal(work, runs):
     assert piped.count("\n") == 1 and json.loads(piped)["runs"] == runs
     rc, out, _ = on_terminal("archive", "list", "--json", "--archive", work["archive"], cols=100)
     assert rc == 0 and out.count("\n") > 3 * len(runs) and json.loads(out)["runs"] == runs
+
+
+@pytest.mark.parametrize("thread", [False, True], ids=["quick-exit", "a-thread-still-running"])
+def test_the_console_script_runs_atexit_handlers_and_waits_for_threads_before_it_leaves(tmp_path, thread):
+    """``run()`` ends the process with os._exit (no native teardown), but only after what an ordinary exit
+    does for Python code: atexit handlers, flushed output; with a non-daemon thread running, the ordinary exit."""
+    code = (
+        "import atexit, sys, threading, time\n"
+        f"atexit.register(lambda: open({str(tmp_path / 'atexit')!r}, 'w').write('ran'))\n"
+        f"if {thread}:\n"
+        f"    threading.Thread(target=lambda: (time.sleep(0.5), open({str(tmp_path / 'thread')!r}, 'w').write('done'))).start()\n"
+        "sys.argv = ['twomass', '--version']\n"
+        "from twomass.cli.main import run\n"
+        "run()\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=_env())
+    assert r.returncode == 0 and r.stdout.startswith("twomass "), r.stderr
+    assert (tmp_path / "atexit").read_text() == "ran"
+    assert (tmp_path / "thread").exists() == thread
+    bad = subprocess.run([sys.executable, "-m", "twomass", "archive", "list", "--archive", str(tmp_path / "none")],
+                         capture_output=True, text=True, timeout=60, env=_env())
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ")
