@@ -11,6 +11,7 @@ import time
 import pytest
 
 from twomass.archive import open_archive
+from twomass.archive.layout import MARKER
 
 from .conftest import SMALL_TOML, assert_one_line_error, run_twomass
 
@@ -92,7 +93,7 @@ def test_killed_campaign_resumes(small, tmp_path):
     deadline = time.time() + 240
     first = []
     while time.time() < deadline:
-        if (root / "index" / "runs.parquet").exists():
+        if (root / MARKER).exists():  # written last when the archive is created, after its empty run index
             first = list(open_archive(root).runs(status="complete")["run_id"])
             if len(first) >= 3:
                 break
