@@ -284,9 +284,9 @@ def read_measurement(path: Path, rig: RigParams | None = None) -> pd.DataFrame:
                              f"[{lo:g}, {hi:g}] (the rig's limits widened by their span; units are s, m, V)")
     from ..experiments.plan import Limits
 
-    bad = Limits.of(rig).violation(df["u_V"].to_numpy(), df["y_m"].to_numpy(), k0=1)  # what a host refuses from a target
-    if bad is not None:
-        raise InputError(f"{path.name}: {bad.replace('at sample ', 'at row ')} (the rig's limits)")
+    refused = Limits.of(rig).violation(df["u_V"].to_numpy(), df["y_m"].to_numpy(), k0=1)  # what a host refuses from a target
+    if refused is not None:
+        raise InputError(f"{path.name}: {refused.replace('at sample ', 'at row ')} (the rig's limits)")
     for c in ("u_ff_V", "d_V", "x1_m"):
         if c not in df.columns:
             df[c] = 0.0 if c != "x1_m" else np.nan

@@ -79,14 +79,15 @@ def _figures(summary: pd.DataFrame, bounds: Mapping[str, Any], linear: Mapping[s
     colors = {"fo": "tab:blue", "hinf": "tab:red"}
     labels = {"fo": "C_FO", "hinf": "C_inf"}
     files: list[Path] = []
-    for proto, gp in summary.groupby("protocol", sort=False):
+    for key, gp in summary.groupby("protocol", sort=False):
+        proto = str(key)
         fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
         for ctrl, group in gp.groupby("controller", sort=False):
             g = group.sort_values("delay_factor")
             c = colors.get(str(ctrl))
             for ax, m in zip(axes, ("e_rms", "e_max"), strict=True):
                 ax.fill_between(g["delay_factor"], g[f"{m}_p5_mm"], g[f"{m}_p95_mm"], color=c, alpha=0.2, lw=0)
-                ax.plot(g["delay_factor"], g[f"{m}_median_mm"], color=c, label=f"{labels.get(str(ctrl), ctrl)} median, 5-95 %")
+                ax.plot(g["delay_factor"], g[f"{m}_median_mm"], color=c, label=f"{labels.get(str(ctrl), str(ctrl))} median, 5-95 %")
         for ax, title in zip(axes, ("e_RMS [mm]", "|e_max| [mm]"), strict=True):
             ax.set_xlabel("delay factor tau / tau_n")
             ax.set_ylabel(title)
@@ -100,16 +101,16 @@ def _figures(summary: pd.DataFrame, bounds: Mapping[str, Any], linear: Mapping[s
         for ctrl, group in gp.groupby("controller", sort=False):
             g = group.sort_values("delay_factor")
             c = colors.get(str(ctrl))
-            ax.plot(g["delay_factor"], g["p_unstable"], "o-", ms=3, color=c, label=f"{labels.get(str(ctrl), ctrl)}")
+            ax.plot(g["delay_factor"], g["p_unstable"], "o-", ms=3, color=c, label=f"{labels.get(str(ctrl), str(ctrl))}")
             b = bounds[str(proto)][str(ctrl)]["boundary"]
             if b is not None:
                 ax.axvline(b, color=c, ls="-", lw=0.8, alpha=0.7)
             lin = linear.get(str(ctrl), {})
             if lin.get("design") is not None:
-                ax.axvline(lin["design"], color=c, ls="--", lw=1, label=f"{labels.get(str(ctrl), ctrl)} linear (design model)")
+                ax.axvline(lin["design"], color=c, ls="--", lw=1, label=f"{labels.get(str(ctrl), str(ctrl))} linear (design model)")
             tw = lin.get("twin", {}).get(str(proto))
             if tw is not None:
-                ax.axvline(tw, color=c, ls=":", lw=1, label=f"{labels.get(str(ctrl), ctrl)} linear (twin at set point)")
+                ax.axvline(tw, color=c, ls=":", lw=1, label=f"{labels.get(str(ctrl), str(ctrl))} linear (twin at set point)")
         ax.axhline(1 - STABLE_SHARE, color="k", lw=0.6, ls="-.")
         ax.set_xlabel("delay factor tau / tau_n")
         ax.set_ylabel("probability of instability")
