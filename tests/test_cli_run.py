@@ -53,7 +53,7 @@ def test_run_seed_option(cli, small, tmp_path):
     (["run", "sinus"], "unknown protocol"),
     (["run", "tracking", "--controller", "pid"], "unknown controller"),
     (["run", "tracking", "--reps", "0"], "--reps"),
-    (["run", "disturbance", "--amplitude", "5"], "saturate"),
+    (["run", "disturbance", "--amplitude", "5"], "would reach the"),
     (["run", "disturbance", "--amplitude", "-1"], "amplitude"),
     (["run", "tracking", "--driver", "usb"], "unknown driver"),
     # found by a bad-input sweep: these crashed (MemoryError, OverflowError), hung, or ran nothing with exit 0

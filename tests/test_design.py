@@ -218,7 +218,7 @@ def test_steady_state_start_is_at_rest(cfg, ctrls):
 @pytest.mark.parametrize(
     "overrides, controller, match",
     [
-        ({"plant": {"k": 1e300}}, "fo", "cannot design C_FO with these parameters: numerical failure"),
+        ({"plant": {"k": 1e300}}, "fo", "cannot design C_FO with these parameters: the loop has no finite, non-zero gain at 1.49 rad/s"),
         ({"plant": {"m": 1e-300}}, "fo", "cannot design C_FO with these parameters: the plant has no low-damped pole pair"),
         ({"plant": {"m": 1e-300}}, "hinf", "cannot design C_inf with these parameters"),
         ({"plant": {"k": 1e26}}, "hinf", "cannot design C_inf with these parameters: hinfsyn failed"),
@@ -250,10 +250,18 @@ def _unchecked(**plant: float):
 
 
 def test_no_gain_crossover_is_a_design_error_without_warnings(recwarn):
+    """With a literal gain the analysis finds no crossover; with the gain rule there is no gain to solve for."""
+    import dataclasses
+
     from twomass.design import design_stage
     from twomass.errors import DesignError
 
+    cfg = _unchecked(k=1e26)
+    literal = dataclasses.replace(cfg.design.fo, kpil_gain=213.0, crossover_rad_s=None)
+    object.__setattr__(cfg, "design", dataclasses.replace(cfg.design, fo=literal))
     with pytest.raises(DesignError, match="cannot design C_FO with these parameters: the open loop has no gain crossover"):
+        design_stage(cfg, ["fo"])
+    with pytest.raises(DesignError, match="cannot design C_FO with these parameters: the loop has no finite, non-zero gain"):
         design_stage(_unchecked(k=1e26), ["fo"])
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
 

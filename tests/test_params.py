@@ -17,7 +17,7 @@ def test_defaults_are_table_1(cfg):
     p = cfg.plant
     assert (p.k, p.m, p.M, p.eta, p.zeta, p.Psi, p.R, p.g) == (200.0, 0.6, 0.75, 200.0, 0.02, 17.16, 5.23, 9.81)
     assert cfg.rig.Ts_s == 2e-4
-    assert cfg.design.fo.kpil_gain == 213.0
+    assert cfg.design.fo.kpil_gain is None and cfg.design.fo.crossover_rad_s == 1.49  # the gain rule, at the paper's crossover
     assert cfg.design.hinf.w2_pole_rad_s == 2850.0
     assert cfg.protocol.delay_factors == (0.9, 1.0, 1.1)
 

@@ -154,8 +154,9 @@ def test_points_keys_seeds_and_draws_are_deterministic(short_cfg):
 def test_at_delay_equals_building_the_plan(short_cfg, fo):
     cfg = short_cfg[0]
     for build in (lambda f: tracking_plan(cfg, fo, f, 1, 3), lambda f: disturbance_plan(cfg, fo, f, 1, 3, check_saturation=False)):
-        a, b = at_delay(cfg, build(1.0), 1.7), build(1.7)
+        a, b = at_delay(cfg, build(1.0), 1.7, fo), build(1.7)
         assert a.describe() == b.describe()
+        assert not at_delay(cfg, build(1.0), 1.7).loop  # without the controller, the loop is not predicted
         for name in ("r_m", "u_ff_V", "d_V"):
             assert np.array_equal(getattr(a, name), getattr(b, name))
 

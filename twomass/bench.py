@@ -362,7 +362,10 @@ def calibration_bench(rigs: Sequence[str] | None = None, progress: Callable[[str
                       grid_mm: Sequence[float] | None = None) -> dict:
     """The calibration workflow (:func:`twomass.prediction.predict_rig`) on the emulated test rigs.
 
-    Returns ``{"rigs": {name: result}}``, each with the worst cell per metric.
+    Returns ``{"rigs": {name: result}}``, each with the worst cell per metric and a ``status``: ``"pass"``
+    (every cell within :data:`~twomass.prediction.TOLERANCES`), ``"refused"`` (a stage refused with its
+    reason before the campaign ran anything: an untrustworthy fit, an unstable loop, a disturbance the
+    model predicts would hit a limit) or ``"fail"`` (cells out of tolerance).
     """
     from .errors import InputError, TwomassError
     from .prediction import RIGS, predict_rig
@@ -380,7 +383,8 @@ def calibration_bench(rigs: Sequence[str] | None = None, progress: Callable[[str
         for name in names:
             try:
                 res = predict_rig(RIGS[name], Path(td) / name, grid_mm=grid_mm, say=functools.partial(_say_rig, say, name))
+                res["status"] = "pass" if res["ok"] else "fail"
             except TwomassError as exc:  # a refused stage is a result of the benchmark, not its end
-                res = {"truth": RIGS[name], "error": str(exc), "ok": False}
+                res = {"truth": RIGS[name], "error": str(exc), "ok": False, "status": "refused"}
             out["rigs"][name] = res
     return out

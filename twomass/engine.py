@@ -25,6 +25,7 @@ import os
 import signal
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor
 from concurrent.futures import wait as futures_wait
@@ -38,14 +39,16 @@ from . import __version__
 from .archive import Archive, open_archive
 from .archive.claims import PlanClaims
 from .config import Config
-from .drivers import Driver, Stoppable, Warmable, make_driver
-from .errors import DriverError, RunAborted, Terminated, TwomassError
+from .design.stage import LABELS, describe_loop
+from .drivers import HARDWARE_DRIVERS, Driver, Stoppable, Warmable, make_driver
+from .errors import DesignWarning, DriverError, InputError, RunAborted, Terminated, TwomassError
 from .evaluate.metrics import run_metrics
 from .experiments.plan import ExperimentPlan
 from .record import RunObserver, log_times_ns
 from .status import RunStatus
 
-__all__ = ["RunFailure", "RunResult", "RunSummary", "completed_keys", "execute", "pool_size", "run_meta", "run_plans"]
+__all__ = ["RunFailure", "RunResult", "RunSummary", "check_loops", "completed_keys", "execute", "pool_size", "run_meta",
+           "run_plans"]
 
 
 @dataclass(frozen=True)
@@ -90,6 +93,34 @@ RunResult = RunSummary | RunFailure
 """One entry of :func:`run_plans`' results."""
 
 
+def check_loops(plans: Sequence[ExperimentPlan], driver_name: str, allow_unstable: bool = False) -> None:
+    """Refuse, before anything runs, plans whose closed loop the model predicts unstable on a hardware driver.
+
+    Each plan carries the model's prediction at its own delay (:attr:`ExperimentPlan.loop`).  On a driver of
+    :data:`~twomass.drivers.HARDWARE_DRIVERS` such a plan is refused unless ``allow_unstable``; elsewhere (the
+    twin, where sweeps explore instability on purpose) it runs, with one :class:`~twomass.errors.DesignWarning`
+    per controller and delay.
+
+    Raises
+    ------
+    InputError
+        ``refusing to run on the rig: C_FO at 1.1 tau_n: unstable (2 closed-loop roots ...), phase margin ...``.
+    """
+    unstable: dict[tuple[str, float], ExperimentPlan] = {}
+    for plan in plans:
+        if plan.predicted_unstable:
+            unstable.setdefault((plan.controller_name, plan.delay_factor), plan)
+    if not unstable:
+        return
+    texts = [describe_loop(LABELS.get(name, name), f, plan.loop) for (name, f), plan in unstable.items()]
+    if driver_name in HARDWARE_DRIVERS and not allow_unstable:
+        more = f" (and {len(texts) - 1} more controller/delay pair{'s' if len(texts) > 2 else ''})" if len(texts) > 1 else ""
+        raise InputError(f"refusing to run on the {driver_name}: {texts[0]} on the configured model{more}; "
+                         "--allow-unstable runs it anyway")
+    for text in texts:  # from here (stacklevel 1): Python's registry shows each text once, whoever checks again
+        warnings.warn(DesignWarning(f"{text} on the configured model: the run may diverge"), stacklevel=1)
+
+
 def run_meta(plan: ExperimentPlan, cfg: Config, driver_name: str, driver_info: dict | None = None) -> dict[str, Any]:
     """The metadata recorded with a run (the MCAP ``run`` record and the index row)."""
     d = plan.describe()
@@ -106,6 +137,7 @@ def run_meta(plan: ExperimentPlan, cfg: Config, driver_name: str, driver_info: d
         "eval_stop_s": plan.eval_stop_s,
         "plan_key": plan.key,
         "config_digest": cfg.digest(),
+        "design_spec": plan.design_spec,
         "parameters": cfg.to_dict(),
         "plan": d,
         "driver_info": driver_info or {},
@@ -353,7 +385,7 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
               driver_opts: dict | None = None, workers: int = 1, resume: bool = True,
               controller_docs: dict[str, bytes] | None = None,
               on_result: Callable[[RunResult], None] | None = None,
-              observers: Sequence[RunObserver] = ()) -> list[RunResult]:
+              observers: Sequence[RunObserver] = (), allow_unstable: bool = False) -> list[RunResult]:
     """Run many plans, skipping those already complete in the archive (``resume``).
 
     With ``workers > 1`` the plans run in that many processes (at most one per
@@ -367,7 +399,11 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, archive: Archive, dr
     split the plans with this one: the plans another process holds are left for
     last, then waited for, and taken from the archive once complete (or run
     here, if that process died or its run did not complete).
+
+    Plans whose loop the model predicts unstable are refused on a hardware driver unless
+    ``allow_unstable`` (:func:`check_loops`).
     """
+    check_loops(plans, driver_name, allow_unstable)
     driver_opts = driver_opts or {}
     docs = controller_docs or {}
     done = completed_keys(archive, cfg, driver_name) if resume else {}

@@ -26,6 +26,23 @@ class InputError(TwomassError):
     """An invalid argument or experiment request."""
 
 
+class LimitError(InputError):
+    """A plan's disturbance would reach a limit of the rig, predicted on the model.
+
+    Attributes
+    ----------
+    limit : str
+        The limit it reaches (e.g. ``"the stroke watchdog on y (rig.y_min_m..y_max_m)"``).
+    admissible_V : float
+        The largest admissible disturbance peak for this plan [V].
+    """
+
+    def __init__(self, message: str, limit: str, admissible_V: float) -> None:
+        super().__init__(message)
+        self.limit = limit
+        self.admissible_V = admissible_V
+
+
 class DesignError(TwomassError):
     """A controller cannot be designed from the given ingredients."""
 
@@ -66,3 +83,11 @@ class Terminated(KeyboardInterrupt):
 
     def __str__(self) -> str:
         return self.reason
+
+
+class TwomassWarning(UserWarning):
+    """Something the user should know that does not stop the command (the CLI prints ``warning: <message>``)."""
+
+
+class DesignWarning(TwomassWarning):
+    """A design violates the specification (``[design] min_phase_margin_deg``, ...), or a loop is unstable."""

@@ -44,8 +44,12 @@ RIGS: dict[str, dict[str, Any]] = {
     "B": {"sim": {"plant": {"k": 170.0, "eta": 140.0}, "k_m": 1.45}},
     "C": {"sim": {"plant": {"k": 260.0, "eta": 280.0}}},
     "D": {},
+    "E": {"sim": {"plant": {"k": 190.0, "eta": 90.0}}},
+    "F": {"sim": {"plant": {"k": 230.0, "eta": 120.0}, "k_m": 1.2}},
+    "G": {"sim": {"plant": {"k": 210.0, "eta": 100.0}, "k_m": 1.38, "u_ss_coeffs": [4.5, -12.0, 150.0]}},
 }
-"""The emulated test rigs (truth files for ``twomass --config truth.toml rig serve``); D is Table 1 itself."""
+"""The emulated test rigs (truth files for ``twomass --config truth.toml rig serve``); D is Table 1 itself.
+A, E, F and G are less damped than Table 1 (eta <= 120 kg/s): the FO design's gain must follow them."""
 
 METRICS = ("e_rms_mm", "e_max_mm", "u_max_V")
 TOLERANCES = {"e_rms_mm": 0.10, "e_max_mm": 0.15, "u_max_V": 0.05}

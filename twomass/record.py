@@ -173,7 +173,7 @@ def status_message(meta: Mapping[str, Any], status: str, reason: str = "", sampl
 METADATA_TYPES: dict[str, type] = {
     "delay_factor": float, "tau_s": float, "Ts_s": float, "eval_start_s": float, "eval_stop_s": float,
     "repetition": int, "seed": int, "samples": int,
-    "parameters": dict, "plan": dict, "driver_info": dict, "driver_end": dict,
+    "parameters": dict, "plan": dict, "driver_info": dict, "driver_end": dict, "design_spec": dict,
 }
 """The run metadata that is not text, by type; every other key holds a string."""
 

@@ -42,8 +42,8 @@ def register(app: typer.Typer) -> None:
     @app.command("bench", cls=Command)
     def bench(quick: bool = typer.Option(False, "--quick", help="Skip the campaign and the 1000-run archive."),
               calibration: bool = typer.Option(False, "--calibration", help="Instead: the calibration workflow on the "
-                                               "emulated test rigs A-D; print the worst Table-2 cell per rig."),
-              rig: list[str] = typer.Option([], "--rig", metavar="NAME", help="With --calibration: only these rigs (A, B, C, D)."),
+                                               "emulated test rigs A-G; print the worst Table-2 cell per rig."),
+              rig: list[str] = typer.Option([], "--rig", metavar="NAME", help="With --calibration: only these rigs (A..G, twomass.prediction.RIGS)."),
               as_json: bool = typer.Option(False, "--json", help="Print the result as JSON.")) -> None:
         """Measure the kernel, one run, the campaign, the archive and peak memory (or, with --calibration,
         how well the calibrated twin predicts each emulated rig)."""

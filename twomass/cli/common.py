@@ -47,6 +47,9 @@ LIVE_OPT = typer.Option(None, "--live", metavar="[HOST:]PORT",
                              "(host default 127.0.0.1, e.g. --live 8765); the runs go one after the other.")
 REALTIME_OPT = typer.Option(False, "--realtime", help="Driver sim: pace the runs at Ts (a 21 s run takes 21 s), to watch "
                                                        "them with --live; the rig always runs in real time.")
+ALLOW_UNSTABLE_OPT = typer.Option(False, "--allow-unstable",
+                                  help="Driver rig: run plans whose closed loop the configured model predicts unstable "
+                                       "(refused without it); the twin runs them with a warning.")
 """The options several commands share, declared once."""
 
 

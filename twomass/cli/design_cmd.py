@@ -65,6 +65,26 @@ def _cell(d: dict[str, Any], key: str, form: str) -> str:
     return "-" if v is None else (form.format(v) if isinstance(v, (int, float)) else fmt(v))
 
 
+RULES = {"crossover": "solved for the crossover ωc = {wc:.4g} rad/s ([design.fo] crossover_rad_s)",
+         "hinf_crossover": "solved for C_inf's crossover ωc = {wc:.4g} rad/s ([design.fo] crossover_rad_s = \"hinf\")",
+         "literal": "as given ([design.fo] kpil_gain)"}
+"""How ``design`` says which rule set K_PIL's gain (:data:`twomass.design.fo.GAIN_RULES`)."""
+
+
+def _tuning_lines(c: dict[str, Any]) -> list[str]:
+    """The K_PIL gain and its rule (C_FO), then the verdict on the specification."""
+    lines = []
+    if "kpil_gain" in c:
+        rule = RULES[c["gain_rule"]].format(wc=c.get("target_crossover_rad_s") or float("nan"))
+        lines.append(f"K_PIL gain {c['kpil_gain']:.5g} V/m, {rule}")
+    spec = c["spec"]
+    delays = ", ".join(spec["stability"])
+    gm = f", GM ≥ {spec['min_gain_margin']:g}" if spec.get("min_gain_margin") is not None else ""
+    head = f"specification (PM ≥ {spec['min_phase_margin_deg']:g}°{gm}, stable at {delays} τn):"
+    lines.append(f"{head} met" if spec["ok"] else f"{head} VIOLATED: " + "; ".join(spec["violations"]))
+    return lines
+
+
 def _print(result: dict[str, Any]) -> None:
     """The plant, then per controller a table of paper / printed / designed values with their units."""
     from rich.table import Table
@@ -82,6 +102,8 @@ def _print(result: dict[str, Any]) -> None:
         for key, label, form in ROWS:
             t.add_row(label, _cell(c["paper"], key, form), _cell(c["printed"], key, form), _cell(c, key, form))
         con.print(t)
+        for line in _tuning_lines(c):
+            say(f"  {line}")
         if c.get("file"):
             say(f"  saved {c['file']} and {c['mat_file']}")
     for f in result.get("figures", []):

@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from .common import ARCHIVE_OPT, DRIVER_OPT, LIVE_OPT, REALTIME_OPT, TARGET_OPT, Command, config, console, emit_json, fmt, say
+from .common import ALLOW_UNSTABLE_OPT, ARCHIVE_OPT, DRIVER_OPT, LIVE_OPT, REALTIME_OPT, TARGET_OPT, Command, config, console, emit_json, fmt, say
 from .common import progress as _progress
 
 app = typer.Typer(no_args_is_help=True)
@@ -47,6 +47,7 @@ def ku(
     workers: int = WORKERS_OPT,
     live: str | None = LIVE_OPT,
     realtime: bool = REALTIME_OPT,
+    allow_unstable: bool = ALLOW_UNSTABLE_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Closed-loop steady states on a grid from both ends of the stroke; least-squares u_ss(x1), k_u, mean(k_u^-1).
@@ -61,7 +62,8 @@ def ku(
     with _live(live) as observers, _progress(not as_json) as bar:
         task = bar.add_task("identify ku runs", total=2 * len(pts))
         res = identify_ku(cfg, grid_mm, driver, target, archive, out, plots, controller, workers,
-                          on_run=lambda rec: bar.advance(task), observers=observers, realtime=realtime)
+                          on_run=lambda rec: bar.advance(task), observers=observers, realtime=realtime,
+                          allow_unstable=allow_unstable)
     d = res.to_dict()
     if as_json:
         emit_json(d)
@@ -161,6 +163,7 @@ def gain(
     controller: str = CONTROLLER_OPT,
     live: str | None = LIVE_OPT,
     realtime: bool = REALTIME_OPT,
+    allow_unstable: bool = ALLOW_UNSTABLE_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Closed-loop step; least-squares k_m against the model re-simulated with the same plan.
@@ -171,7 +174,8 @@ def gain(
     cfg = config()
     _check_driver(driver, target)
     with _live(live) as observers:
-        d = identify_gain(cfg, driver, target, archive, out, plots, controller, observers=observers, realtime=realtime).to_dict()
+        d = identify_gain(cfg, driver, target, archive, out, plots, controller, observers=observers, realtime=realtime,
+                          allow_unstable=allow_unstable).to_dict()
     if as_json:
         emit_json(d)
         return
@@ -194,6 +198,7 @@ def all_(
     workers: int = WORKERS_OPT,
     live: str | None = LIVE_OPT,
     realtime: bool = REALTIME_OPT,
+    allow_unstable: bool = ALLOW_UNSTABLE_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
     """Calibrate the model: ku -> eigen -> gain -> validate, each stage on the model the previous ones calibrated.
@@ -212,7 +217,7 @@ def all_(
         res = identify_all(cfg, driver, target, archive, out, plots, controller, grid_mm, workers,
                            on_run=lambda rec: bar.advance(task),
                            on_stage=lambda name: bar.update(task, description=f"identify all: {name}"),
-                           observers=observers, realtime=realtime)
+                           observers=observers, realtime=realtime, allow_unstable=allow_unstable)
     d = res.to_dict()
     if as_json:
         emit_json(d)

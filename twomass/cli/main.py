@@ -14,14 +14,16 @@ import os
 import signal
 import sys
 import threading
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
-from typing import NoReturn
+from typing import NoReturn, TextIO
 
 import typer
 
 from .. import __version__
-from ..errors import Terminated, TwomassError
+from ..errors import Terminated, TwomassError, TwomassWarning
 from . import common
 from .common import state
 
@@ -193,8 +195,34 @@ def run() -> NoReturn:
     os._exit(code)
 
 
+def _warning_printer() -> Callable[..., None]:
+    """A ``warnings.showwarning`` for one command: a :class:`~twomass.errors.TwomassWarning` is one
+    ``warning: ...`` line on stderr, each text once (the library may check a design many times, and
+    Python's own once-per-location registry is reset whenever a filter changes); others as usual."""
+    shown: set[str] = set()
+    original = warnings.showwarning
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int, file: TextIO | None = None,
+             line: str | None = None) -> None:
+        if not issubclass(category, TwomassWarning):
+            original(message, category, filename, lineno, file, line)
+        elif str(message) not in shown:
+            shown.add(str(message))
+            print(_printable(f"warning: {message}"), file=sys.stderr)
+
+    return show
+
+
 def _main(args: list[str]) -> int:
-    """:func:`main` without the SIGTERM handler."""
+    """:func:`main` without the SIGTERM handler, the library's warnings shown as ``warning:`` lines."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", TwomassWarning)  # :func:`_warning_printer` shows each text once
+        warnings.showwarning = _warning_printer()
+        return _command(args)
+
+
+def _command(args: list[str]) -> int:
+    """Run the command of ``args``; errors become their one line and exit code."""
     try:
         name = None if os.environ.get("_TWOMASS_COMPLETE") else command_name(args)  # shell completion needs them all
         app = build_app(None if name is None else [name])

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import typer
 
 from .common import (
+    ALLOW_UNSTABLE_OPT,
     ARCHIVE_OPT,
     DRIVER_OPT,
     LIVE_OPT,
@@ -58,7 +59,7 @@ def _row(r: RunResult) -> dict[str, Any]:
 
 def _execute(cfg: Config, plans: list, docs: dict[str, bytes], arch: Archive, driver: str, target: str | None,
              workers: int, resume: bool, as_json: bool, title: str, observers: Sequence[RunObserver] = (),
-             realtime: bool = False) -> list[RunResult]:
+             realtime: bool = False, allow_unstable: bool = False) -> list[RunResult]:
     """Run the plans with a progress bar (stderr) and one result line per finished run (stdout)."""
     from ..campaign import execute_plans
 
@@ -73,7 +74,7 @@ def _execute(cfg: Config, plans: list, docs: dict[str, bytes], arch: Archive, dr
                 result_line(bar, _line(r))
 
         execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=resume, on_result=done, observers=observers,
-                      realtime=realtime)
+                      realtime=realtime, allow_unstable=allow_unstable)
     return results
 
 
@@ -118,6 +119,7 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(1, "--workers", metavar="N", help="Parallel processes (driver sim); at most one per plan and per core."),
         live: str | None = LIVE_OPT,
         realtime: bool = REALTIME_OPT,
+        allow_unstable: bool = ALLOW_UNSTABLE_OPT,
         as_json: bool = typer.Option(False, "--json", help="Print the runs as JSON."),
     ) -> None:
         """Run one protocol's plans, archive every run, print one line per run (stdout; progress on stderr)."""
@@ -135,10 +137,11 @@ def register(app: typer.Typer) -> None:
             raise InputError("--workers must be >= 1")
         check_driver(driver, target)
         with live_observers(live, _announce) as observers:  # a bad or busy address ends here, before any work
-            plans, docs = prepare_protocol(cfg, protocol, split_list(controller), factors, reps, seed, amplitude)
+            plans, docs = prepare_protocol(cfg, protocol, split_list(controller), factors, reps, seed, amplitude, driver,
+                                           allow_unstable)
             arch = _archive(archive)
             results = _execute(cfg, plans, docs, arch, driver, target, workers, False, as_json, f"{protocol} runs",
-                               observers, realtime)
+                               observers, realtime, allow_unstable)
         if as_json:
             emit_json({"runs": [_row(r) for r in results]})
         _exit_if_failed(results, as_json)
@@ -152,6 +155,7 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(2, "--workers", metavar="N", help="Parallel processes (driver sim); at most one per plan and per core."),
         live: str | None = LIVE_OPT,
         realtime: bool = REALTIME_OPT,
+        allow_unstable: bool = ALLOW_UNSTABLE_OPT,
         as_json: bool = typer.Option(False, "--json", help="Print runs and report as JSON."),
     ) -> None:
         """The whole paper: both controllers, both protocols, three delays, three repetitions; then evaluate and report.
@@ -168,6 +172,7 @@ def register(app: typer.Typer) -> None:
         check_driver(driver, target)
         if live is not None:
             parse_live_address(live)  # a bad address ends here, before the archive is created
+        plans, docs = prepare_campaign(cfg, driver, allow_unstable)  # a refused plan ends here, before the archive is created
         arch = _archive(archive)
         if out is not None:
             from ..outputs import ensure_out_dir
@@ -175,9 +180,8 @@ def register(app: typer.Typer) -> None:
             arch.check_output_path(out)  # never into runs/, samples/ or index/
             ensure_out_dir(out, "--out")
         with live_observers(live, _announce) as observers:
-            plans, docs = prepare_campaign(cfg)
             results = _execute(cfg, plans, docs, arch, driver, target, workers, True, as_json, "campaign runs",
-                               observers, realtime)
+                               observers, realtime, allow_unstable)
         report = _report_after_campaign(cfg, arch, out, as_json)
         if as_json:
             emit_json({"runs": [_row(r) for r in results], "report": report})

@@ -11,6 +11,7 @@ The model depends on :mod:`.schema` only.
 
 from .load import check_delays, default_config, load_config
 from .schema import (
+    CROSSOVER_FROM_HINF,
     MAX_REPETITIONS,
     MAX_RUN_SAMPLES,
     MAX_SEED,
@@ -32,6 +33,7 @@ from .schema import (
 from .toml import dumps_toml
 
 __all__ = [
+    "CROSSOVER_FROM_HINF",
     "MAX_REPETITIONS",
     "MAX_RUN_SAMPLES",
     "MAX_SEED",

@@ -13,6 +13,7 @@ import math
 import os
 import stat
 import tomllib
+import types
 import typing
 from collections.abc import Iterable, Mapping
 from importlib import resources
@@ -20,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
-from .schema import TWIN_FROM_MODEL, Config, PlantParams, run_lengths_s
+from .schema import TWIN_FROM_MODEL, Config, PlantParams, optional_keys, run_lengths_s
 
 __all__ = ["check_delays", "default_config", "load_config"]
 
@@ -116,7 +117,7 @@ def _merge(base: dict[str, Any], over: Mapping[str, Any], path: str = "") -> dic
     out = dict(base)
     for key, value in over.items():
         where = f"{path}{key}"
-        if key not in base and not (path == "sim." and key in TWIN_FROM_MODEL):
+        if key not in base and not (path == "sim." and key in TWIN_FROM_MODEL) and where not in optional_keys():
             raise ConfigError(f"config: unknown key '{where}'")
         if isinstance(base.get(key), dict):
             if not isinstance(value, dict):
@@ -133,6 +134,8 @@ def _merge(base: dict[str, Any], over: Mapping[str, Any], path: str = "") -> dic
 
 
 def _coerce(value: Any, hint: Any, where: str) -> Any:
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):  # an optional field: the type beside None
+        (hint,) = (a for a in typing.get_args(hint) if a is not type(None))
     origin = typing.get_origin(hint)
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -161,11 +164,17 @@ def _build(cls: type, data: Mapping[str, Any], path: str) -> Any:
             continue
         where = f"{path}{f.name}"
         if f.name not in data:
+            if f.metadata.get("optional"):
+                kwargs[f.name] = None
+                continue
             raise ConfigError(f"config: missing key '{where}'")
         value = data[f.name]
         hint = hints[f.name]
         partial = f.metadata.get("partial")
-        if partial is not None:
+        coerce = f.metadata.get("coerce")
+        if coerce is not None:
+            kwargs[f.name] = coerce(value, where)
+        elif partial is not None:
             kwargs[f.name] = _build_partial(partial, value, where)
         elif isinstance(hint, type) and dataclasses.is_dataclass(hint):
             kwargs[f.name] = _build(hint, value, where + ".")
@@ -219,16 +228,35 @@ def load_config(paths: Iterable[str | Path] = (), overrides: Mapping[str, Any] |
     """
     data = _defaults()
     sources = []
+    given_tables: list[Mapping[str, Any]] = []
     for given in paths:
         p = Path(given)
-        data = _merge(data, read_toml(p))
+        user = read_toml(p)
+        data = _merge(data, user)
         sources.append(str(p))
+        given_tables.append(user)
     if overrides:
         data = _merge(data, overrides)
+        given_tables.append(dict(overrides))
+    _choose_gain_rule(data, given_tables)
     for key, table in TWIN_FROM_MODEL.items():  # the twin is the model unless [sim] says otherwise
         data["sim"].setdefault(key, data[table][key])
     cfg = _build(Config, data, "")
     return check_delays(dataclasses.replace(cfg, sources=tuple(sources)))
+
+
+def _choose_gain_rule(data: dict[str, Any], given: Iterable[Mapping[str, Any]]) -> None:
+    """``[design.fo]``: a ``kpil_gain`` the user gives switches the defaults' ``crossover_rad_s`` rule off;
+    giving both is an error (one says the gain, the other how to solve for it)."""
+    said: set[str] = set()
+    for table in given:
+        fo = table.get("design", {}).get("fo", {}) if isinstance(table.get("design"), Mapping) else {}
+        said.update(k for k in ("kpil_gain", "crossover_rad_s") if isinstance(fo, Mapping) and k in fo)
+    if said == {"kpil_gain", "crossover_rad_s"}:
+        raise ConfigError("config: 'design.fo.kpil_gain' and 'design.fo.crossover_rad_s' are both set: kpil_gain is a literal "
+                          "gain, crossover_rad_s the rule that solves for it; set one")
+    if "kpil_gain" in said:
+        data["design"]["fo"].pop("crossover_rad_s", None)
 
 
 def default_config() -> Config:

@@ -10,9 +10,11 @@ depends on this module only.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
+import typing
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,6 +23,7 @@ from ..errors import ConfigError
 from .toml import dumps_toml
 
 __all__ = [
+    "CROSSOVER_FROM_HINF",
     "MAX_REPETITIONS",
     "MAX_RUN_SAMPLES",
     "MAX_SEED",
@@ -90,9 +93,27 @@ HINF_EXTRA_STATES = 6    # generalized plant: 4 plant states + W1 + W2 (+ the Pa
 TS_RANGE_S = (1e-6, 1e-2)  # real-time sample time: 1 MHz .. 100 Hz (the loops cross over at ~1.5 rad/s)
 
 
-def _f(*checks: Callable[[Any], str | None], doc: str = "") -> Any:
-    """A dataclass field with validation checks and a docstring (units)."""
-    return field(metadata={"checks": checks, "doc": doc})
+def _f(*checks: Callable[[Any], str | None], doc: str = "", optional: bool = False,
+       coerce: Callable[[Any, str], Any] | None = None) -> Any:
+    """A dataclass field with validation checks and a docstring (units).
+
+    ``optional``: the key may be absent (the field is then None, and :meth:`Config.to_dict` leaves it out).
+    ``coerce``: ``coerce(value, key)`` converts (and checks) the TOML value instead of the type hint.
+    """
+    return field(metadata={"checks": checks, "doc": doc, "optional": optional, "coerce": coerce})
+
+
+CROSSOVER_FROM_HINF = "hinf"
+"""``[design.fo] crossover_rad_s`` naming the re-synthesised ``C_inf``'s crossover instead of a frequency."""
+
+
+def _crossover(value: Any, where: str) -> float | str:
+    """``[design.fo] crossover_rad_s``: a frequency > 0 [rad/s] or :data:`CROSSOVER_FROM_HINF`."""
+    if value == CROSSOVER_FROM_HINF:
+        return CROSSOVER_FROM_HINF
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"config: '{where}' must be a crossover frequency > 0 [rad/s] or \"{CROSSOVER_FROM_HINF}\", got {value!r}")
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -163,13 +184,18 @@ class FODesignParams:
     oustaloup_N: int = _f(_in_range(1, MAX_OUSTALOUP_N), doc="Oustaloup order: 2N+1 zero/pole pairs [-]")
     fpp_gain: float = _f(_positive, doc="F_pp gain [s]")
     fpp_pole_rad_s: float = _f(_positive, doc="F_pp pole [rad/s]")
-    kpil_gain: float = _f(_positive, doc="K_PIL gain [V/m]")
+    crossover_rad_s: float | str | None = _f(optional=True, coerce=_crossover,
+                                             doc="K_PIL's gain is solved for this open-loop crossover [rad/s]; \"hinf\": C_inf's")
+    kpil_gain: float | None = _f(_positive, optional=True, doc="K_PIL gain as a literal, instead of the crossover rule [V/m]")
     kpil_zeros_rad_s: tuple[float, ...] = _f(_length(2), _all_positive, doc="K_PIL zeros z1, z2 [rad/s]")
     kpil_pole_rad_s: float = _f(_positive, doc="K_PIL lead pole [rad/s]")
 
     def __post_init__(self) -> None:
         if not self.oustaloup_low_rad_s < self.oustaloup_high_rad_s:
             raise ConfigError("config: design.fo.oustaloup_low_rad_s must be < oustaloup_high_rad_s")
+        if (self.kpil_gain is None) == (self.crossover_rad_s is None):  # the loader resolves the defaults' rule
+            raise ConfigError("config: set exactly one of design.fo.kpil_gain (a literal gain) and design.fo.crossover_rad_s "
+                              "(the rule that solves for it)")
 
 
 @dataclass(frozen=True)
@@ -195,8 +221,12 @@ class HinfDesignParams:
 
 @dataclass(frozen=True)
 class DesignParams:
+    """The controllers' ingredients and the paper's specification (Sec. 3) every design is checked against."""
+
     fo: FODesignParams
     hinf: HinfDesignParams
+    min_phase_margin_deg: float = _f(_in_range(0.0, 90.0), doc="smallest phase margin at every gain crossover, delay tau_n [deg]")
+    min_gain_margin: float | None = _f(_at_least(1), optional=True, doc="smallest gain margin, delay tau_n [-] (absent: not checked)")
 
 
 @dataclass(frozen=True)
@@ -341,6 +371,21 @@ class Config:
         return dumps_toml(self.to_dict())
 
 
+@functools.cache
+def optional_keys() -> frozenset[str]:
+    """Dotted keys (``design.fo.kpil_gain``) of the optional fields: a TOML may give them, the defaults need not."""
+
+    def walk(cls: type, path: str) -> Iterable[str]:
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("optional"):
+                yield path + f.name
+            elif isinstance(hints.get(f.name), type) and dataclasses.is_dataclass(hints[f.name]):
+                yield from walk(hints[f.name], path + f.name + ".")
+
+    return frozenset(walk(Config, ""))
+
+
 def _check_protocol_against_rig(cfg: Config) -> None:
     """Cross-table checks: run lengths vs ``rig.Ts_s``, references vs the stroke."""
     rig, proto = cfg.rig, cfg.protocol
@@ -409,8 +454,8 @@ def run_lengths_s(proto: ProtocolParams) -> dict[str, tuple[float, float]]:
 
 
 def _asdict(obj: Any) -> Any:
-    if dataclasses.is_dataclass(obj):
-        return {f.name: _asdict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if dataclasses.is_dataclass(obj):  # an optional field that is None is absent, as in the TOML
+        return {f.name: _asdict(getattr(obj, f.name)) for f in dataclasses.fields(obj) if getattr(obj, f.name) is not None}
     if isinstance(obj, tuple):
         return [_asdict(v) for v in obj]
     if isinstance(obj, Mapping):

@@ -12,40 +12,58 @@ from .fo import FODesign, design_fo
 from .hinf import HinfDesign, design_hinf
 from .margins import Margins, delay_margins
 from .sensitivity import SydPeak, disturbance_responses, syd_peak, syd_response
+from .spec import SpecVerdict, check_spec
+from .stability import LoopStability, loop_stability
 from .stage import (
     CONTROLLERS,
+    LABELS,
     analyze_controller,
     analyze_printed,
     build_controller,
     check_controller,
+    describe_loop,
     design_stage,
+    design_verdict,
+    loop_check,
+    loop_prediction,
     plant_summary,
+    warn_if_violating,
 )
 
 __all__ = [
     "CONTROLLERS",
+    "LABELS",
     "Controller",
     "ControllerAnalysis",
     "DiscreteController",
     "FODesign",
     "HinfDesign",
+    "LoopStability",
     "Margins",
+    "SpecVerdict",
     "SydPeak",
     "analyze",
     "analyze_controller",
     "analyze_printed",
     "build_controller",
     "check_controller",
+    "check_spec",
     "delay_margins",
+    "describe_loop",
     "design_fo",
     "design_hinf",
     "design_stage",
+    "design_verdict",
     "disturbance_responses",
     "flatness_feedforward",
     "from_error_feedback",
     "from_two_dof",
+    "loop_check",
+    "loop_prediction",
+    "loop_stability",
     "plant_summary",
     "state_fitting_reference",
     "syd_peak",
     "syd_response",
+    "warn_if_violating",
 ]

@@ -8,7 +8,9 @@ and ``C_y = C_inf,2``.  The loop is always ``L = C_fb G`` with ``C_fb = -C_y``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
 
 import control as ct
 import numpy as np
@@ -87,6 +89,9 @@ class Controller:
         The two channels [V/m].
     flatness_feedforward : bool
         True if the controller is used with the flatness feedforward ``u*``.
+    tuning : mapping
+        How the design chose what the configuration leaves to a rule, JSON-ready: for ``C_FO``
+        ``kpil_gain`` [V/m], ``gain_rule`` and ``target_crossover_rad_s`` [rad/s]; for ``C_inf`` ``gamma``.
     """
 
     name: str
@@ -95,6 +100,7 @@ class Controller:
     C_r: ct.TransferFunction
     C_y: ct.TransferFunction
     flatness_feedforward: bool
+    tuning: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def C_fb(self) -> ct.TransferFunction:
@@ -123,16 +129,18 @@ def _real_tf(G: ct.TransferFunction, name: str) -> ct.TransferFunction:
     return ct.tf(np.real(G.num[0][0]), np.real(G.den[0][0]), name=name)
 
 
-def from_error_feedback(name: str, label: str, C: ct.TransferFunction, flatness_feedforward: bool = True) -> Controller:
+def from_error_feedback(name: str, label: str, C: ct.TransferFunction, flatness_feedforward: bool = True,
+                        tuning: Mapping[str, Any] | None = None) -> Controller:
     """A one-degree-of-freedom controller ``u = C (r - y)`` as a two-input system."""
     S = ct.ss(C)
     ss = ct.ss(S.A, np.hstack([S.B, -S.B]), S.C, np.hstack([S.D, -S.D]), inputs=["r", "y"], outputs=["u"], name=label)
-    return Controller(name=name, label=label, ss=ss, C_r=_real_tf(C, label), C_y=_real_tf(-C, label), flatness_feedforward=flatness_feedforward)
+    return Controller(name=name, label=label, ss=ss, C_r=_real_tf(C, label), C_y=_real_tf(-C, label),
+                      flatness_feedforward=flatness_feedforward, tuning=dict(tuning or {}))
 
 
-def from_two_dof(name: str, label: str, K: ct.StateSpace) -> Controller:
+def from_two_dof(name: str, label: str, K: ct.StateSpace, tuning: Mapping[str, Any] | None = None) -> Controller:
     """A 2DOF controller ``u = K [r; y]`` given in state space."""
     ss = ct.ss(K.A, K.B, K.C, K.D, inputs=["r", "y"], outputs=["u"], name=label)
     C_r = _real_tf(ct.tf(ct.ss(K.A, K.B[:, [0]], K.C, K.D[:, [0]])), label + ",1")
     C_y = _real_tf(ct.tf(ct.ss(K.A, K.B[:, [1]], K.C, K.D[:, [1]])), label + ",2")
-    return Controller(name=name, label=label, ss=ss, C_r=C_r, C_y=C_y, flatness_feedforward=False)
+    return Controller(name=name, label=label, ss=ss, C_r=C_r, C_y=C_y, flatness_feedforward=False, tuning=dict(tuning or {}))

@@ -195,7 +195,7 @@ def controller_to_dict(ctrl: Controller, disc: DiscreteController, extra: dict[s
     -------
     dict
         JSON-ready: names, :data:`INPUTS`, the output, :data:`SIGN_CONVENTION`,
-        the continuous ``C_r``/``C_y`` (TF and zpk) and state space with
+        the ``tuning`` (:attr:`Controller.tuning`), the continuous ``C_r``/``C_y`` (TF and zpk) and state space with
         round-off written as 0.0, and the discrete state space exactly as a run
         executes it (not cleaned: re-simulating an archived run from its
         ``controller.json`` must reproduce it bit for bit).
@@ -209,6 +209,7 @@ def controller_to_dict(ctrl: Controller, disc: DiscreteController, extra: dict[s
         "convention": SIGN_CONVENTION,
         "flatness_feedforward": ctrl.flatness_feedforward,
         "order": ctrl.order,
+        "tuning": dict(ctrl.tuning),  # how the design chose what the configuration left to a rule (K_PIL's gain)
         "continuous": {
             "C_r": _tf_dict(ctrl.C_r),
             "C_y": _tf_dict(ctrl.C_y),

@@ -49,6 +49,8 @@ class Margins:
         Additional delay that destabilises the loop, ``min PM_i / wc_i`` over all gain crossovers [s].
     crossovers_rad_s : tuple of float
         All gain crossovers found on the grid [rad/s].
+    phase_margins_deg : tuple of float
+        The phase margin at each of them [deg].
     """
 
     crossover_rad_s: float
@@ -57,6 +59,12 @@ class Margins:
     phase_crossover_rad_s: float
     delay_margin_s: float
     crossovers_rad_s: tuple[float, ...]
+    phase_margins_deg: tuple[float, ...] = ()
+
+    @property
+    def min_phase_margin_deg(self) -> float:
+        """The smallest phase margin over all gain crossovers [deg]."""
+        return min(self.phase_margins_deg or (self.phase_margin_deg,))
 
 
 def _refine(f: Callable[[float], float], w: np.ndarray, idx: np.ndarray) -> list[float]:
@@ -129,4 +137,5 @@ def delay_margins(L0, tau_s: float, w_rad_s: np.ndarray | None = None) -> Margin
         phase_crossover_rad_s=float(wpc),
         delay_margin_s=float(delay_margin),
         crossovers_rad_s=tuple(wcs),
+        phase_margins_deg=tuple(float(pm) for pm in pms),
     )

@@ -60,8 +60,9 @@ def disturbance_responses(C_fb, plant: ct.StateSpace, tau_s: float, w_rad_s: np.
     its ``A, B`` (x1 is the first state).
     """
     w = np.asarray(w_rad_s, dtype=float)
-    G_yu = ct.ss(plant.A, plant.B, plant.C, 0)
-    G_x1u = ct.ss(plant.A, plant.B, np.eye(plant.nstates)[:1], 0)
+    # as transfer functions: python-control evaluates a state space by one linear solve per frequency (10 us each)
+    G_yu = ct.tf(ct.ss(plant.A, plant.B, plant.C, 0))
+    G_x1u = ct.tf(ct.ss(plant.A, plant.B, np.eye(plant.nstates)[:1], 0))
     S = syd_response(C_fb, G_yu, tau_s, w)
     T_ud = -frequency_response(C_fb, w) * S
     T_x1d = frequency_response(G_x1u, w) * (1.0 + np.exp(-1j * w * tau_s) * T_ud)

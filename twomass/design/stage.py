@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from .. import model
-from ..config import Config
-from ..errors import DesignError, InputError
+from ..config import CROSSOVER_FROM_HINF, Config
+from ..errors import DesignError, DesignWarning, InputError
 from ..paper import (
     PAPER_ANALYSIS,
     PRINTED_TAU_N_S,
@@ -24,8 +26,25 @@ from .controller import Controller, from_error_feedback, from_two_dof
 from .export import write_controller_files
 from .fo import design_fo
 from .hinf import design_hinf
+from .margins import delay_margins
+from .spec import SpecVerdict, check_spec
+from .stability import LoopStability, loop_stability
 
-__all__ = ["CONTROLLERS", "analyze_controller", "analyze_printed", "build_controller", "check_controller", "design_stage", "plant_summary"]
+__all__ = [
+    "CONTROLLERS",
+    "LABELS",
+    "analyze_controller",
+    "analyze_printed",
+    "build_controller",
+    "check_controller",
+    "describe_loop",
+    "design_stage",
+    "design_verdict",
+    "loop_check",
+    "loop_prediction",
+    "plant_summary",
+    "warn_if_violating",
+]
 
 CONTROLLERS = ("fo", "hinf")
 
@@ -42,6 +61,7 @@ def check_controller(name: str, also: tuple[str, ...] = ()) -> str:
         raise InputError(f"unknown controller '{name}' (choose from {', '.join(CONTROLLERS + also)})")
     return name
 LABELS = {"fo": "C_FO", "hinf": "C_inf"}
+"""The printable name of each controller."""
 
 # What numerical code raises when the parameters are valid one by one but the
 # design cannot be computed with them (overflow, singular or non-finite matrices,
@@ -89,8 +109,15 @@ def _nominal_delay(cfg: Config) -> float:
 def _build(cfg: Config, name: str) -> Controller:
     _nominal_delay(cfg)
     if name == "fo":
-        return from_error_feedback("fo", "C_FO", design_fo(cfg).C, flatness_feedforward=True)
-    return from_two_dof("hinf", "C_inf", design_hinf(cfg).K)
+        fo_params = cfg.design.fo
+        wc_inf = None
+        if fo_params.kpil_gain is None and fo_params.crossover_rad_s == CROSSOVER_FROM_HINF:
+            wc_inf = analyze_controller(cfg, build_controller(cfg, "hinf")).margins.crossover_rad_s
+        fo = design_fo(cfg, hinf_crossover_rad_s=wc_inf)
+        tuning = {"kpil_gain": fo.kpil_gain, "gain_rule": fo.gain_rule, "target_crossover_rad_s": fo.target_crossover_rad_s}
+        return from_error_feedback("fo", "C_FO", fo.C, flatness_feedforward=True, tuning=tuning)
+    hinf = design_hinf(cfg)
+    return from_two_dof("hinf", "C_inf", hinf.K, tuning={"gamma": hinf.gamma})
 
 
 def build_controller(cfg: Config, name: str) -> Controller:
@@ -132,6 +159,82 @@ def analyze_controller(cfg: Config, ctrl: Controller) -> ControllerAnalysis:
     return analyze(printed, sign, G, tau, order=ctrl.order)
 
 
+def design_verdict(cfg: Config, ctrl: Controller, analysis: ControllerAnalysis | None = None) -> SpecVerdict:
+    """The specification of ``[design]`` checked on ``ctrl`` with the model (:func:`~twomass.design.spec.check_spec`):
+    the margins with ``tau_n``, and stability at every delay of ``[protocol] delay_factors``."""
+    key = (cfg.digest(), tuple(cfg.protocol.delay_factors), _fingerprint(ctrl))
+    if key in _VERDICTS:
+        return _VERDICTS[key]
+    with _design_numerics(f"the specification of {ctrl.label}"):
+        an = analysis or analyze_controller(cfg, ctrl)
+        verdict = check_spec(ctrl.C_fb * model.g_yu(cfg.plant), an.margins, model.nominal_delay(cfg.plant),
+                             cfg.protocol.delay_factors, cfg.design.min_phase_margin_deg, cfg.design.min_gain_margin)
+    if len(_VERDICTS) >= _DESIGN_CACHE_SIZE:
+        _VERDICTS.pop(next(iter(_VERDICTS)))
+    _VERDICTS[key] = verdict
+    return verdict
+
+
+_VERDICTS: dict[tuple[str, tuple[float, ...], str], SpecVerdict] = {}
+"""Verdicts made in this process, by (configuration digest, protocol delays, controller): the delays are not in the digest."""
+
+
+def _fingerprint(ctrl: Controller) -> str:
+    """What identifies a designed controller: its name and state-space matrices, to the bit."""
+    h = hashlib.sha256(ctrl.name.encode())
+    for M in (ctrl.ss.A, ctrl.ss.B, ctrl.ss.C, ctrl.ss.D):
+        h.update(np.ascontiguousarray(M, dtype=float).tobytes())
+    return h.hexdigest()[:16]
+
+
+def loop_check(cfg: Config, ctrl: Controller, tau_s: float) -> LoopStability:
+    """Closed-loop stability of ``ctrl`` on the model with the exact delay ``tau_s`` [s]."""
+    with _design_numerics(f"the loop of {ctrl.label}"):
+        return loop_stability(ctrl.C_fb * model.g_yu(cfg.plant), tau_s)
+
+
+def loop_prediction(cfg: Config, ctrl: Controller, tau_s: float) -> dict[str, Any]:
+    """The closed loop of ``ctrl`` on the model with the exact delay ``tau_s`` [s], as a plan records it.
+
+    Returns
+    -------
+    dict
+        ``stable``, ``rhp_roots``, ``crossover_rad_s`` [rad/s], ``phase_margin_deg`` [deg] (the smallest
+        over the gain crossovers) and ``gain_margin`` [-] (``inf`` when the phase never crosses -180°).
+    """
+    key = (cfg.digest(), _fingerprint(ctrl), float(tau_s))
+    if key in _LOOPS:
+        return dict(_LOOPS[key])
+    stab = loop_check(cfg, ctrl, tau_s)
+    with _design_numerics(f"the loop of {ctrl.label}"):
+        m = delay_margins(ctrl.C_fb * model.g_yu(cfg.plant), tau_s)
+    out = {"stable": stab.stable, "rhp_roots": stab.rhp_roots, "crossover_rad_s": m.crossover_rad_s,
+           "phase_margin_deg": m.min_phase_margin_deg, "gain_margin": m.gain_margin}
+    if len(_LOOPS) >= 4 * _DESIGN_CACHE_SIZE:
+        _LOOPS.pop(next(iter(_LOOPS)))
+    _LOOPS[key] = out
+    return dict(out)
+
+
+_LOOPS: dict[tuple[str, str, float], dict[str, Any]] = {}
+"""Loop predictions made in this process, by (configuration digest, controller, delay)."""
+
+
+def describe_loop(label: str, delay_factor: float, loop: dict[str, Any]) -> str:
+    """``"C_FO at 1.1 tau_n: unstable (2 closed-loop roots in the right half plane), phase margin -20.3° at 3.801 rad/s"``."""
+    n = int(loop.get("rhp_roots", 0))
+    state = "stable" if loop.get("stable") else f"unstable ({n} closed-loop root{'' if n == 1 else 's'} in the right half plane)"
+    return (f"{label} at {delay_factor:g} tau_n: {state}, phase margin {loop['phase_margin_deg']:.1f}° at "
+            f"{loop['crossover_rad_s']:.3f} rad/s, gain margin {loop['gain_margin']:.2f}")
+
+
+def warn_if_violating(ctrl: Controller, verdict: SpecVerdict) -> None:
+    """One :class:`~twomass.errors.DesignWarning` if the design violates the specification of ``[design]``."""
+    if not verdict.ok:
+        # from here (stacklevel 1): Python's registry shows each text once, however often a design is checked
+        warnings.warn(DesignWarning(f"{ctrl.label} violates the specification: " + "; ".join(verdict.violations)), stacklevel=1)
+
+
 def analyze_printed(name: str) -> ControllerAnalysis:
     """The paper's printed controller on the printed plant with the printed ``tau_n``."""
     if name == "fo":
@@ -170,13 +273,18 @@ def design_stage(cfg: Config, names: Iterable[str] = CONTROLLERS, out_dir: Path 
     for name in names:
         ctrl = ctrls[name]
         with _design_numerics(ctrl.label):
-            an = analyze_controller(cfg, ctrl).to_dict()
-        entry = {**an, "label": ctrl.label, "paper": PAPER_ANALYSIS[name], "printed": analyze_printed(name).to_dict()}
+            analysis = analyze_controller(cfg, ctrl)
+        an = analysis.to_dict()
+        verdict = design_verdict(cfg, ctrl, analysis)
+        warn_if_violating(ctrl, verdict)
+        entry = {**an, **ctrl.tuning, "label": ctrl.label, "spec": verdict.to_dict(), "paper": PAPER_ANALYSIS[name],
+                 "printed": analyze_printed(name).to_dict()}
         if out_dir is not None:
             with _design_numerics(f"{ctrl.label} at Ts = {cfg.rig.Ts_s:g} s"):
                 disc = ctrl.discretize(cfg.rig.Ts_s)
                 _check_finite(ctrl.label, A=disc.A, B=disc.B, C=disc.C, D=disc.D)
-            jpath, mpath = write_controller_files(ctrl, disc, Path(out_dir), extra={"analysis": an, "config_digest": cfg.digest()})
+            jpath, mpath = write_controller_files(ctrl, disc, Path(out_dir), extra={"analysis": an, "spec": verdict.to_dict(),
+                                                                                    "config_digest": cfg.digest()})
             entry["file"] = str(jpath)
             entry["mat_file"] = str(mpath)
         else:

@@ -19,6 +19,7 @@ from .base import (
 
 __all__ = [
     "DRIVERS",
+    "HARDWARE_DRIVERS",
     "Describable",
     "Driver",
     "Loadable",
@@ -33,6 +34,8 @@ __all__ = [
 ]
 
 DRIVERS = ("sim", "rig")
+HARDWARE_DRIVERS = frozenset({"rig"})
+"""The drivers that move real hardware: a plan whose loop the model predicts unstable is refused on them."""
 
 
 def check_driver(name: str, target: str | None = None) -> None:

@@ -165,6 +165,10 @@ PLAN_FIELDS: tuple[PlanField, ...] = (
     PlanField("controller_x0", "array", "-", "initial controller state (empty without a controller)", size="nc",
               optional=True),
     PlanField("info", "mapping", "-", "what the protocol adds (JSON-ready)", wire=False, optional=True),
+    PlanField("loop", "mapping", "-", "the closed loop on the configured model at this plan's delay: stable, rhp_roots, "
+              "crossover_rad_s, phase_margin_deg, gain_margin (empty: open loop, or not predicted)", wire=False, optional=True),
+    PlanField("design_spec", "mapping", "-", "the controller's verdict on [design]'s specification: ok, violations "
+              "(empty: open loop, or not checked)", wire=False, optional=True),
     PlanField("controller", "controller", "-", "what the target runs at Ts, inputs [r, y]; None: open loop",
               key="controller_matrices"),
     PlanField("r_m", "array", "m", "reference, one value per sample", size="N"),
@@ -301,6 +305,10 @@ class ExperimentPlan:
         Initial plant state ``[x1, x1', x3, x3']`` for a simulated rig [m, m/s, m, m/s].
     eval_start_s, eval_stop_s : float
         Evaluation window [s].
+    loop : dict
+        The model's prediction of the closed loop at this plan's delay (stable, margins); empty for open loop.
+    design_spec : dict
+        The controller's verdict on the specification of ``[design]`` (``ok``, ``violations``).
     """
 
     protocol: str
@@ -326,6 +334,13 @@ class ExperimentPlan:
     seed: int
     repetition: int
     info: dict[str, Any] = field(default_factory=dict)
+    loop: dict[str, Any] = field(default_factory=dict)
+    design_spec: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def predicted_unstable(self) -> bool:
+        """The model predicts that this plan's closed loop is unstable (:attr:`loop`)."""
+        return self.loop.get("stable") is False
 
     @property
     def n_samples(self) -> int:

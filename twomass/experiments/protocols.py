@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
 
+import control as ct
 import numpy as np
 
 from .. import model
@@ -12,11 +13,13 @@ from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED, Config
 from ..design.controller import Controller, DiscreteController
 from ..design.feedforward import flatness_feedforward
 from ..design.sensitivity import disturbance_responses
-from ..errors import InputError
+from ..design.stage import design_verdict, loop_prediction
+from ..errors import InputError, LimitError
 from .plan import ExperimentPlan, Limits
 from .signals import bandlimited_noise, transition
 
 __all__ = [
+    "DISTURBANCE_LIMITS",
     "PROTOCOLS",
     "at_delay",
     "campaign_plans",
@@ -24,6 +27,7 @@ __all__ = [
     "check_repetitions",
     "check_request",
     "check_seeds",
+    "disturbance_headroom",
     "disturbance_plan",
     "limits_from",
     "max_disturbance_amplitude",
@@ -84,19 +88,22 @@ def _initial_controller_state(cfg: Config, disc: DiscreteController | None, r0_m
     return disc.steady_state(r0_m, r0_m, u_c0), u_hold
 
 
-def _plan(cfg: Config, protocol: str, ctrl_name: str, disc: DiscreteController | None, delay_factor: float,
+def _plan(cfg: Config, protocol: str, ctrl: Controller | None, disc: DiscreteController | None, delay_factor: float,
           r: np.ndarray, u_ff: np.ndarray, d: np.ndarray, x0: Sequence[float], eval_window: tuple[float, float],
           seed: int, repetition: int, info: dict, jitter: bool = True, precompensate: bool = True) -> ExperimentPlan:
     delay_factor = check_delay_factor(delay_factor, cfg, r.size * cfg.rig.Ts_s)
     pre = model.precompensation(cfg)
     xc0, u_hold = _initial_controller_state(cfg, disc, float(r[0]), float(x0[0]))
+    tau_s = delay_factor * model.nominal_delay(cfg.plant)
+    loop = loop_prediction(cfg, ctrl, tau_s) if ctrl is not None else {}
+    spec = design_verdict(cfg, ctrl).to_dict() if ctrl is not None else {}
     return ExperimentPlan(
         protocol=protocol,
-        controller_name=ctrl_name,
+        controller_name=ctrl.name if ctrl is not None else "none",
         controller=disc,
         controller_x0=xc0,
         delay_factor=delay_factor,
-        tau_s=delay_factor * model.nominal_delay(cfg.plant),
+        tau_s=tau_s,
         Ts_s=cfg.rig.Ts_s,
         r_m=np.ascontiguousarray(r, dtype=float),
         u_ff_V=np.ascontiguousarray(u_ff, dtype=float),
@@ -114,6 +121,8 @@ def _plan(cfg: Config, protocol: str, ctrl_name: str, disc: DiscreteController |
         seed=int(seed),
         repetition=int(repetition),
         info=info,
+        loop=loop,
+        design_spec={"ok": spec["ok"], "violations": spec["violations"]} if spec else {},
     )
 
 
@@ -147,64 +156,99 @@ def tracking_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition
     x0 = (tp.r0_m, 0.0, tp.r0_m, 0.0)
     info = {"r0_m": tp.r0_m, "r1_m": tp.r1_m, "transition_s": tp.transition_s, "start_s": tp.start_s,
             "feedforward_lead_s": tau_n if ctrl.flatness_feedforward else 0.0}
-    return _plan(cfg, "tracking", ctrl.name, disc, delay_factor, r, u_ff, np.zeros_like(t), x0,
+    return _plan(cfg, "tracking", ctrl, disc, delay_factor, r, u_ff, np.zeros_like(t), x0,
                  (tp.start_s, tp.start_s + tp.horizon_s), seed, repetition, info)
 
 
-def at_delay(cfg: Config, plan: ExperimentPlan, delay_factor: float) -> ExperimentPlan:
+def at_delay(cfg: Config, plan: ExperimentPlan, delay_factor: float, ctrl: Controller | None = None) -> ExperimentPlan:
     """The same tracking or disturbance plan at another delay factor ``tau / tau_n``.
 
     In these plans the delay enters only as ``delay_factor`` and ``tau_s`` (the
-    feedforward leads by ``tau_n``, not by ``tau``; the disturbance's saturation
+    feedforward leads by ``tau_n``, not by ``tau``; the disturbance's limit
     check is the one other use, and it is not repeated here), so this equals
-    building the plan anew at ``delay_factor`` without that check.
+    building the plan anew at ``delay_factor`` without that check.  The loop at the
+    new delay is predicted for ``ctrl`` (the plan's controller); without it,
+    :attr:`~ExperimentPlan.loop` is empty (not predicted).
     """
     if plan.protocol not in PROTOCOLS:
         raise InputError(f"at_delay: only {', '.join(PROTOCOLS)} plans, got '{plan.protocol}'")
     f = check_delay_factor(delay_factor, cfg, plan.n_samples * cfg.rig.Ts_s)
-    return replace(plan, delay_factor=f, tau_s=f * model.nominal_delay(cfg.plant))
+    tau_s = f * model.nominal_delay(cfg.plant)
+    return replace(plan, delay_factor=f, tau_s=tau_s, loop=loop_prediction(cfg, ctrl, tau_s) if ctrl is not None else {})
+
+
+DISTURBANCE_LIMITS = {
+    "u": "the command limits (rig.u_min_V..u_max_V)",
+    "v": "the plant input limits (rig.u_min_V..u_max_V)",
+    "x1": "the active mass' end stops (rig.x1_min_m..x1_max_m)",
+    "y": "the stroke watchdog on y (rig.y_min_m..y_max_m)",
+}
+"""The limits a disturbance run must stay inside, by the signal they bound: each ends (y) or distorts (u, v, x1) a run."""
 
 
 def predict_disturbance_peaks(cfg: Config, ctrl: Controller, d_segment_V: np.ndarray, tau_s: float) -> dict[str, float]:
-    """Peaks of the plant input and of x1 predicted on the linear model (periodic steady state, exact delay).
+    """Extremes of every limited signal for the disturbance ``d_segment_V`` [V], predicted on the linear model.
 
-    Returns ``v_min_V, v_max_V`` (plant input incl. bias, jitter and ``d``) and
-    ``x1_min_m, x1_max_m``.
+    The closed loop with the exact delay ``tau_s`` (:func:`~twomass.design.sensitivity.disturbance_responses`),
+    driven from rest at the set point by ``d`` (zero-padded: a linear, not a periodic, response), on the
+    model with its actuator linearised at the run's resting point (:func:`~twomass.model.linearized_plant`:
+    ``u_ss(x1)``'s slope and ``k_m k_u``, which the paper's ``G_yu`` leaves out; the active mass crosses most
+    of the stroke in a disturbance run, and without them the excursions came out about 25 % small).
+
+    Returns
+    -------
+    dict
+        ``u_min_V, u_max_V`` (command after pre-compensation, incl. the jitter), ``v_min_V, v_max_V``
+        (plant input: the delayed command plus ``d``), ``x1_min_m, x1_max_m``, ``y_min_m, y_max_m``.
     """
     dp = cfg.protocol.disturbance
     n = d_segment_V.size
-    w = 2 * np.pi * np.fft.rfftfreq(n, cfg.rig.Ts_s)
-    D = np.fft.rfft(d_segment_V)
-    live = np.abs(D) > 1e-12 * np.max(np.abs(D))
-    T = disturbance_responses(ctrl.C_fb, model.plant_ss(cfg.plant), tau_s, w[live])
     pre = model.precompensation(cfg)
+    n_fft = 2 * n  # zero-padded: a response that outlasts the segment does not wrap around into its start
+    w = 2 * np.pi * np.fft.rfftfreq(n_fft, cfg.rig.Ts_s)
+    D = np.fft.rfft(np.asarray(d_segment_V, dtype=float) / pre.gain, n_fft)  # model volts
+    live = np.abs(D) > 1e-12 * np.max(np.abs(D))
+    lin = model.linearized_plant(cfg, dp.x0[0])
+    T = disturbance_responses(ctrl.C_fb, ct.ss(lin.A, lin.B, lin.C, 0.0), tau_s, w[live])
+    T["v"] = 1.0 + np.exp(-1j * w[live] * tau_s) * T["u"]  # plant input (model volts): d plus the delayed command
     resp = {}
-    for key in ("u", "x1"):
+    for key in ("u", "v", "x1", "y"):
         spec = np.zeros_like(D)
         spec[live] = T[key] * D[live]
-        resp[key] = np.fft.irfft(spec, n)
-    # the controller output u_c is model volts: the command adds bias and gain; the plant input adds d
-    u_cmd = pre.bias_V + pre.gain * resp["u"]
-    v = np.roll(u_cmd, int(round(tau_s / cfg.rig.Ts_s))) + d_segment_V
+        resp[key] = np.fft.irfft(spec, n_fft)[:n]
     jit = cfg.rig.jitter_amplitude_V
+    u = pre.bias_V + pre.gain * resp["u"]
+    v = pre.bias_V + pre.gain * resp["v"]
     x1 = dp.x0[0] + resp["x1"]
-    return {"v_min_V": float(v.min() - jit), "v_max_V": float(v.max() + jit),
-            "x1_min_m": float(x1.min()), "x1_max_m": float(x1.max())}
+    y = dp.x0[2] + resp["y"]
+    return {"u_min_V": float(u.min() - jit), "u_max_V": float(u.max() + jit),
+            "v_min_V": float(v.min() - jit), "v_max_V": float(v.max() + jit),
+            "x1_min_m": float(x1.min()), "x1_max_m": float(x1.max()), "y_min_m": float(y.min()), "y_max_m": float(y.max())}
 
 
-def max_disturbance_amplitude(cfg: Config, ctrl: Controller, d_unit: np.ndarray, tau_s: float) -> float:
-    """Largest peak [V] of the disturbance shape ``d_unit`` (peak 1) that stays inside the limits on the model."""
+def disturbance_headroom(cfg: Config, ctrl: Controller, d_unit: np.ndarray, tau_s: float) -> dict[str, float]:
+    """Largest peak [V] of the disturbance shape ``d_unit`` (peak 1) that keeps each signal of
+    :data:`DISTURBANCE_LIMITS` inside its limits on the linear model (``inf``: never reached)."""
     pre = model.precompensation(cfg)
     pk = predict_disturbance_peaks(cfg, ctrl, d_unit, tau_s)
     jit = cfg.rig.jitter_amplitude_V
-    rig, x10 = cfg.rig, cfg.protocol.disturbance.x0[0]
-    room = [
-        (rig.u_max_V - jit - pre.bias_V, pk["v_max_V"] - jit - pre.bias_V),
-        (pre.bias_V - jit - rig.u_min_V, pre.bias_V - (pk["v_min_V"] + jit)),
-        (rig.x1_max_m - x10, pk["x1_max_m"] - x10),
-        (x10 - rig.x1_min_m, x10 - pk["x1_min_m"]),
-    ]
-    return float(min(avail / used for avail, used in room if used > 0))
+    rig, x0 = cfg.rig, cfg.protocol.disturbance.x0
+    rest = {"u": pre.bias_V, "v": pre.bias_V, "x1": x0[0], "y": x0[2]}
+    bounds = {"u": (rig.u_min_V + jit, rig.u_max_V - jit), "v": (rig.u_min_V + jit, rig.u_max_V - jit),
+              "x1": (rig.x1_min_m, rig.x1_max_m), "y": (rig.y_min_m, rig.y_max_m)}
+    unit = {"u": "V", "v": "V", "x1": "m", "y": "m"}
+    out = {}
+    for key, (lo, hi) in bounds.items():
+        r, off = rest[key], (jit if unit[key] == "V" else 0.0)
+        hi_used, lo_used = pk[f"{key}_max_{unit[key]}"] - off - r, r - (pk[f"{key}_min_{unit[key]}"] + off)
+        room = [(hi - r) / hi_used if hi_used > 0 else np.inf, (r - lo) / lo_used if lo_used > 0 else np.inf]
+        out[key] = float(max(0.0, min(room)))
+    return out
+
+
+def max_disturbance_amplitude(cfg: Config, ctrl: Controller, d_unit: np.ndarray, tau_s: float) -> float:
+    """Largest peak [V] of the disturbance shape ``d_unit`` (peak 1) that stays inside every limit on the model."""
+    return min(disturbance_headroom(cfg, ctrl, d_unit, tau_s).values())
 
 
 def disturbance_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition: int, seed: int,
@@ -226,18 +270,21 @@ def disturbance_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetit
     rng = np.random.default_rng(seed)
     shape = bandlimited_noise(t.size - k0, cfg.rig.Ts_s, (dp.band_low_rad_s, dp.band_high_rad_s), 1.0, rng)
     tau = delay_factor * model.nominal_delay(cfg.plant)
-    if check_saturation:
-        limit = max_disturbance_amplitude(cfg, ctrl, shape, tau)
-        if amp > limit:
-            raise InputError(
-                f"disturbance amplitude {amp:g} V would saturate the input or the stroke with {ctrl.name} at "
-                f"{delay_factor:g} tau_n (largest admissible for seed {seed}: {limit:.3f} V)")
+    loop = loop_prediction(cfg, ctrl, tau)
+    if check_saturation and loop["stable"]:  # an unstable loop has no response to predict: the loop check says so
+        room = disturbance_headroom(cfg, ctrl, shape, tau)
+        binding = min(room, key=room.__getitem__)
+        if amp > room[binding]:
+            raise LimitError(
+                f"disturbance amplitude {amp:g} V would reach {DISTURBANCE_LIMITS[binding]} with {ctrl.label} at "
+                f"{delay_factor:g} tau_n, seed {seed}, predicted on the linear model (largest admissible: {room[binding]:.3f} V)",
+                DISTURBANCE_LIMITS[binding], room[binding])
     d = np.zeros_like(t)
     d[k0:] = amp * shape
     r = np.full_like(t, dp.x0[2])
     disc = disc or ctrl.discretize(cfg.rig.Ts_s)
     info = {"amplitude_V": amp, "band_rad_s": [dp.band_low_rad_s, dp.band_high_rad_s], "start_s": dp.start_s}
-    return _plan(cfg, "disturbance", ctrl.name, disc, delay_factor, r, np.zeros_like(t), d, dp.x0,
+    return _plan(cfg, "disturbance", ctrl, disc, delay_factor, r, np.zeros_like(t), d, dp.x0,
                  (dp.start_s, dp.start_s + dp.horizon_s), seed, repetition, info)
 
 
@@ -250,7 +297,7 @@ def setpoint_plan(cfg: Config, ctrl: Controller, target_m: float, x0: Sequence[f
     T = cfg.protocol.tracking.transition_s if transition_s is None else transition_s
     r = transition(t, float(x0[2]), float(target_m), start_s, T, n_derivs=0)[0]
     disc = disc or ctrl.discretize(cfg.rig.Ts_s)
-    return _plan(cfg, protocol, ctrl.name, disc, delay_factor, r, np.zeros_like(t), np.zeros_like(t), x0,
+    return _plan(cfg, protocol, ctrl, disc, delay_factor, r, np.zeros_like(t), np.zeros_like(t), x0,
                  (start_s, duration_s), seed, repetition, {"target_m": float(target_m), **(info or {})}, jitter=jitter)
 
 
@@ -259,7 +306,7 @@ def open_loop_plan(cfg: Config, u_V: np.ndarray, x0: Sequence[float], protocol: 
     """Open loop: the command is ``u_V`` itself (no controller, no pre-compensation, no jitter, no delay)."""
     u = np.ascontiguousarray(u_V, dtype=float)
     t = np.arange(u.size) * cfg.rig.Ts_s
-    plan = _plan(cfg, protocol, "none", None, 1.0, np.full_like(t, float(x0[2])), u, np.zeros_like(t), x0,
+    plan = _plan(cfg, protocol, None, None, 1.0, np.full_like(t, float(x0[2])), u, np.zeros_like(t), x0,
                  (eval_start_s, t[-1] + cfg.rig.Ts_s), seed, repetition, info or {}, jitter=False, precompensate=False)
     return replace(plan, tau_s=0.0, delay_factor=0.0, u_hold_V=float(u[0]))
 
@@ -307,6 +354,7 @@ def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols
     if not controllers:
         raise InputError("no controller given")
     plans = []
+    refused: list[LimitError] = []
     for protocol in protocols:
         for ctrl in controllers.values():
             disc = ctrl.discretize(cfg.rig.Ts_s)
@@ -314,6 +362,15 @@ def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols
                 for i in range(1, reps + 1):
                     if protocol == "tracking":
                         plans.append(tracking_plan(cfg, ctrl, f, i, base + i, disc=disc))
-                    else:
+                        continue
+                    try:
                         plans.append(disturbance_plan(cfg, ctrl, f, i, base + i, amplitude_V=amplitude_V, disc=disc))
+                    except LimitError as exc:  # every plan checked: the error gives the amplitude they all admit
+                        refused.append(exc)
+    if refused:
+        n = sum(1 for p in protocols if p == "disturbance") * len(controllers) * len(factors) * reps
+        worst = min(refused, key=lambda e: e.admissible_V)
+        others = f"; {len(refused)} of {n} disturbance plans are refused" if len(refused) > 1 else ""
+        raise LimitError(f"{refused[0]}{others}; largest admissible over all of them: {worst.admissible_V:.3f} V "
+                         "(--amplitude, or [protocol.disturbance] amplitude_V)", worst.limit, worst.admissible_V)
     return plans

@@ -107,7 +107,7 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
                  grid_mm: Sequence[float] | None = None, workers: int = 1,
                  on_run: Callable[[Record], None] | None = None,
                  on_stage: Callable[[str], None] | None = None, observers: Sequence[RunObserver] = (),
-                 realtime: bool = False) -> CalibrationResult:
+                 realtime: bool = False, *, allow_unstable: bool = False) -> CalibrationResult:
     """Run ``ku -> eigen -> gain -> validate``, each on the model the previous stages calibrated.
 
     Parameters
@@ -130,11 +130,13 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
         Watch every run while it executes (the live view).
     realtime : bool
         Pace driver ``sim`` at ``Ts`` (the rig always runs in real time).
+    allow_unstable : bool
+        Driver ``rig``: run closed loops the model of the stage predicts unstable (refused without it).
 
     Raises
     ------
     InputError, DriverError
-        Bad input, an unreachable target.
+        Bad input (a loop the model predicts unstable, on the rig), an unreachable target.
     IdentificationError
         A stage cannot be trusted; nothing is written.
     """
@@ -152,7 +154,8 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
             on_stage(name)
 
     stage("ku")
-    ku = identify_ku(cfg, grid_mm, driver, target, arch, None, plots, controller, workers, on_run, observers, realtime)
+    ku = identify_ku(cfg, grid_mm, driver, target, arch, None, plots, controller, workers, on_run, observers, realtime,
+                     allow_unstable=allow_unstable)
     cfg1 = with_model(cfg, u_ss_coeffs=ku.fit.coeffs)
     stage("eigen")
     eig = identify_eigen(cfg1, driver, target, arch, plots, on_run, observers=observers, realtime=realtime)
@@ -160,12 +163,13 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
         raise IdentificationError("identify eigen did not calibrate the plant")
     cfg2 = with_model(cfg1, plant={key: getattr(eig.plant_fit.plant, key) for key in FITTED})
     stage("gain")
-    gain = identify_gain(cfg2, driver, target, arch, None, plots, controller, on_run, observers, realtime)
+    gain = identify_gain(cfg2, driver, target, arch, None, plots, controller, on_run, observers, realtime,
+                         allow_unstable=allow_unstable)
     cfg3 = with_model(cfg2, k_m=gain.fit.k_m)
     stage("validate")
     ctrl = controller_for(cfg3, controller)
     (rec,) = run_and_fetch(cfg3, [validation_plan(cfg3, ctrl)], {controller: ctrl}, arch, driver, target, 1, on_run,
-                           observers, realtime)
+                           observers, realtime, allow_unstable=allow_unstable)
     val = validate_run(cfg3, rec.run_id, arch, plots)
     limit = cfg.identify.fit_max_nrmse_pct
     if not val.nrmse_y_pct <= limit:

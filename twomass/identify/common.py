@@ -30,7 +30,7 @@ from ..design.export import controller_documents
 from ..design.feedforward import flatness_feedforward
 from ..drivers import check_driver, make_driver, preflight
 from ..drivers.sim import SimSession, Twin
-from ..engine import RunFailure, RunResult, execute, run_plans
+from ..engine import RunFailure, RunResult, check_loops, execute, run_plans
 from ..errors import ConfigError, DriverError, InputError, RunAborted, TwomassError
 from ..experiments import setpoint_plan, transition
 from ..experiments.plan import ExperimentPlan
@@ -243,7 +243,8 @@ def _record(arch: Archive, run_id: str, plan: ExperimentPlan) -> Record:
 def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[str, Controller] | None = None,
                   archive: Archive | str | Path | None = None, driver: str = "sim", target: str | None = None,
                   workers: int = 1, on_run: Callable[[Record], None] | None = None,
-                  observers: Sequence[RunObserver] = (), realtime: bool = False) -> list[Record]:
+                  observers: Sequence[RunObserver] = (), realtime: bool = False, *,
+                  allow_unstable: bool = False) -> list[Record]:
     """Run the plans on the driver, archive every run, and read the recorded samples back.
 
     Parameters
@@ -265,14 +266,19 @@ def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[s
         Watch every run while it executes (the live view); the runs then go one after the other.
     realtime : bool
         Pace driver ``sim`` at ``Ts`` (a run of 10 s takes 10 s); the rig always runs in real time.
+    allow_unstable : bool
+        Run on the rig plans whose loop the model predicts unstable (:func:`~twomass.engine.check_loops`).
 
     Raises
     ------
+    InputError
+        A plan the model predicts unstable, on the rig (before anything is written).
     DriverError
         If the driver cannot be reached or a run did not complete (the partial run stays archived).
     """
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    check_loops(plans, driver, allow_unstable)
     arch = open_or_create(archive)
     docs = controller_documents(cfg, dict(ctrls)) if ctrls else {}
     out: list[Record] = []
@@ -292,7 +298,8 @@ def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[s
                 on_run(rec)
 
         opts = {"realtime": True} if realtime else {}
-        results = run_plans(list(plans), cfg, arch, "sim", opts, workers=workers, resume=False, controller_docs=docs, on_result=arrived)
+        results = run_plans(list(plans), cfg, arch, "sim", opts, workers=workers, resume=False, controller_docs=docs, on_result=arrived,
+                            allow_unstable=allow_unstable)
         for res in results:
             if isinstance(res, RunFailure):
                 raise DriverError(f"{res.plan_key} run did not complete: {res.error}")

@@ -234,14 +234,16 @@ def identify_gain(cfg: Config, driver: str = "sim", target: str | None = None,
                   archive: Archive | str | Path | None = None, out: str | Path | None = None,
                   plots: str | Path | None = None, controller: str = "fo",
                   on_run: Callable[[Record], None] | None = None, observers: Sequence[RunObserver] = (),
-                  realtime: bool = False) -> GainResult:
+                  realtime: bool = False, *, allow_unstable: bool = False) -> GainResult:
     """Run the closed-loop step and fit ``k_m``; optionally write ``[actuator] k_m`` to ``out``.
 
     ``observers`` watch the run while it executes (the live view); ``realtime``
-    paces driver ``sim`` at ``Ts``.
+    paces driver ``sim`` at ``Ts``; ``allow_unstable`` runs on the rig a loop the model predicts unstable.
 
     Raises
     ------
+    InputError
+        A loop the model predicts unstable, on the rig.
     DriverError
         The driver is unreachable or the run did not complete.
     IdentificationError
@@ -254,7 +256,8 @@ def identify_gain(cfg: Config, driver: str = "sim", target: str | None = None,
         ensure_out_file(out, "--out")
     ctrl = controller_for(cfg, controller)
     plan = gain_plan(cfg, ctrl)
-    (rec,) = run_and_fetch(cfg, [plan], {controller: ctrl}, archive, driver, target, 1, on_run, observers, realtime)
+    (rec,) = run_and_fetch(cfg, [plan], {controller: ctrl}, archive, driver, target, 1, on_run, observers, realtime,
+                           allow_unstable=allow_unstable)
     fit = fit_km(cfg, plan, rec.y_m, float(plan.info["fit_start_s"]))
     written = None
     if out is not None:

@@ -337,7 +337,7 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
                 archive: Archive | str | Path | None = None, out: str | Path | None = None,
                 plots: str | Path | None = None, controller: str = "fo", workers: int = 1,
                 on_run: Callable[[Record], None] | None = None, observers: Sequence[RunObserver] = (),
-                realtime: bool = False) -> KuResult:
+                realtime: bool = False, *, allow_unstable: bool = False) -> KuResult:
     """Run the ``k_u`` identification and fit ``u_ss(x1)``.
 
     Parameters
@@ -364,11 +364,13 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
         Watch every run while it executes (the live view).
     realtime : bool
         Pace driver ``sim`` at ``Ts`` (the rig always runs in real time).
+    allow_unstable : bool
+        Driver ``rig``: run a holding loop the model predicts unstable (refused without it).
 
     Raises
     ------
     InputError
-        A bad grid or controller.
+        A bad grid or controller; a holding loop the model predicts unstable, on the rig.
     DriverError
         The driver is unreachable or a run did not complete.
     IdentificationError
@@ -388,7 +390,8 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
                          f"({window_s:.4g} s: identify.settle_window_s rounded to whole jitter periods)")
     ctrl = controller_for(cfg, controller)
     plans = ku_plans(cfg, ctrl, pts)
-    records = run_and_fetch(cfg, plans, {controller: ctrl}, archive, driver, target, workers, on_run, observers, realtime)
+    records = run_and_fetch(cfg, plans, {controller: ctrl}, archive, driver, target, workers, on_run, observers, realtime,
+                            allow_unstable=allow_unstable)
     crit = settle_criterion(cfg)
     points: list[dict[str, Any]] = []
     unsettled: list[dict[str, Any]] = []

@@ -1,6 +1,6 @@
 """Stage 1: the plant model (paper Sec. 2)."""
 
-from .actuator import Precompensation, k_u, mean_inverse_gain, precompensation, u_ss
+from .actuator import Precompensation, k_u, linearized_plant, mean_inverse_gain, precompensation, u_ss
 from .delay import delay_frequency_response, pade, pade_nmp_zero
 from .plant import (
     StateMatrices,
@@ -21,6 +21,7 @@ __all__ = [
     "g_yu",
     "gravity_feedforward",
     "k_u",
+    "linearized_plant",
     "low_damped_pole",
     "mean_inverse_gain",
     "nominal_delay",

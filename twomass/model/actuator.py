@@ -17,9 +17,9 @@ import numpy as np
 from numpy.polynomial import polynomial as P
 
 from ..config.schema import Config, PlantParams
-from .plant import gravity_feedforward
+from .plant import StateMatrices, gravity_feedforward, state_matrices
 
-__all__ = ["Precompensation", "k_u", "mean_inverse_gain", "precompensation", "u_ss"]
+__all__ = ["Precompensation", "k_u", "linearized_plant", "mean_inverse_gain", "precompensation", "u_ss"]
 
 
 def u_ss(coeffs: Sequence[float], x1_m: np.ndarray | float) -> np.ndarray | float:
@@ -62,3 +62,27 @@ def precompensation(cfg: Config) -> Precompensation:
         ku_inv_mean=mu,
         k_m=cfg.actuator.k_m,
     )
+
+
+def linearized_plant(cfg: Config, x1_m: float) -> StateMatrices:
+    """The plant with the actuator linearised at a resting point ``x1_m`` [m], input ``u_c`` [model volts].
+
+    The actuator's force is ``k_m u_d (v / u_ss(x1) - 1)`` in model volts for a plant input ``v`` [V]
+    (what the twin computes); at rest at ``x1`` (``v = u_ss(x1)``) a small change gives::
+
+        du = k_m k_u(x1) (dv - u_ss'(x1) dx1),   dv = u_gain du_c (+ d)
+
+    so the input gain is ``k_m k_u(x1) u_gain`` (1 where ``u_ss(x1)`` is its mean over the stroke) and
+    ``u_ss'(x1)`` acts as a spring on the active mass (a negative one where ``u_ss`` falls with ``x1``).
+    The paper's model (:func:`~twomass.model.plant_ss`) leaves both out; a disturbance that moves the
+    active mass far across the stroke sees them.  A disturbance ``d`` [V] at the plant input enters as
+    ``d / u_gain`` of ``u_c``.
+    """
+    base = state_matrices(cfg.plant)
+    pre = precompensation(cfg)
+    coeffs = np.asarray(cfg.actuator.u_ss_coeffs, dtype=float)
+    us0 = float(u_ss(cfg.actuator.u_ss_coeffs, x1_m))
+    slope = float(P.polyval(x1_m, P.polyder(coeffs)))
+    g0 = cfg.actuator.k_m * gravity_feedforward(cfg.plant) / us0  # k_m k_u(x1): model volts per volt at the plant input
+    A = base.A - g0 * slope * base.B @ np.array([[1.0, 0.0, 0.0, 0.0]])
+    return StateMatrices(A=A, B=base.B * (g0 * pre.gain), C=base.C, E=base.E)
