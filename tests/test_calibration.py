@@ -256,7 +256,7 @@ def test_the_calibrated_twin_predicts_the_rig(tmp_path):
     assert abs(err_truth["k_m"]) < 0.03 and err_truth["u_ss_max"] < 0.02
     code, _out, err = _cli("--config", ident, "campaign", "--archive", predicted, "--json")  # the twin: the model
     assert code == 0, err
-    from twomass.archive import open as open_archive
+    from twomass.archive import open_archive
 
     cells = compare_archives(open_archive(measured), open_archive(predicted), load_config([ident]))
     assert len(cells) == 36  # 2 protocols x 2 controllers x 3 delays x 3 metrics

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from twomass import model
-from twomass.archive import open as open_archive
+from twomass.archive import open_archive
 from twomass.cli.main import main
 from twomass.config import load_config
 from twomass.design import build_controller, design_stage, design_verdict, loop_stability

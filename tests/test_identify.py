@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from twomass import model
-from twomass.archive import open as open_archive
+from twomass.archive import open_archive
 from twomass.cli.main import main
 from twomass.config import dumps_toml, load_config
 from twomass.errors import InputError

@@ -10,8 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
-from .archive import Archive, resolve_path
-from .archive import open as open_archive
+from .archive import Archive, open_archive
 from .config import Config
 from .design import CONTROLLERS, build_controller, check_controller, design_verdict, warn_if_violating
 from .design.export import controller_documents
@@ -92,7 +91,7 @@ def execute_plans(cfg: Config, plans: list, docs: dict[str, bytes], archive: Arc
     """
     check_loops(plans, driver, allow_unstable)  # before the target is reached or anything is archived
     preflight(driver, cfg, target)  # an unreachable target ends here, before anything is archived
-    arch = archive if isinstance(archive, Archive) else open_archive(resolve_path(archive), create=True)
+    arch = archive if isinstance(archive, Archive) else open_archive(archive, create=True)
     opts: dict = {"target": target} if driver == "rig" else ({"realtime": True} if realtime else {})
     return run_plans(plans, cfg, arch, driver, opts, workers=workers if driver == "sim" else 1, resume=resume,
                      controller_docs=docs, on_result=on_result, observers=observers, allow_unstable=allow_unstable)

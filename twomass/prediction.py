@@ -28,8 +28,7 @@ from typing import Any
 import numpy as np
 
 from . import model
-from .archive import Archive
-from .archive import open as open_archive
+from .archive import Archive, open_archive
 from .campaign import run_campaign
 from .config import Config, dumps_toml, load_config
 from .drivers.rig.emulator import serve_process

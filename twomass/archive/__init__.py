@@ -1,7 +1,7 @@
 """Stage 5: the data archive, every run as MCAP plus parquet.
 
->>> import twomass.archive
->>> a = twomass.archive.open("twomass-archive")      # doctest: +SKIP
+>>> from twomass.archive import open_archive
+>>> a = open_archive("twomass-archive")                # doctest: +SKIP
 >>> a.runs(protocol="tracking", controller="fo")      # doctest: +SKIP
 
 Modules, by job:
@@ -20,13 +20,10 @@ Modules, by job:
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 from .ids import check_run_id, new_run_id
 from .integrity import VerifyReport
 from .layout import FORMAT_VERSION, INDEX_SCHEMA, SAMPLE_COLUMNS
-from .store import Archive, open_archive
+from .store import DEFAULT_ARCHIVE, Archive, open_archive, resolve_path
 from .writer import RunWriter
 
 __all__ = [
@@ -39,38 +36,6 @@ __all__ = [
     "VerifyReport",
     "check_run_id",
     "new_run_id",
-    "open",
     "open_archive",
     "resolve_path",
 ]
-
-DEFAULT_ARCHIVE = "twomass-archive"
-
-
-def resolve_path(path: str | Path | None) -> Path:
-    """``--archive DIR``, else ``$TWOMASS_ARCHIVE``, else ``./twomass-archive``.
-
-    Parameters
-    ----------
-    path : str or Path, optional
-        The ``--archive`` option.
-
-    Returns
-    -------
-    Path
-    """
-    if path:
-        return Path(path)
-    env = os.environ.get("TWOMASS_ARCHIVE")
-    return Path(env) if env else Path(DEFAULT_ARCHIVE)
-
-
-def open(path: str | Path | None = None, create: bool = False) -> Archive:
-    """Open the archive at ``path`` (see :func:`resolve_path`); with ``create``, create it if needed.
-
-    Raises
-    ------
-    ArchiveError
-        See :class:`Archive`.
-    """
-    return open_archive(resolve_path(path), create=create)

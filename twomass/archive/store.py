@@ -495,12 +495,34 @@ class Archive(Layout):
         return integrity.gc(self, dry_run)
 
 
-def open_archive(path: str | Path, create: bool = False) -> Archive:
-    """Open (or with ``create=True`` create) the archive at ``path``.
+DEFAULT_ARCHIVE = "twomass-archive"
+"""The archive a command uses without ``--archive`` and ``$TWOMASS_ARCHIVE``."""
+
+
+def resolve_path(path: str | Path | None) -> Path:
+    """``--archive DIR``, else ``$TWOMASS_ARCHIVE``, else ``./twomass-archive``.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        The ``--archive`` option.
+
+    Returns
+    -------
+    Path
+    """
+    if path:
+        return Path(path)
+    env = os.environ.get("TWOMASS_ARCHIVE")
+    return Path(env) if env else Path(DEFAULT_ARCHIVE)
+
+
+def open_archive(path: str | Path | None = None, *, create: bool = False) -> Archive:
+    """Open the archive at ``path`` (default :func:`resolve_path`'s); with ``create``, create it if needed.
 
     Raises
     ------
     ArchiveError
         See :class:`Archive`.
     """
-    return Archive(path, create=create)
+    return Archive(resolve_path(path), create=create)

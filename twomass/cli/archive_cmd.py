@@ -21,7 +21,7 @@ LIST_COLUMNS = ("run_id", "protocol", "controller", "delay", "rep", "seed", "dri
 
 def _open(path: Path | None, create: bool = False) -> Archive:
     """The archive at ``path`` (default ``$TWOMASS_ARCHIVE`` or ``./twomass-archive``)."""
-    from ..archive import open as open_archive
+    from ..archive import open_archive
 
     return open_archive(path, create=create)
 

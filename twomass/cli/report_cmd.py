@@ -50,7 +50,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     ) -> None:
         """Compute e_RMS, |e_max| and |u_max| of archived runs into the archive's metrics table (idempotent)."""
-        from ..archive import open as open_archive
+        from ..archive import open_archive
         from ..errors import InputError
         from ..evaluate.evaluation import evaluate_archive
 
@@ -89,7 +89,7 @@ def register(app: typer.Typer) -> None:
         A figure is drawn again only when what it shows changed since the last report into the same directory (its runs,
         the configuration, the drawing code; recorded in .figures.json there).
         """
-        from ..archive import open as open_archive
+        from ..archive import open_archive
         from ..outputs import ensure_out_dir
         from ..report.build import build_report, open_compare_archive
 

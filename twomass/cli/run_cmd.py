@@ -96,7 +96,7 @@ def _announce(line: str) -> None:
 
 def _archive(path: Path | None) -> Archive:
     """The archive at ``path`` (default ``$TWOMASS_ARCHIVE`` or ``./twomass-archive``), created if missing."""
-    from ..archive import open as open_archive
+    from ..archive import open_archive
 
     return open_archive(path, create=True)
 

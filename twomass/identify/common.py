@@ -21,8 +21,7 @@ from typing import Any
 import numpy as np
 
 from .. import model
-from ..archive import Archive, resolve_path
-from ..archive import open as open_archive
+from ..archive import Archive, open_archive
 from ..config import Config, dumps_toml, load_config
 from ..design import build_controller
 from ..design.controller import Controller, DiscreteController
@@ -231,7 +230,7 @@ def identification_loop_plan(cfg: Config, ctrl: Controller, target_m: float, x0:
 
 def open_or_create(archive: Archive | str | Path | None) -> Archive:
     """The archive object for an archive or a path (created if missing)."""
-    return archive if isinstance(archive, Archive) else open_archive(resolve_path(archive), create=True)
+    return archive if isinstance(archive, Archive) else open_archive(archive, create=True)
 
 
 def _record(arch: Archive, run_id: str, plan: ExperimentPlan) -> Record:

@@ -25,8 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ..archive import Archive, resolve_path
-from ..archive import open as open_archive
+from ..archive import Archive, open_archive
 from ..config import Config
 from ..design.controller import Controller, DiscreteController
 from ..errors import ArchiveError, InputError
@@ -162,7 +161,7 @@ def validate_run(cfg: Config, run_id: str, archive: Archive | str | Path | None 
     """
     if plots is not None:
         ensure_out_dir(plots, "--plots")
-    arch = archive if isinstance(archive, Archive) else open_archive(resolve_path(archive), create=False)
+    arch = archive if isinstance(archive, Archive) else open_archive(archive, create=False)
     plan, meas = plan_from_run(arch, run_id)
     y_sim, u_sim, status = simulate(plan, model_twin(cfg))
     n = plan.n_samples

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ..archive import open_archive, resolve_path
+from ..archive import open_archive
 from ..config import Config
 from ..design import Controller
 from ..errors import InputError, RunAborted
@@ -151,7 +151,7 @@ def run_sweep(spec: SweepSpec, cfg: Config, archive: str | Path | None = None, s
     if workers is not None and workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
     validate_spec(spec, cfg)
-    arch = open_archive(resolve_path(archive), create=True)
+    arch = open_archive(archive, create=True)
     factory = cluster_factory or (lambda: connect(scheduler, workers))
     with SweepStore(arch.root / "sweeps" / spec.name, spec, cfg) as store:
         ctrls = dict(controllers) if controllers is not None else None
