@@ -50,6 +50,16 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.slow)
 
 
+def make_context(archive, driver: str = "sim", target: str | None = None, workers: int = 1, **kw):
+    """A :class:`~twomass.engine.RunContext` on the archive at ``archive`` (created if missing), or on an Archive."""
+    from twomass.archive import Archive, open_archive
+    from twomass.drivers import DriverSpec
+    from twomass.engine import RunContext
+
+    arch = archive if isinstance(archive, Archive) else open_archive(archive, create=True)
+    return RunContext(arch, DriverSpec(driver, target), workers, **kw)
+
+
 @pytest.fixture(scope="session")
 def cfg():
     return load_config()

@@ -30,7 +30,7 @@ from twomass.archive import INDEX_SCHEMA, open_archive
 from twomass.archive.integrity import INDEX_METADATA_FIELDS
 from twomass.errors import ArchiveError
 
-from .conftest import assert_one_line_error, run_read_only, run_twomass, tree_digest
+from .conftest import assert_one_line_error, make_context, run_read_only, run_twomass, tree_digest
 
 DIGEST = "0123456789abcdef"
 
@@ -220,7 +220,7 @@ def test_a_resuming_pool_leaves_a_claimed_plan_for_last_and_runs_it_once_free(tm
     t0 = time.monotonic()
     try:
         order: list[str] = []
-        results = run_plans(plans, cfg, a, "sim", workers=2, resume=True, on_result=lambda r: order.append(getattr(r, "run_id", "")))
+        results = run_plans(plans, cfg, make_context(a, workers=2), resume=True, on_result=lambda r: order.append(getattr(r, "run_id", "")))
     finally:
         holder.wait(timeout=60)
     assert time.monotonic() - t0 >= 2.5  # it waited for the claim

@@ -22,7 +22,7 @@ from twomass.cli.main import main
 from twomass.config import load_config
 from twomass.design import build_controller, design_stage, design_verdict, loop_stability
 from twomass.design.stability import rhp_roots
-from twomass.drivers import make_driver
+from twomass.drivers import DriverSpec
 from twomass.drivers.rig.emulator import serve_process
 from twomass.errors import ConfigError, DesignWarning, InputError, LimitError
 from twomass.experiments import campaign_plans, disturbance_plan, predict_disturbance_peaks, tracking_plan
@@ -242,7 +242,7 @@ def test_the_disturbance_prediction_matches_the_nonlinear_twin():
     for name, factor in (("hinf", 1.1), ("fo", 1.0)):
         ctrl = build_controller(cfg, name)
         plan = disturbance_plan(cfg, ctrl, factor, 2, 2, amplitude_V=0.3)
-        drv = make_driver("sim", cfg)
+        drv = DriverSpec().make(cfg)
         drv.load(plan)
         batches = list(drv.run())
         y, x1, u = (np.concatenate([getattr(b, a) for b in batches]) for a in ("y_m", "x1_m", "u_V"))

@@ -38,7 +38,7 @@ from twomass.identify import (
 )
 from twomass.identify.common import IdentificationError
 
-from .conftest import assert_one_line_error
+from .conftest import assert_one_line_error, make_context
 
 TRUE_USS = [4.6, -14.0, 180.0]
 TRUE_KM = 1.2
@@ -182,11 +182,11 @@ def chain(request, tmp_path_factory):
     noise = request.param
     root = tmp_path_factory.mktemp(f"chain{noise:g}")
     cfg = load_config(overrides=_truth(noise))
-    ku = identify_ku(cfg, parse_grid(GRID), archive=root / "arch", out=root / "id.toml", plots=root / "figs", workers=2)
+    ku = identify_ku(cfg, make_context(root / "arch", workers=2), grid_mm=parse_grid(GRID), out=root / "id.toml", plots=root / "figs")
     cfg_id = load_config([root / "id.toml"], overrides=_truth(noise))
-    eig = identify_eigen(cfg_id, archive=root / "arch", plots=root / "figs", out=root / "id.toml")
+    eig = identify_eigen(cfg_id, make_context(root / "arch"), plots=root / "figs", out=root / "id.toml")
     cfg_cal = load_config([root / "id.toml"], overrides=_truth(noise))  # u_ss and the calibrated plant
-    gain = identify_gain(cfg_cal, archive=root / "arch", out=root / "id.toml", plots=root / "figs")
+    gain = identify_gain(cfg_cal, make_context(root / "arch"), out=root / "id.toml", plots=root / "figs")
     return {"noise": noise, "root": root, "cfg": cfg, "cfg_id": cfg_id, "cfg_cal": cfg_cal, "ku": ku, "eigen": eig,
             "gain": gain}
 
@@ -300,7 +300,7 @@ def test_eigen_on_a_less_damped_twin():
     import tempfile
 
     with tempfile.TemporaryDirectory() as d:
-        e = identify_eigen(cfg, archive=d)
+        e = identify_eigen(cfg, make_context(d))
     assert e.fit.omega_d_rad_s == pytest.approx(true_pole.imag, rel=0.005)
     assert e.fit.zeta == pytest.approx(-true_pole.real / abs(true_pole), rel=0.10)
 
@@ -308,7 +308,7 @@ def test_eigen_on_a_less_damped_twin():
 def test_gain_identifies_the_low_frequency_gain_k_m_over_eta(tmp_path):
     # the closed loop sees k_m Psi / (R eta) at low frequency: a twin with eta = 300 needs k_m * 200/300 on the model
     cfg = load_config(overrides={"actuator": {"u_ss_coeffs": TRUE_USS}, **_truth(5e-6, eta=300.0)})
-    g = identify_gain(cfg, archive=tmp_path)
+    g = identify_gain(cfg, make_context(tmp_path))
     assert equivalent_k_m(cfg) == pytest.approx(TRUE_KM * 200.0 / 300.0)
     assert g.fit.k_m == pytest.approx(equivalent_k_m(cfg), rel=0.03)
 
@@ -317,12 +317,12 @@ def test_eigen_with_a_wrong_holding_voltage_is_refused(tmp_path):
     # the model's u_ss (4.3 V at 0) does not hold the twin (4.6 V): the free integrator drifts to an end stop
     cfg = load_config(overrides=_truth(0.0))
     with pytest.raises(IdentificationError, match="end stop"):
-        identify_eigen(cfg, archive=tmp_path)
+        identify_eigen(cfg, make_context(tmp_path))
 
 
 def test_validate_reproduces_a_run_exactly_when_the_model_is_the_twin(tmp_path):
     cfg = load_config(overrides={"sim": {"sensor_noise_std_m": 0.0}})  # the default twin is the model
-    g = identify_gain(cfg, archive=tmp_path)
+    g = identify_gain(cfg, make_context(tmp_path))
     v = validate_run(cfg, g.run_id, tmp_path)
     assert v.nrmse_y_pct < 1e-8 and v.nrmse_u_pct < 1e-8
     plan, meas = plan_from_run(open_archive(tmp_path), g.run_id)
@@ -460,7 +460,7 @@ def test_ku_with_static_friction_below_the_jitter_force(tmp_path):
     # well below that is broken by the jitter and does not disturb the steady states
     over = _truth(5e-6)
     over["sim"].update(static_friction_N=0.8, coulomb_friction_N=0.5)
-    ku = identify_ku(load_config(overrides=over), parse_grid(GRID), archive=tmp_path, workers=2)
+    ku = identify_ku(load_config(overrides=over), make_context(tmp_path, workers=2), grid_mm=parse_grid(GRID))
     assert not ku.unsettled
     assert _max_rel_error(ku.fit.coeffs, TRUE_USS) < 0.02
 
@@ -471,7 +471,7 @@ def test_ku_refuses_when_nothing_settles(tmp_path):
     over = _truth(5e-6)
     over["sim"].update(static_friction_N=5.0, coulomb_friction_N=3.0)
     with pytest.raises(IdentificationError, match="settle"):
-        identify_ku(load_config(overrides=over), parse_grid(GRID), archive=tmp_path, workers=2)
+        identify_ku(load_config(overrides=over), make_context(tmp_path, workers=2), grid_mm=parse_grid(GRID))
     runs = open_archive(tmp_path).runs(protocol="identify-ku")
     assert len(runs) == 6  # the experiments are archived all the same
 
@@ -490,12 +490,12 @@ def emulated_rig():
 @pytest.mark.slow  # measured >= 3 s on 2 cores; CI runs it
 def test_eigen_and_gain_through_the_rig_driver(emulated_rig, tmp_path):
     cfg, target = emulated_rig
-    e = identify_eigen(cfg, driver="rig", target=target, archive=tmp_path)
+    e = identify_eigen(cfg, make_context(tmp_path, "rig", target))
     true_pole = model.low_damped_pole(cfg.sim_plant)
     assert e.twin_pole is None  # a rig's truth is unknown to the host
     assert e.fit.omega_d_rad_s == pytest.approx(true_pole.imag, rel=0.005)
     assert e.fit.zeta == pytest.approx(-true_pole.real / abs(true_pole), rel=0.10)
-    g = identify_gain(cfg, driver="rig", target=target, archive=tmp_path)
+    g = identify_gain(cfg, make_context(tmp_path, "rig", target))
     assert g.fit.k_m == pytest.approx(TRUE_KM, rel=0.03)
     assert set(open_archive(tmp_path).runs()["driver"]) == {"rig"}
 
@@ -503,6 +503,6 @@ def test_eigen_and_gain_through_the_rig_driver(emulated_rig, tmp_path):
 @pytest.mark.slow
 def test_ku_through_the_rig_driver(emulated_rig, tmp_path):
     cfg, target = emulated_rig
-    ku = identify_ku(cfg, parse_grid(GRID), driver="rig", target=target, archive=tmp_path)
+    ku = identify_ku(cfg, make_context(tmp_path, "rig", target), grid_mm=parse_grid(GRID))
     assert _max_rel_error(ku.fit.coeffs, TRUE_USS) < 0.02
     assert all(p["x1_true_m"] is None for p in ku.points)  # x1 is not measured on a rig

@@ -20,6 +20,8 @@ from twomass.evaluate.table import comparison_table, fill_commands, missing_cell
 from twomass.report.build import build_report
 from twomass.report.render import to_latex, to_latex_document, to_markdown
 
+from .conftest import make_context
+
 SMALL = {"protocol": {"repetitions": 1, "tracking": {"horizon_s": 4.0}, "disturbance": {"start_s": 1.0, "horizon_s": 4.0}}}
 
 
@@ -31,7 +33,7 @@ def small_cfg():
 @pytest.fixture(scope="module")
 def campaign_archive(tmp_path_factory, small_cfg):
     root = tmp_path_factory.mktemp("camp") / "archive"
-    res = run_campaign(small_cfg, open_archive(root, create=True), workers=2)
+    res = run_campaign(small_cfg, make_context(root, workers=2))
     assert len(res) == 12 and all(isinstance(r, RunSummary) for r in res)
     return root
 
@@ -259,7 +261,7 @@ def test_report_draws_the_uss_fit_once_identified(tmp_path, small_cfg):
     from twomass.identify import identify_ku
 
     a = open_archive(tmp_path / "a", create=True)
-    res = identify_ku(small_cfg, grid_mm=(4.0, 16.0, 6.0), archive=a)
+    res = identify_ku(small_cfg, make_context(a), grid_mm=(4.0, 16.0, 6.0))
     stored = a.read_table("identify-ku")
     assert len(stored) == 1 and json.loads(stored.iloc[0]["u_ss_coeffs"]) == pytest.approx(list(res.fit.coeffs))
     rep = build_report(small_cfg, a, tmp_path / "rep")

@@ -20,7 +20,7 @@ from twomass.errors import ArchiveError, InputError
 from twomass.report.build import build_report
 from twomass.report.render import REL_DIFF_DEFINITION
 
-from .conftest import assert_one_line_error, run_twomass
+from .conftest import assert_one_line_error, make_context, run_twomass
 
 # one delay, one repetition, short horizons: 4 runs per archive
 PROTO = {"repetitions": 1, "delay_factors": [1.0], "tracking": {"horizon_s": 4.0}, "disturbance": {"start_s": 1.0, "horizon_s": 4.0}}
@@ -42,7 +42,7 @@ def archives(tmp_path_factory, small_cfg):
     base = tmp_path_factory.mktemp("cmp")
     a, b = base / "measured", base / "predicted"
     for root, cfg in ((a, small_cfg), (b, other_cfg)):
-        res = run_campaign(cfg, open_archive(root, create=True), workers=2)
+        res = run_campaign(cfg, make_context(root, workers=2))
         assert len(res) == 4 and all(isinstance(r, RunSummary) for r in res)
     return a, b
 

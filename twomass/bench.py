@@ -314,11 +314,12 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
             say("campaign (a cold `twomass campaign` process)")
             out.update(_campaign_cold(cfg, root / "campaign"))
             from .campaign import run_campaign
+            from .engine import RunContext
             from .report.build import build_report
 
             say("campaign (in this process)")
             t0 = time.perf_counter()
-            res = run_campaign(cfg, open_archive(root / "campaign-lib", create=True), workers=2)
+            res = run_campaign(cfg, RunContext(open_archive(root / "campaign-lib", create=True), workers=2))
             out["campaign_s"] = time.perf_counter() - t0
             out["campaign_runs"] = len(res)
             t0 = time.perf_counter()

@@ -7,8 +7,6 @@ prints ``error: <message>`` and exits with :attr:`TwomassError.exit_code`.
 
 from __future__ import annotations
 
-from typing import ClassVar
-
 from .status import RunStatus
 
 
@@ -70,12 +68,11 @@ class Terminated(KeyboardInterrupt):
     A :class:`KeyboardInterrupt`, so that every interrupt path (the engine
     stops the driver safely and archives the partial run as aborted) also
     serves a termination; the CLI then exits with :attr:`exit_code` (128 + 15).
+    Whether SIGTERM came (also where this exception was swallowed, as in a C
+    callback) is :func:`twomass.processes.terminated`.
     """
 
     exit_code = 143
-    signalled: ClassVar[bool] = False
-    """Set by the SIGTERM handler: another exception (one raised where the handler's
-    :class:`Terminated` was swallowed, as in a C callback) then also means "terminated"."""
 
     def __init__(self, reason: str = "terminated (SIGTERM)") -> None:
         super().__init__(reason)

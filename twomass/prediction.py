@@ -31,7 +31,9 @@ from . import model
 from .archive import Archive, open_archive
 from .campaign import run_campaign
 from .config import Config, dumps_toml, load_config
+from .drivers import DriverSpec
 from .drivers.rig.emulator import serve_process
+from .engine import RunContext
 from .evaluate.evaluation import evaluate_archive, metrics_table
 from .experiments import PROTOCOLS
 from .identify.calibrate import identify_all
@@ -131,16 +133,17 @@ def predict_rig(truth: Mapping[str, Any], root: Path, host_paths: Sequence[Path]
     with serve_process([root / "truth.toml"]) as target:
         note("identify all (rig)")
         t0 = time.perf_counter()
-        cal = identify_all(host, "rig", target, measured, out=ident, grid_mm=grid_mm)
+        rig = DriverSpec("rig", target)
+        cal = identify_all(host, RunContext(measured, rig), out=ident, grid_mm=grid_mm)
         times["identify_s"] = time.perf_counter() - t0
         cfg_id = load_config([*host_paths, ident])
         note("campaign (rig)")
         t0 = time.perf_counter()
-        run_campaign(cfg_id, measured, "rig", target)
+        run_campaign(cfg_id, RunContext(measured, rig))
         times["campaign_rig_s"] = time.perf_counter() - t0
     note("campaign (twin = calibrated model)")
     t0 = time.perf_counter()
-    run_campaign(cfg_id, predicted, "sim", workers=workers)
+    run_campaign(cfg_id, RunContext(predicted, workers=workers))
     times["campaign_twin_s"] = time.perf_counter() - t0
     cells = compare_archives(measured, predicted, cfg_id)
     worst = {}

@@ -1,15 +1,137 @@
-"""Child processes: ending one within a bounded time."""
+"""Processes and signals: the one home of how twomass starts, stops and signals processes.
+
+* SIGTERM is handled like Ctrl-C (:func:`install_sigterm`): it raises
+  :class:`~twomass.errors.Terminated` where the program is, once; :func:`terminated`
+  says whether it came (also where that exception was swallowed, as in a C callback).
+* Children end with their parent: :func:`die_with_parent` (``PR_SET_PDEATHSIG`` on
+  Linux) in every worker and forked child, so that a parent killed even by SIGKILL
+  takes them along.
+* :class:`WorkerPool` is the one process pool (campaign runs, figures): forked where
+  possible (:func:`fork_context`), one BLAS thread per worker, SIGTERM forwarded to
+  the workers by :meth:`WorkerPool.terminate`; a worker that gets SIGTERM while it
+  runs a task raises :class:`~twomass.errors.Terminated` there (the task cleans up,
+  e.g. archives its partial run) and then exits; an idle one exits at once.
+* :func:`stop_process` ends a child within a bounded time.
+"""
 
 from __future__ import annotations
 
-import subprocess
+import contextlib
+import os
+import signal
+import sys
+from collections.abc import Callable, Iterator
+from types import FrameType
+from typing import TYPE_CHECKING, Any, Self, TypeVar
 
-__all__ = ["stop_process"]
+from .errors import Terminated
+
+if TYPE_CHECKING:  # the CLI imports this module to handle SIGTERM: the pool's modules only where a pool is made
+    import subprocess
+    from concurrent.futures import Future
+    from multiprocessing.context import ForkContext
+
+__all__ = [
+    "TERMINATED_EXIT",
+    "WorkerPool",
+    "can_fork",
+    "die_with_parent",
+    "fork_context",
+    "install_sigterm",
+    "limit_blas_threads",
+    "stop_process",
+    "terminated",
+]
+
+T = TypeVar("T")
+
+PR_SET_PDEATHSIG = 1
+"""``prctl`` option (linux/prctl.h): the signal a process gets when its parent dies."""
+
+TERMINATED_EXIT = 128 + signal.SIGTERM
+"""Exit status of a process ended by SIGTERM (the CLI's, a worker's)."""
+
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS",)
+"""One BLAS thread: the matrices are small (the H-infinity synthesis took 2-4 s beside a busy core with
+OpenBLAS' threads, 0.15-0.4 s with one), and the pools give each core its own process.  Read when numpy
+loads: the CLI sets it first thing, and children inherit it (forked ones the loaded library too)."""
+
+
+class _State:
+    """This process' signal state (module-private; read through :func:`terminated`)."""
+
+    terminated = False   # SIGTERM arrived
+    busy = False         # a pool worker running a task
+
+
+def terminated() -> bool:
+    """Whether this process got SIGTERM since :func:`install_sigterm` (or, in a worker, while it ran a task)."""
+    return _State.terminated
+
+
+def limit_blas_threads() -> None:
+    """One BLAS thread for numpy if it loads after this call, here and in every child started after it
+    (:data:`BLAS_THREAD_VARIABLES`; a value the user set is kept).  A library user's process is left alone."""
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
+
+
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    """Raise :class:`Terminated` where the program is, once (a repeated SIGTERM is ignored)."""
+    if _State.terminated:
+        return
+    _State.terminated = True
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def install_sigterm() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`~twomass.errors.Terminated` (once) and :func:`terminated`
+    turns true; the previous handler comes back after it.  Only the main thread can set a handler:
+    elsewhere this does nothing."""
+    import threading
+
+    _State.terminated = False
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (Linux ``PR_SET_PDEATHSIG``;
+    elsewhere nothing)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+
+
+def can_fork() -> bool:
+    """Whether this process may fork children: fork exists, and this is not a daemon process (which may have none)."""
+    import multiprocessing
+
+    return "fork" in multiprocessing.get_all_start_methods() and not multiprocessing.current_process().daemon
+
+
+def fork_context() -> ForkContext | None:
+    """The ``fork`` context where :func:`can_fork`, else None (the callers then work in this process or spawn)."""
+    import multiprocessing
+
+    return multiprocessing.get_context("fork") if can_fork() else None
 
 
 def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0, terminate: bool = True) -> int:
     """End ``proc``: SIGTERM (unless ``terminate`` is False: it is ending by itself), wait up to
     ``timeout_s`` [s], then SIGKILL and reap it.  Returns its exit code."""
+    import subprocess
+
     if terminate and proc.poll() is None:
         proc.terminate()
     try:
@@ -17,3 +139,89 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0, terminate: boo
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.wait()
+
+
+# ---------------------------------------------------------------------------- the worker pool
+
+def _on_worker_signal(signum: int, frame: FrameType | None) -> None:
+    """A pool worker's SIGTERM/SIGINT: interrupt the running task, or exit at once when idle."""
+    if not _State.busy:
+        os._exit(TERMINATED_EXIT)
+    _State.busy = False
+    _State.terminated = signum == signal.SIGTERM
+    for sig in (signal.SIGTERM, signal.SIGINT):  # a second signal while the task cleans up: ignored
+        signal.signal(sig, signal.SIG_IGN)
+    raise Terminated("interrupted (Ctrl-C)" if signum == signal.SIGINT else "terminated (SIGTERM)")
+
+
+def _init_worker(parent_pid: int, pids: Any) -> None:
+    """Pool initializer: one BLAS thread, SIGTERM/SIGINT handled, end with the parent, report the pid."""
+    limit_blas_threads()
+    _State.terminated = _State.busy = False
+    for sig in (signal.SIGTERM, signal.SIGINT):  # Ctrl-C on a terminal reaches the whole process group
+        signal.signal(sig, _on_worker_signal)
+    die_with_parent()
+    if os.getppid() != parent_pid:  # the parent died before prctl: no signal will come
+        os._exit(TERMINATED_EXIT)
+    pids.put(os.getpid())
+
+
+def _in_worker(fn: Callable[..., T], args: tuple) -> T:
+    """Run ``fn(*args)`` in a worker; a worker terminated during it exits once ``fn`` has cleaned up."""
+    _State.busy = True
+    try:
+        return fn(*args)
+    except Terminated:  # the task cleaned up (its partial run is archived); this process takes no more work
+        sys.stderr.flush()
+        os._exit(TERMINATED_EXIT)
+    finally:
+        _State.busy = False
+
+
+class WorkerPool:
+    """``workers`` processes (forked where possible, else spawned) that end with this one.
+
+    Use as a context manager; :meth:`submit` a picklable function (with a fork
+    context, the workers also inherit this process' memory at their start).
+    :meth:`terminate` sends SIGTERM to every worker (each cleans up its task, then exits).
+    """
+
+    def __init__(self, workers: int) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx: Any = fork_context() or multiprocessing.get_context("spawn")
+        self._pids = ctx.SimpleQueue()
+        self._known: set[int] = set()
+        self._executor = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                                             initargs=(os.getpid(), self._pids))
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
+    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
+        """Run ``fn(*args)`` in a worker (:class:`~concurrent.futures.Future`)."""
+        return self._executor.submit(_in_worker, fn, args)
+
+    def terminate(self) -> None:
+        """SIGTERM to every worker started so far: a busy one interrupts its task, which cleans up; an idle one exits."""
+        while not self._pids.empty():
+            self._known.add(self._pids.get())
+        for pid in self._known:
+            if _is_child(pid):  # not a pid that a worker which ended left to another process
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGTERM)
+
+
+def _is_child(pid: int) -> bool:
+    """Whether ``pid`` is a child of this process (on Linux from ``/proc``; elsewhere assumed)."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[1]) == os.getpid()  # the field after the state: the parent
+    except FileNotFoundError:
+        return not os.path.isdir("/proc/self")  # no /proc at all: assume; a pid gone from /proc: not a child
+    except (OSError, ValueError, IndexError):
+        return False

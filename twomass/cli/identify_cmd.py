@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from .common import ALLOW_UNSTABLE_OPT, ARCHIVE_OPT, DRIVER_OPT, LIVE_OPT, REALTIME_OPT, TARGET_OPT, Command, config, console, emit_json, fmt, say
 from .common import progress as _progress
+
+if TYPE_CHECKING:  # the engine imports the control toolbox: only when a command runs
+    from collections.abc import Sequence
+
+    from ..drivers import DriverSpec
+    from ..engine import RunContext
+    from ..record import RunObserver
 
 app = typer.Typer(no_args_is_help=True)
 
@@ -21,11 +28,25 @@ WORKERS_OPT = typer.Option(1, "--workers", metavar="N", help="Parallel processes
 CONTROLLER_OPT = typer.Option("fo", "--controller", metavar="NAME", help="Controller with integral action: fo or hinf.")
 
 
-def _check_driver(driver: str, target: str | None) -> None:
-    """Refuse an unknown driver, or rig without --target, before anything runs."""
-    from ..identify.common import check_driver
+def _spec(driver: str, target: str | None, realtime: bool) -> DriverSpec:
+    """The driver (an unknown one, or rig without --target, is refused before anything runs)."""
+    from ..drivers import DriverSpec
 
-    check_driver(driver, target)
+    return DriverSpec(driver, target, realtime)
+
+
+def _context(spec: DriverSpec, archive: Path | None, observers: Sequence[RunObserver], out: Path | None,
+             plots: Path | None, workers: int = 1, allow_unstable: bool = False) -> RunContext:
+    """Where and how the runs go; the output paths are checked before the archive is created."""
+    from ..archive import open_archive
+    from ..engine import RunContext
+    from ..outputs import ensure_out_dir, ensure_out_file
+
+    if plots is not None:
+        ensure_out_dir(plots, "--plots")
+    if out is not None:
+        ensure_out_file(out, "--out")
+    return RunContext(open_archive(archive, create=True), spec, workers, observers, allow_unstable)
 
 
 def _live(address: str | None) -> Any:
@@ -58,12 +79,12 @@ def ku(
     cfg = config()
     grid_mm = parse_grid(grid) if grid is not None else None
     pts = grid_points(cfg, grid_mm)
-    _check_driver(driver, target)
+    spec = _spec(driver, target, realtime)
     with _live(live) as observers, _progress(not as_json) as bar:
+        ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable)
         task = bar.add_task("identify ku runs", total=2 * len(pts))
-        res = identify_ku(cfg, grid_mm, driver, target, archive, out, plots, controller, workers,
-                          on_run=lambda rec: bar.advance(task), observers=observers, realtime=realtime,
-                          allow_unstable=allow_unstable)
+        res = identify_ku(cfg, ctx, grid_mm=grid_mm, out=out, plots=plots, controller=controller,
+                          on_run=lambda rec: bar.advance(task))
     d = res.to_dict()
     if as_json:
         emit_json(d)
@@ -123,9 +144,9 @@ def eigen(
     from ..identify.eigen import identify_eigen
 
     cfg = config()
-    _check_driver(driver, target)
+    spec = _spec(driver, target, realtime)
     with _live(live) as observers:
-        d = identify_eigen(cfg, driver, target, archive, plots, out=out, observers=observers, realtime=realtime).to_dict()
+        d = identify_eigen(cfg, _context(spec, archive, observers, out, plots), plots=plots, out=out).to_dict()
     if as_json:
         emit_json(d)
         return
@@ -172,10 +193,10 @@ def gain(
     from ..identify.gain import identify_gain
 
     cfg = config()
-    _check_driver(driver, target)
+    spec = _spec(driver, target, realtime)
     with _live(live) as observers:
-        d = identify_gain(cfg, driver, target, archive, out, plots, controller, observers=observers, realtime=realtime,
-                          allow_unstable=allow_unstable).to_dict()
+        ctx = _context(spec, archive, observers, out, plots, allow_unstable=allow_unstable)
+        d = identify_gain(cfg, ctx, out=out, plots=plots, controller=controller).to_dict()
     if as_json:
         emit_json(d)
         return
@@ -211,13 +232,13 @@ def all_(
     cfg = config()
     grid_mm = parse_grid(grid) if grid is not None else None
     n_ku = 2 * len(grid_points(cfg, grid_mm))
-    _check_driver(driver, target)
+    spec = _spec(driver, target, realtime)
     with _live(live) as observers, _progress(not as_json) as bar:
+        ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable)
         task = bar.add_task("identify all: ku", total=n_ku + 3)
-        res = identify_all(cfg, driver, target, archive, out, plots, controller, grid_mm, workers,
+        res = identify_all(cfg, ctx, out=out, plots=plots, controller=controller, grid_mm=grid_mm,
                            on_run=lambda rec: bar.advance(task),
-                           on_stage=lambda name: bar.update(task, description=f"identify all: {name}"),
-                           observers=observers, realtime=realtime, allow_unstable=allow_unstable)
+                           on_stage=lambda name: bar.update(task, description=f"identify all: {name}"))
     d = res.to_dict()
     if as_json:
         emit_json(d)

@@ -11,19 +11,18 @@ from __future__ import annotations
 
 import errno
 import os
-import signal
 import sys
 import threading
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
 from typing import NoReturn, TextIO
 
 import typer
 
 from .. import __version__
 from ..errors import Terminated, TwomassError, TwomassWarning
+from ..processes import install_sigterm, limit_blas_threads, terminated
 from . import common
 from .common import state
 
@@ -136,17 +135,9 @@ def _printable(line: str) -> str:
     return line.encode(enc, "backslashreplace").decode(enc, "replace")
 
 
-def _on_sigterm(signum: int, frame: FrameType | None) -> None:
-    """SIGTERM handler: raise :class:`Terminated` where the command is, once (a repeated SIGTERM is ignored)."""
-    if Terminated.signalled:
-        return
-    Terminated.signalled = True
-    raise Terminated()
-
-
 def _interrupted() -> int:
     """Print the one line of an interrupted or terminated command; return its exit code."""
-    if Terminated.signalled:
+    if terminated():
         print("error: terminated (SIGTERM)", file=sys.stderr)
         return Terminated.exit_code
     print("error: interrupted", file=sys.stderr)
@@ -160,16 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     problems), 2 bad input or environment, 130 interrupted (Ctrl-C),
     143 terminated (SIGTERM).
     """
+    limit_blas_threads()  # before numpy loads (twomass.processes.BLAS_THREAD_VARIABLES)
     args = sys.argv[1:] if argv is None else list(argv)
-    Terminated.signalled = False
-    old = None
-    if threading.current_thread() is threading.main_thread():  # signal handlers can only be set there
-        old = signal.signal(signal.SIGTERM, _on_sigterm)
-    try:
+    with install_sigterm():  # SIGTERM is Ctrl-C (in the main thread; elsewhere no handler can be set)
         return _main(args)
-    finally:
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
 
 
 def run() -> NoReturn:
@@ -239,7 +224,7 @@ def _command(args: list[str]) -> int:
     except BrokenPipeError:
         return 1
     except Exception as exc:
-        if Terminated.signalled:  # the handler's Terminated was swallowed and turned into another error
+        if terminated():  # the handler's Terminated was swallowed and turned into another error
             return _interrupted()
         if isinstance(exc, OSError) and exc.errno in ENVIRONMENT_ERRNOS:  # the machine refused: no space, a name too long, ...
             where = f": {exc.filename}" if exc.filename else ""

@@ -100,9 +100,10 @@ def register(app: typer.Typer) -> None:
             arch.check_output_path(out)  # never into runs/, samples/ or index/
             ensure_out_dir(out, "--out")
         if run_missing:
-            from ..campaign import fill_missing  # the campaign designs controllers: only load it to run
+            from ..campaign import run_campaign  # the campaign designs controllers: only load it to run
+            from ..engine import RunContext
 
-            fill_missing(cfg, arch, driver="sim")
+            run_campaign(cfg, RunContext(arch, workers=2))  # what the archive lacks of the campaign, on the twin
         rep = build_report(cfg, arch, out, compare_paper=compare_paper, driver=driver, any_config=any_config,
                            compare_archive=other)
         if as_json:

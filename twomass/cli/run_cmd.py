@@ -26,12 +26,10 @@ from .common import (
 )
 
 if TYPE_CHECKING:  # the engine imports the control toolbox: only when a command runs
-    from collections.abc import Sequence
 
     from ..archive import Archive
     from ..config import Config
-    from ..engine import RunResult
-    from ..record import RunObserver
+    from ..engine import RunContext, RunResult
 
 
 
@@ -57,9 +55,8 @@ def _row(r: RunResult) -> dict[str, Any]:
                               "e_rms_mm", "e_max_mm", "u_max_V", "status")} | ({"skipped": True} if r.skipped else {})
 
 
-def _execute(cfg: Config, plans: list, docs: dict[str, bytes], arch: Archive, driver: str, target: str | None,
-             workers: int, resume: bool, as_json: bool, title: str, observers: Sequence[RunObserver] = (),
-             realtime: bool = False, allow_unstable: bool = False) -> list[RunResult]:
+def _execute(cfg: Config, plans: list, docs: dict[str, bytes], ctx: RunContext, resume: bool, as_json: bool,
+             title: str) -> list[RunResult]:
     """Run the plans with a progress bar (stderr) and one result line per finished run (stdout)."""
     from ..campaign import execute_plans
 
@@ -73,8 +70,7 @@ def _execute(cfg: Config, plans: list, docs: dict[str, bytes], arch: Archive, dr
             if not as_json:
                 result_line(bar, _line(r))
 
-        execute_plans(cfg, plans, docs, arch, driver, target, workers, resume=resume, on_result=done, observers=observers,
-                      realtime=realtime, allow_unstable=allow_unstable)
+        execute_plans(cfg, plans, docs, ctx, resume=resume, on_result=done)
     return results
 
 
@@ -124,7 +120,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Run one protocol's plans, archive every run, print one line per run (stdout; progress on stderr)."""
         from ..campaign import prepare_protocol
-        from ..drivers import check_driver
+        from ..drivers import DriverSpec
+        from ..engine import RunContext
         from ..errors import InputError
         from ..live import live_observers
 
@@ -135,13 +132,12 @@ def register(app: typer.Typer) -> None:
             raise InputError(f"--delay takes numbers, got {delay}") from None
         if workers < 1:
             raise InputError("--workers must be >= 1")
-        check_driver(driver, target)
+        spec = DriverSpec(driver, target, realtime)
         with live_observers(live, _announce) as observers:  # a bad or busy address ends here, before any work
-            plans, docs = prepare_protocol(cfg, protocol, split_list(controller), factors, reps, seed, amplitude, driver,
-                                           allow_unstable)
-            arch = _archive(archive)
-            results = _execute(cfg, plans, docs, arch, driver, target, workers, False, as_json, f"{protocol} runs",
-                               observers, realtime, allow_unstable)
+            plans, docs = prepare_protocol(cfg, protocol, split_list(controller), delay_factors=factors, repetitions=reps,
+                                           seed=seed, amplitude_V=amplitude, driver=spec, allow_unstable=allow_unstable)
+            ctx = RunContext(_archive(archive), spec, workers, observers, allow_unstable)
+            results = _execute(cfg, plans, docs, ctx, False, as_json, f"{protocol} runs")
         if as_json:
             emit_json({"runs": [_row(r) for r in results]})
         _exit_if_failed(results, as_json)
@@ -162,17 +158,18 @@ def register(app: typer.Typer) -> None:
 
         Runs already complete in the archive are not repeated (a killed campaign resumes)."""
         from ..campaign import prepare_campaign
-        from ..drivers import check_driver
+        from ..drivers import DriverSpec
+        from ..engine import RunContext
         from ..errors import InputError
         from ..live import live_observers, parse_live_address
 
         cfg = config()
         if workers < 1:
             raise InputError("--workers must be >= 1")
-        check_driver(driver, target)
+        spec = DriverSpec(driver, target, realtime)
         if live is not None:
             parse_live_address(live)  # a bad address ends here, before the archive is created
-        plans, docs = prepare_campaign(cfg, driver, allow_unstable)  # a refused plan ends here, before the archive is created
+        plans, docs = prepare_campaign(cfg, driver=spec, allow_unstable=allow_unstable)  # a refused plan ends here, before the archive is created
         arch = _archive(archive)
         if out is not None:
             from ..outputs import ensure_out_dir
@@ -180,8 +177,8 @@ def register(app: typer.Typer) -> None:
             arch.check_output_path(out)  # never into runs/, samples/ or index/
             ensure_out_dir(out, "--out")
         with live_observers(live, _announce) as observers:
-            results = _execute(cfg, plans, docs, arch, driver, target, workers, True, as_json, "campaign runs",
-                               observers, realtime, allow_unstable)
+            ctx = RunContext(arch, spec, workers, observers, allow_unstable)
+            results = _execute(cfg, plans, docs, ctx, True, as_json, "campaign runs")
         report = _report_after_campaign(cfg, arch, out, as_json)
         if as_json:
             emit_json({"runs": [_row(r) for r in results], "report": report})

@@ -15,7 +15,6 @@ The loop is ``L = -C_inf,2 * G`` (positive-feedback convention of hinfsyn).
 
 from __future__ import annotations
 
-import multiprocessing
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -27,6 +26,7 @@ import scipy.linalg as sla
 from ..config import Config, HinfDesignParams
 from ..errors import DesignError
 from ..model import nominal_delay, pade, plant_ss
+from ..processes import fork_context
 
 __all__ = ["HinfDesign", "design_hinf", "generalized_plant", "substitute_integrator", "weights"]
 
@@ -141,13 +141,13 @@ def hinfsyn_bounded(P: ct.StateSpace, h: HinfDesignParams, timeout_s: float | No
         If the synthesis fails or does not finish in time (naming the weights of ``[design.hinf]``).
     """
     limit = HINFSYN_TIMEOUT_S if timeout_s is None else timeout_s
-    if "fork" not in multiprocessing.get_all_start_methods():  # no fork (not on Linux): unbounded, in this process
+    ctx = fork_context()
+    if ctx is None:  # no fork (not on Linux, or a daemon process): unbounded, in this process
         try:
             K, _, gamma, _ = ct.hinfsyn(P, 2, 1)
         except Exception as exc:
             raise DesignError(f"hinfsyn failed: {' '.join(str(exc).split())[:200]}") from None
         return np.asarray(K.A), np.asarray(K.B), np.asarray(K.C), np.asarray(K.D), float(gamma)
-    ctx = multiprocessing.get_context("fork")
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_hinfsyn_child, args=(P, send), daemon=True)
     proc.start()

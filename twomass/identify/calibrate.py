@@ -30,16 +30,13 @@ from pathlib import Path
 from typing import Any
 
 from .. import model
-from ..archive import Archive
 from ..config import Config
+from ..engine import RunContext
 from ..outputs import ensure_out_dir, ensure_out_file
-from ..record import RunObserver
 from .common import (
     IdentificationError,
     Record,
-    check_driver,
     controller_for,
-    open_or_create,
     run_and_fetch,
     utc_stamp,
     with_model,
@@ -102,12 +99,10 @@ class CalibrationResult:
         return d
 
 
-def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, archive: Archive | str | Path | None = None,
-                 out: str | Path | None = None, plots: str | Path | None = None, controller: str = "fo",
-                 grid_mm: Sequence[float] | None = None, workers: int = 1,
+def identify_all(cfg: Config, ctx: RunContext, *, out: str | Path | None = None, plots: str | Path | None = None,
+                 controller: str = "fo", grid_mm: Sequence[float] | None = None,
                  on_run: Callable[[Record], None] | None = None,
-                 on_stage: Callable[[str], None] | None = None, observers: Sequence[RunObserver] = (),
-                 realtime: bool = False, *, allow_unstable: bool = False) -> CalibrationResult:
+                 on_stage: Callable[[str], None] | None = None) -> CalibrationResult:
     """Run ``ku -> eigen -> gain -> validate``, each on the model the previous stages calibrated.
 
     Parameters
@@ -115,7 +110,9 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
     cfg : Config
         The starting model (``[plant]`` Table 1 by default) and ``[identify]``;
         with driver ``sim`` the twin's truth is ``[sim]`` / ``[sim.plant]``.
-    driver, target, archive, workers, on_run : see :func:`twomass.identify.common.run_and_fetch`.
+    ctx : RunContext
+        Where and how the runs go (:func:`twomass.identify.common.run_and_fetch`); with ``allow_unstable``
+        closed loops the model of the stage predicts unstable may reach the rig.
     out : path, optional
         The identified-parameters TOML, written once at the end (other keys kept).
     plots : path, optional
@@ -124,14 +121,10 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
         Controller with integral action for the closed-loop stages (``fo`` or ``hinf``).
     grid_mm : (start, stop, step), optional
         The ``ku`` grid [mm].
+    on_run : callable, optional
+        Progress: called with each run's record.
     on_stage : callable, optional
         Called with each stage's name as it starts.
-    observers : sequence of RunObserver
-        Watch every run while it executes (the live view).
-    realtime : bool
-        Pace driver ``sim`` at ``Ts`` (the rig always runs in real time).
-    allow_unstable : bool
-        Driver ``rig``: run closed loops the model of the stage predicts unstable (refused without it).
 
     Raises
     ------
@@ -140,36 +133,31 @@ def identify_all(cfg: Config, driver: str = "sim", target: str | None = None, ar
     IdentificationError
         A stage cannot be trusted; nothing is written.
     """
-    check_driver(driver, target)
     if plots is not None:
         ensure_out_dir(plots, "--plots")
     if out is not None:
         ensure_out_file(out, "--out")
-    arch = open_or_create(archive)
-    if out is not None:
-        arch.check_output_path(out)
+        ctx.archive.check_output_path(out)
+    arch, driver, target = ctx.archive, ctx.driver.name, ctx.driver.target
 
     def stage(name: str) -> None:
         if on_stage:
             on_stage(name)
 
     stage("ku")
-    ku = identify_ku(cfg, grid_mm, driver, target, arch, None, plots, controller, workers, on_run, observers, realtime,
-                     allow_unstable=allow_unstable)
+    ku = identify_ku(cfg, ctx, grid_mm=grid_mm, plots=plots, controller=controller, on_run=on_run)
     cfg1 = with_model(cfg, u_ss_coeffs=ku.fit.coeffs)
     stage("eigen")
-    eig = identify_eigen(cfg1, driver, target, arch, plots, on_run, observers=observers, realtime=realtime)
+    eig = identify_eigen(cfg1, ctx, plots=plots, on_run=on_run)
     if eig.plant_fit is None:  # pragma: no cover - identify_eigen calibrates by default
         raise IdentificationError("identify eigen did not calibrate the plant")
     cfg2 = with_model(cfg1, plant={key: getattr(eig.plant_fit.plant, key) for key in FITTED})
     stage("gain")
-    gain = identify_gain(cfg2, driver, target, arch, None, plots, controller, on_run, observers, realtime,
-                         allow_unstable=allow_unstable)
+    gain = identify_gain(cfg2, ctx, plots=plots, controller=controller, on_run=on_run)
     cfg3 = with_model(cfg2, k_m=gain.fit.k_m)
     stage("validate")
     ctrl = controller_for(cfg3, controller)
-    (rec,) = run_and_fetch(cfg3, [validation_plan(cfg3, ctrl)], {controller: ctrl}, arch, driver, target, 1, on_run,
-                           observers, realtime, allow_unstable=allow_unstable)
+    (rec,) = run_and_fetch(cfg3, [validation_plan(cfg3, ctrl)], ctx, ctrls={controller: ctrl}, on_run=on_run)
     val = validate_run(cfg3, rec.run_id, arch, plots)
     limit = cfg.identify.fit_max_nrmse_pct
     if not val.nrmse_y_pct <= limit:

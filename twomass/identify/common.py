@@ -21,32 +21,28 @@ from typing import Any
 import numpy as np
 
 from .. import model
-from ..archive import Archive, open_archive
+from ..archive import Archive
 from ..config import Config, dumps_toml, load_config
-from ..design import build_controller
+from ..design import build_controller, loop_prediction
 from ..design.controller import Controller, DiscreteController
 from ..design.export import controller_documents
 from ..design.feedforward import flatness_feedforward
-from ..drivers import check_driver, make_driver, preflight
 from ..drivers.sim import SimSession, Twin
-from ..engine import RunFailure, RunResult, check_loops, execute, run_plans
-from ..errors import ConfigError, DriverError, InputError, RunAborted, TwomassError
+from ..engine import RunContext, RunFailure, RunResult, run_plans
+from ..errors import ConfigError, DriverError, InputError, TwomassError
 from ..experiments import setpoint_plan, transition
 from ..experiments.plan import ExperimentPlan
 from ..files import atomic_write_bytes
-from ..record import RunObserver
 from ..status import RunStatus
 
 __all__ = [
     "IdentificationError",
     "Record",
-    "check_driver",
     "controller_for",
     "identification_loop_plan",
     "jitter_mean",
     "model_twin",
     "nrmse_pct",
-    "open_driver",
     "run_and_fetch",
     "simulate",
     "utc_stamp",
@@ -187,19 +183,6 @@ def with_model(cfg: Config, plant: Mapping[str, float] | None = None, u_ss_coeff
 # --------------------------------------------------------------------------- drivers and runs
 
 
-def open_driver(cfg: Config, name: str, target: str | None = None, realtime: bool = False):
-    """A driver through :func:`twomass.drivers.make_driver`, reachable (:func:`~twomass.drivers.preflight`)
-    before anything is archived; an unavailable driver is a :class:`DriverError`.
-
-    ``realtime`` paces driver ``sim`` at ``Ts`` (the rig always runs in real time)."""
-    check_driver(name, target)
-    try:
-        preflight(name, cfg, target)
-        return make_driver(name, cfg, target=target, **({"realtime": True} if realtime else {}))
-    except ImportError as exc:
-        raise DriverError(f"driver '{name}' is not available in this installation ({exc})") from None
-
-
 def controller_for(cfg: Config, name: str) -> Controller:
     """Design the controller ``name`` (``fo`` or ``hinf``) the experiment runs with."""
     return build_controller(cfg, name)
@@ -220,17 +203,12 @@ def identification_loop_plan(cfg: Config, ctrl: Controller, target_m: float, x0:
     plan = setpoint_plan(cfg, ctrl, target_m, x0, duration_s, protocol, repetition=repetition, seed=seed,
                          transition_s=transition_s, start_s=start_s + lead_s, disc=disc,
                          info={**(info or {}), "feedforward_lead_s": lead_s})
-    plan = dataclasses.replace(plan, delay_factor=f, tau_s=tau_s)
+    plan = dataclasses.replace(plan, delay_factor=f, tau_s=tau_s, loop=loop_prediction(cfg, ctrl, tau_s))  # the loop at its own delay
     if ctrl.flatness_feedforward:  # the model's u*, issued tau ahead (C_FO's 2nd degree of freedom)
         t = plan.t_s
         ahead = transition(t + lead_s, float(x0[2]), float(target_m), lead_s + start_s, transition_s, n_derivs=3)
         plan = dataclasses.replace(plan, u_ff_V=flatness_feedforward(cfg.plant, t + lead_s, ahead))
     return plan
-
-
-def open_or_create(archive: Archive | str | Path | None) -> Archive:
-    """The archive object for an archive or a path (created if missing)."""
-    return archive if isinstance(archive, Archive) else open_archive(archive, create=True)
 
 
 def _record(arch: Archive, run_id: str, plan: ExperimentPlan) -> Record:
@@ -239,81 +217,56 @@ def _record(arch: Archive, run_id: str, plan: ExperimentPlan) -> Record:
                   y_m=s["y_m"].to_numpy(float), u_V=s["u_V"].to_numpy(float), x1_m=s["x1_m"].to_numpy(float))
 
 
-def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctrls: Mapping[str, Controller] | None = None,
-                  archive: Archive | str | Path | None = None, driver: str = "sim", target: str | None = None,
-                  workers: int = 1, on_run: Callable[[Record], None] | None = None,
-                  observers: Sequence[RunObserver] = (), realtime: bool = False, *,
-                  allow_unstable: bool = False) -> list[Record]:
-    """Run the plans on the driver, archive every run, and read the recorded samples back.
+def run_and_fetch(cfg: Config, plans: Sequence[ExperimentPlan], ctx: RunContext, *,
+                  ctrls: Mapping[str, Controller] | None = None,
+                  on_run: Callable[[Record], None] | None = None) -> list[Record]:
+    """Run the plans as ``ctx`` says, archive every run, and read the recorded samples back.
 
     Parameters
     ----------
     cfg : Config
         The configuration (the ``sim`` driver's truth comes from ``[sim]``, ``[sim.plant]``).
     plans : sequence of ExperimentPlan
+        Each with its own key (repetition, seed).
+    ctx : RunContext
+        The archive, the driver, the workers, who watches, whether unstable loops may reach hardware.
     ctrls : mapping, optional
         The controllers by name, attached to their runs as ``controller.json``.
-    archive : Archive or path, optional
-        Created if missing (default ``$TWOMASS_ARCHIVE`` or ``./twomass-archive``).
-    driver, target : str
-        ``"sim"`` or ``"rig"`` (with ``target="HOST:PORT"``).
-    workers : int
-        Parallel processes for the ``sim`` driver.
     on_run : callable, optional
-        Called with each :class:`Record` as it is read back.
-    observers : sequence of RunObserver
-        Watch every run while it executes (the live view); the runs then go one after the other.
-    realtime : bool
-        Pace driver ``sim`` at ``Ts`` (a run of 10 s takes 10 s); the rig always runs in real time.
-    allow_unstable : bool
-        Run on the rig plans whose loop the model predicts unstable (:func:`~twomass.engine.check_loops`).
+        Called with each :class:`Record` as it is read back (in the order the runs end).
+
+    Returns
+    -------
+    list of Record
+        In plan order.
 
     Raises
     ------
     InputError
         A plan the model predicts unstable, on the rig (before anything is written).
     DriverError
-        If the driver cannot be reached or a run did not complete (the partial run stays archived).
+        If the driver cannot be reached or a run did not complete (the partial run stays archived; no further
+        plan is started).
     """
-    if workers < 1:
-        raise InputError(f"--workers must be >= 1, got {workers}")
-    check_loops(plans, driver, allow_unstable)
-    arch = open_or_create(archive)
+    by_key = {plan.key: plan for plan in plans}
+    if len(by_key) != len(plans):
+        raise InputError("identification plans must have distinct keys (repetition, seed)")
     docs = controller_documents(cfg, dict(ctrls)) if ctrls else {}
-    out: list[Record] = []
-    if driver == "sim" and workers > 1 and len(plans) > 1 and not observers:
-        check_driver(driver, target)
-        by_key = {plan.key: plan for plan in plans}
-        if len(by_key) != len(plans):
-            raise InputError("identification plans must have distinct keys (repetition, seed)")
-        fetched: dict[str, Record] = {}
+    arch = ctx.archive
+    fetched: dict[str, Record] = {}
 
-        def arrived(res: RunResult) -> None:  # as each run finishes, in completion order
-            if isinstance(res, RunFailure):
-                return
-            plan = by_key[str(arch.row(res.run_id)["plan_key"])]
-            fetched[plan.key] = rec = _record(arch, res.run_id, plan)
-            if on_run:
-                on_run(rec)
-
-        opts = {"realtime": True} if realtime else {}
-        results = run_plans(list(plans), cfg, arch, "sim", opts, workers=workers, resume=False, controller_docs=docs, on_result=arrived,
-                            allow_unstable=allow_unstable)
-        for res in results:
-            if isinstance(res, RunFailure):
-                raise DriverError(f"{res.plan_key} run did not complete: {res.error}")
-        return [fetched[plan.key] for plan in plans]
-    drv = open_driver(cfg, driver, target, realtime)
-    for plan in plans:
-        try:
-            summary = execute(plan, drv, arch, cfg, docs.get(plan.controller_name), observers=observers)
-        except RunAborted as exc:
-            raise DriverError(f"{plan.protocol} run did not complete: {exc.reason}") from None
-        rec = _record(arch, summary.run_id, plan)
-        out.append(rec)
+    def arrived(res: RunResult) -> None:  # as each run finishes
+        if isinstance(res, RunFailure):
+            return
+        plan = by_key[str(arch.row(res.run_id)["plan_key"])]
+        fetched[plan.key] = rec = _record(arch, res.run_id, plan)
         if on_run:
             on_run(rec)
-    return out
+
+    for res in run_plans(list(plans), cfg, ctx, controller_docs=docs, on_result=arrived, keep_going=False):
+        if isinstance(res, RunFailure):
+            raise DriverError(f"{by_key[res.plan_key].protocol} run {res.plan_key} did not complete: {res.error}")
+    return [fetched[plan.key] for plan in plans]
 
 
 # --------------------------------------------------------------------------- the identified-parameters TOML

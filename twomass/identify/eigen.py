@@ -42,7 +42,7 @@ them to ``[plant]`` of the identified-parameters file.  ``omega0`` and
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -52,12 +52,11 @@ from numpy.polynomial import polynomial as P
 from scipy.optimize import least_squares
 
 from .. import model
-from ..archive import Archive
 from ..config import Config
+from ..engine import RunContext
 from ..experiments import open_loop_plan
 from ..experiments.plan import ExperimentPlan
 from ..outputs import ensure_out_dir, ensure_out_file
-from ..record import RunObserver
 from .common import (
     IdentificationError,
     Record,
@@ -291,27 +290,24 @@ def _check_inside(cfg: Config, rec: Record, k0: int) -> None:
                                   "with --config)")
 
 
-def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
-                   archive: Archive | str | Path | None = None, plots: str | Path | None = None,
-                   on_run: Callable[[Record], None] | None = None, out: str | Path | None = None,
-                   calibrate: bool = True, observers: Sequence[RunObserver] = (), realtime: bool = False) -> EigenResult:
+def identify_eigen(cfg: Config, ctx: RunContext, *, plots: str | Path | None = None, out: str | Path | None = None,
+                   calibrate: bool = True, on_run: Callable[[Record], None] | None = None) -> EigenResult:
     """Run the open-loop doublet, fit the low-damped mode and calibrate ``k``, ``eta``.
 
     Parameters
     ----------
     cfg : Config
         ``[actuator] u_ss_coeffs`` gives the holding voltage; ``[identify]`` the doublet and the record.
-    driver, target, archive : see :func:`twomass.identify.common.run_and_fetch`.
+    ctx : RunContext
+        Where and how the run goes (:func:`twomass.identify.common.run_and_fetch`).
     plots : path, optional
         Directory for the measured-vs-fitted figure.
     out : path, optional
         Identified-parameters TOML: ``[plant] k, eta`` are written (other keys kept).
     calibrate : bool
         Run the grey-box fit of ``k`` and ``eta`` (:mod:`twomass.identify.greybox`).
-    observers : sequence of RunObserver
-        Watch every run while it executes (the live view).
-    realtime : bool
-        Pace driver ``sim`` at ``Ts`` (the rig always runs in real time).
+    on_run : callable, optional
+        Progress: called with the run's record.
 
     Raises
     ------
@@ -324,7 +320,8 @@ def identify_eigen(cfg: Config, driver: str = "sim", target: str | None = None,
     if out is not None:
         ensure_out_file(out, "--out")
     plan = eigen_plan(cfg)
-    (rec,) = run_and_fetch(cfg, [plan], None, archive, driver, target, 1, on_run, observers, realtime)
+    (rec,) = run_and_fetch(cfg, [plan], ctx, on_run=on_run)
+    driver, target = ctx.driver.name, ctx.driver.target
     t0 = float(plan.info["fit_start_s"])
     k0 = int(np.searchsorted(rec.t_s, t0 - 0.5 * plan.Ts_s))
     _check_inside(cfg, rec, k0)

@@ -39,7 +39,7 @@ above ``[identify] fit_max_rel_std`` or an NRMSE above ``fit_max_nrmse_pct``.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,14 +48,13 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .. import model
-from ..archive import Archive
 from ..config import Config, PlantParams
 from ..design import check_controller
 from ..design.controller import Controller
+from ..engine import RunContext
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
 from ..outputs import ensure_out_dir, ensure_out_file
-from ..record import RunObserver
 from .common import (
     IdentificationError,
     Record,
@@ -230,15 +229,12 @@ class GainResult:
         return d
 
 
-def identify_gain(cfg: Config, driver: str = "sim", target: str | None = None,
-                  archive: Archive | str | Path | None = None, out: str | Path | None = None,
-                  plots: str | Path | None = None, controller: str = "fo",
-                  on_run: Callable[[Record], None] | None = None, observers: Sequence[RunObserver] = (),
-                  realtime: bool = False, *, allow_unstable: bool = False) -> GainResult:
+def identify_gain(cfg: Config, ctx: RunContext, *, out: str | Path | None = None, plots: str | Path | None = None,
+                  controller: str = "fo", on_run: Callable[[Record], None] | None = None) -> GainResult:
     """Run the closed-loop step and fit ``k_m``; optionally write ``[actuator] k_m`` to ``out``.
 
-    ``observers`` watch the run while it executes (the live view); ``realtime``
-    paces driver ``sim`` at ``Ts``; ``allow_unstable`` runs on the rig a loop the model predicts unstable.
+    ``ctx`` says where and how the run goes (with ``allow_unstable`` a loop the model predicts unstable may
+    reach the rig).
 
     Raises
     ------
@@ -256,8 +252,8 @@ def identify_gain(cfg: Config, driver: str = "sim", target: str | None = None,
         ensure_out_file(out, "--out")
     ctrl = controller_for(cfg, controller)
     plan = gain_plan(cfg, ctrl)
-    (rec,) = run_and_fetch(cfg, [plan], {controller: ctrl}, archive, driver, target, 1, on_run, observers, realtime,
-                           allow_unstable=allow_unstable)
+    (rec,) = run_and_fetch(cfg, [plan], ctx, ctrls={controller: ctrl}, on_run=on_run)
+    driver, target = ctx.driver.name, ctx.driver.target
     fit = fit_km(cfg, plan, rec.y_m, float(plan.info["fit_start_s"]))
     written = None
     if out is not None:

@@ -60,16 +60,15 @@ from ..archive import Archive
 from ..config import Config
 from ..design import check_controller
 from ..design.controller import Controller
+from ..engine import RunContext
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
 from ..outputs import ensure_out_dir, ensure_out_file
-from ..record import RunObserver
 from .common import (
     IdentificationError,
     Record,
     controller_for,
     identification_loop_plan,
-    open_or_create,
     run_and_fetch,
     utc_stamp,
     write_identified,
@@ -320,7 +319,7 @@ RESULT_TABLE = "identify-ku"
 """Archive table with one row per identification (the report draws the u_ss figure from the newest)."""
 
 
-def _store_result(archive, fit: UssFit, mu: float, points: list[dict], driver: str, controller: str) -> None:
+def _store_result(archive: Archive, fit: UssFit, mu: float, points: list[dict], driver: str, controller: str) -> None:
     import json
 
     import pandas as pd
@@ -330,42 +329,31 @@ def _store_result(archive, fit: UssFit, mu: float, points: list[dict], driver: s
            "controller": controller, "u_ss_coeffs": json.dumps([float(c) for c in fit.coeffs]),
            "ku_inv_mean": float(mu), "residual_rms_V": float(fit.residual_rms_V),
            "points": json.dumps([{"x1_m": p["x1_m"], "u_ss_V": p["u_ss_V"], "from": p["from"], "run_id": p["run_id"]} for p in points])}
-    open_or_create(archive).upsert_table(RESULT_TABLE, pd.DataFrame([row]), key="identification_id")
+    archive.upsert_table(RESULT_TABLE, pd.DataFrame([row]), key="identification_id")
 
 
-def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str = "sim", target: str | None = None,
-                archive: Archive | str | Path | None = None, out: str | Path | None = None,
-                plots: str | Path | None = None, controller: str = "fo", workers: int = 1,
-                on_run: Callable[[Record], None] | None = None, observers: Sequence[RunObserver] = (),
-                realtime: bool = False, *, allow_unstable: bool = False) -> KuResult:
+def identify_ku(cfg: Config, ctx: RunContext, *, grid_mm: Sequence[float] | None = None, out: str | Path | None = None,
+                plots: str | Path | None = None, controller: str = "fo",
+                on_run: Callable[[Record], None] | None = None) -> KuResult:
     """Run the ``k_u`` identification and fit ``u_ss(x1)``.
 
     Parameters
     ----------
     cfg : Config
         Parameters; ``[identify]`` gives the grid default and the settling criterion.
+    ctx : RunContext
+        Where and how the runs go (protocol ``identify-ku``; ``workers`` of them at once on the twin);
+        with ``allow_unstable`` a holding loop the model predicts unstable may reach the rig.
     grid_mm : (start, stop, step), optional
         Reference grid [mm] (default ``[identify] ku_grid_mm``).
-    driver, target : str
-        ``"sim"`` or ``"rig"`` with ``"HOST:PORT"``.
-    archive : Archive or path, optional
-        Where the runs are archived (protocol ``identify-ku``).
     out : path, optional
         Identified-parameters TOML to write (``[actuator] u_ss_coeffs``); not written if None.
     plots : path, optional
         Directory for the ``u_ss`` figure (PNG and PDF).
     controller : str
         ``"fo"`` or ``"hinf"`` (both have integral action).
-    workers : int
-        Parallel processes (driver ``sim``).
     on_run : callable, optional
         Progress: called with each run's record.
-    observers : sequence of RunObserver
-        Watch every run while it executes (the live view).
-    realtime : bool
-        Pace driver ``sim`` at ``Ts`` (the rig always runs in real time).
-    allow_unstable : bool
-        Driver ``rig``: run a holding loop the model predicts unstable (refused without it).
 
     Raises
     ------
@@ -390,8 +378,8 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
                          f"({window_s:.4g} s: identify.settle_window_s rounded to whole jitter periods)")
     ctrl = controller_for(cfg, controller)
     plans = ku_plans(cfg, ctrl, pts)
-    records = run_and_fetch(cfg, plans, {controller: ctrl}, archive, driver, target, workers, on_run, observers, realtime,
-                            allow_unstable=allow_unstable)
+    records = run_and_fetch(cfg, plans, ctx, ctrls={controller: ctrl}, on_run=on_run)
+    driver, target = ctx.driver.name, ctx.driver.target
     crit = settle_criterion(cfg)
     points: list[dict[str, Any]] = []
     unsettled: list[dict[str, Any]] = []
@@ -441,7 +429,7 @@ def identify_ku(cfg: Config, grid_mm: Sequence[float] | None = None, driver: str
             f"mean(k_u^-1) over the stroke = {mu:.6g}",
         ]
         written = write_identified(out, {"actuator": {"u_ss_coeffs": list(fit.coeffs)}}, "ku", notes)
-    _store_result(archive, fit, mu, points, driver, controller)
+    _store_result(ctx.archive, fit, mu, points, driver, controller)
     figs: list[Path] = []
     if plots is not None:
         from ..report.figures import uss_fit

@@ -44,7 +44,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import multiprocessing
 import os
 import re
 import shutil
@@ -52,7 +51,6 @@ import tempfile
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from functools import cache
@@ -61,6 +59,7 @@ from typing import Any
 
 from .. import __version__
 from ..files import atomic_write_bytes
+from ..processes import WorkerPool, can_fork
 
 __all__ = ["MANIFEST", "MEMORY_ENTRIES", "STORE_ENV", "STORE_MAX_BYTES", "FigureJob", "Produced", "code_digest", "dist_version",
            "figure_key", "forget", "produce", "store_dir"]
@@ -376,18 +375,13 @@ def _cpus() -> int:
         return os.cpu_count() or 1
 
 
-def _can_fork() -> bool:
-    """Whether this process may fork workers (not where fork is missing, nor in a daemon process, which may have no children)."""
-    return "fork" in multiprocessing.get_all_start_methods() and not multiprocessing.current_process().daemon
-
-
 def _render(jobs: Sequence[FigureJob], out_dir: Path, workers: int) -> list[list[Path]]:
     """Draw the jobs, in ``workers`` forked processes if more than one (else, and where none can be forked, here)."""
     n = min(workers, len(jobs))
-    if n > 1 and _can_fork():
+    if n > 1 and can_fork():
         _PENDING[:] = jobs  # inherited by the workers, which are forked before anything is submitted to them
         try:
-            with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork")) as pool:
+            with WorkerPool(n) as pool:
                 order = sorted(range(len(jobs)), key=lambda i: -jobs[i].cost)  # longest first: the workers end together
                 try:
                     futures = {i: pool.submit(_render_pending, i, str(out_dir)) for i in order}

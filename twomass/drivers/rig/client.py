@@ -33,6 +33,7 @@ from ...config import Config, LinkParams, load_config
 from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError, Terminated
 from ...experiments.plan import PLAN_FIELDS, ExperimentPlan
+from ...processes import terminated
 from ...status import RunStatus
 from ..base import RunEnd, SampleBatch, check_batch
 from . import protocol as P
@@ -315,7 +316,7 @@ def _interrupt_reason(exc: KeyboardInterrupt) -> str:
     (Ctrl-C)"``); a plain KeyboardInterrupt after the SIGTERM handler fired (its Terminated swallowed) is SIGTERM."""
     if isinstance(exc, Terminated):
         return f"host {exc.reason}"
-    return "host terminated (SIGTERM)" if Terminated.signalled else "host interrupted (Ctrl-C)"
+    return "host terminated (SIGTERM)" if terminated() else "host interrupted (Ctrl-C)"
 
 
 class RigDriver:
