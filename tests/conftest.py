@@ -44,10 +44,46 @@ SLOW_FIXTURES = frozenset({
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Mark ``slow`` every test that uses one of :data:`SLOW_FIXTURES`."""
+    """Mark ``slow`` every test that uses one of :data:`SLOW_FIXTURES` (the one place that marks them: such a
+    test carries no mark of its own; ``test_fixtures`` checks that every name there is a fixture)."""
     for item in items:
         if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+
+
+def merge(*tables: dict) -> dict:
+    """Configuration overrides merged, later tables winning key by key (tables nested as in the TOML)."""
+    out: dict = {}
+    for table in tables:
+        for key, value in table.items():
+            out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def short_protocol(horizon_s: float = 2.0, disturbance_start_s: float = 0.5, disturbance_horizon_s: float | None = None,
+                   repetitions: int | None = None, **protocol) -> dict:
+    """Overrides for a short protocol (the tests' runs take seconds, not the paper's 21 s): tracking over
+    ``horizon_s`` after its start, the disturbance from ``disturbance_start_s`` over ``disturbance_horizon_s``
+    (default ``horizon_s``); ``protocol`` adds further ``[protocol]`` keys."""
+    p: dict = {"tracking": {"horizon_s": horizon_s},
+               "disturbance": {"start_s": disturbance_start_s,
+                               "horizon_s": horizon_s if disturbance_horizon_s is None else disturbance_horizon_s}, **protocol}
+    if repetitions is not None:
+        p["repetitions"] = repetitions
+    return {"protocol": p}
+
+
+def make_cfg(*tables: dict):
+    """The configuration of the defaults with ``tables`` (overrides, :func:`merge`-d) on top."""
+    return load_config(overrides=merge(*tables))
+
+
+def write_config(path: Path, *tables: dict) -> Path:
+    """``tables`` (overrides, :func:`merge`-d) as a TOML file for ``--config``; returns ``path``."""
+    from twomass.config import dumps_toml
+
+    Path(path).write_text(dumps_toml(merge(*tables)), encoding="utf-8")
+    return Path(path)
 
 
 def make_context(archive, driver: str = "sim", target: str | None = None, workers: int = 1, **kw):

@@ -23,9 +23,9 @@ from twomass.engine import execute
 from twomass.errors import ArchiveError, InputError
 from twomass.experiments import disturbance_plan, tracking_plan
 
-from .conftest import assert_one_line_error, run_read_only, run_twomass
+from .conftest import assert_one_line_error, run_read_only, run_twomass, short_protocol
 
-SHORT = {"protocol": {"tracking": {"horizon_s": 2.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.5}}}
+SHORT = short_protocol(2.0, disturbance_horizon_s=1.5)
 
 
 @pytest.fixture(scope="module")
@@ -275,6 +275,14 @@ def test_cli_list_show_export_json(tmp_path, short_cfg, short_ctrls, cli):
     assert_one_line_error(err)
 
 
+def _die_at(point):
+    """A writer's fault hook (:attr:`RunWriter.fault`) that interrupts the commit exactly at ``point``."""
+    def hook(at):
+        if at == point:
+            raise KeyboardInterrupt
+    return hook
+
+
 def _unfinished(a, rep):
     w = a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 1.0, "repetition": rep})
     ks = np.arange(100)
@@ -288,7 +296,7 @@ def test_killed_before_its_index_row_the_run_never_finished(tmp_path, short_cfg,
     root = tmp_path / "a"
     a, _, good = _archive_one(root, short_cfg, short_ctrls["fo"])
     w = _unfinished(a, 3)
-    a._append_index = lambda row, then=None: (_ for _ in ()).throw(KeyboardInterrupt())  # die exactly there
+    w.fault = _die_at("samples_written")
     with pytest.raises(KeyboardInterrupt):
         w.finish("complete")
     rep = open_archive(root).verify()
@@ -308,7 +316,7 @@ def test_killed_between_index_row_and_rename_the_commit_is_completed(tmp_path, s
     a, _, _good = _archive_one(root, short_cfg, short_ctrls["fo"])
     for opener in ("gc", "writer"):
         w = _unfinished(a, 3 if opener == "gc" else 4)
-        w._rename = lambda: (_ for _ in ()).throw(KeyboardInterrupt())  # die exactly there
+        w.fault = _die_at("index_written")
         with pytest.raises(KeyboardInterrupt):
             w.finish("complete")
         mcap = root / "runs" / f"{w.run_id}.mcap"

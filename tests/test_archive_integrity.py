@@ -14,13 +14,13 @@ import pyarrow.parquet as pq
 import pytest
 
 from twomass.archive import open_archive
-from twomass.config import MAX_REPETITIONS, load_config
+from twomass.config import MAX_REPETITIONS, dumps_toml, load_config
 from twomass.errors import ArchiveError, InputError
 
-from .conftest import assert_one_line_error, run_twomass, tree_digest
+from .conftest import assert_one_line_error, run_twomass, short_protocol, tree_digest
 
-SHORT = {"protocol": {"tracking": {"horizon_s": 2.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.5}}}
-SHORT_TOML = "[protocol.tracking]\nhorizon_s = 2.0\n[protocol.disturbance]\nstart_s = 0.5\nhorizon_s = 1.5\n"
+SHORT = short_protocol(2.0, disturbance_horizon_s=1.5)
+SHORT_TOML = dumps_toml(SHORT)
 
 
 @pytest.fixture(scope="module")

@@ -280,7 +280,7 @@ def test_a_file_size_limit_is_one_line_and_loses_nothing(tmp_path):
 
 # ---------------------------------------------------------------------------- a full disk, a file-size limit
 @pytest.fixture(scope="module")
-def small_archive(tmp_path_factory) -> tuple[Path, Path]:
+def small_run(tmp_path_factory) -> tuple[Path, Path]:
     """``(config, archive)``: the tests' short protocol (SMALL_TOML) and an archive with one 3 s run of it
     (about 1.2 MB), made once; tests work on copies."""
     base = tmp_path_factory.mktemp("small")
@@ -305,15 +305,15 @@ def _verify_json(root: Path) -> dict:
     return json.loads(res.stdout)
 
 
-@pytest.mark.slow  # two CLI processes (campaign, evaluate) and a verify: measured 4.7 s, plus 3 s for small_archive; CI runs it
-def test_a_file_size_limit_during_campaign_and_evaluate_is_one_line_and_loses_nothing(tmp_path, small_archive):
+@pytest.mark.slow  # two CLI processes (campaign, evaluate) and a verify: measured 4.7 s, plus 3 s for small_run; CI runs it
+def test_a_file_size_limit_during_campaign_and_evaluate_is_one_line_and_loses_nothing(tmp_path, small_run):
     """EFBIG (``ulimit -f``) while a campaign and an evaluation write: exit 2 with one line, the archived run intact."""
     import resource
     import shutil
     import subprocess
     import sys
 
-    toml, src = small_archive
+    toml, src = small_run
     arch = tmp_path / "A"
     shutil.copytree(src, arch)
     before = _run_files(arch)
@@ -371,13 +371,13 @@ def _fill(disk: Path, room: int) -> int:
     return st.f_bavail * st.f_frsize
 
 
-@pytest.mark.slow  # four commands in this process, two verifies and a gc in others: measured 5.4 s, plus 3 s for small_archive; CI runs it
-def test_a_full_disk_is_one_line_and_loses_nothing(small_disk, small_archive, capsys):
+@pytest.mark.slow  # four commands in this process, two verifies and a gc in others: measured 5.4 s, plus 3 s for small_run; CI runs it
+def test_a_full_disk_is_one_line_and_loses_nothing(small_disk, small_run, capsys):
     """ENOSPC while run, campaign, report and evaluate write: exit 2 with one line naming it, no traceback;
     the archived run intact and no half-written run counted; gc then removes what the failed writes left."""
     import shutil
 
-    toml, src = small_archive
+    toml, src = small_run
     arch = small_disk / "A"
     shutil.copytree(src, arch)
     before = _run_files(arch)

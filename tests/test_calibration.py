@@ -147,7 +147,6 @@ def calibrated(tmp_path_factory):
     return {"root": root, "truth": truth, "out": out, "doc": json.loads(stdout)}
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_identify_all_recovers_the_rig(calibrated):
     d = calibrated["doc"]
     assert set(d) >= {"u_ss_coeffs", "k_m", "plant", "omega0_rad_s", "zeta", "validate", "out", "runs"}

@@ -207,7 +207,6 @@ def test_list_on_a_wide_forced_terminal_is_one_aligned_line_per_run(work, runs):
 
 
 # ------------------------------------------------------------------------------- 3. no colours inside ids and numbers
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_show_on_a_terminal_prints_the_id_and_numbers_without_escapes(work, runs):
     rid = runs[0]["run_id"]
     code, out, err = on_terminal("archive", "show", rid, "--archive", work["archive"], cols=120)
@@ -217,7 +216,6 @@ def test_show_on_a_terminal_prints_the_id_and_numbers_without_escapes(work, runs
     assert ANSI.search(out) is None
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_design_table_on_a_terminal_has_no_escapes_in_numbers(designed):
     text = designed["stdout"]
     assert "\x1b[" in text  # a terminal: the table's header is styled ...
@@ -327,7 +325,6 @@ def exported(work, runs, tmp_path_factory):
     return {"rid": rid, "files": files, "samples": open_archive(work["archive"]).samples(rid)}
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_csv_export_writes_exact_shortest_floats(exported):
     csv_file, meta_file = exported["files"]["csv"]
     df = exported["samples"]
@@ -350,7 +347,6 @@ def test_csv_export_writes_exact_shortest_floats(exported):
     assert meta["run"]["run_id"] == exported["rid"] and meta["metadata"]["protocol"] == "tracking"
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_csv_export_imports_back_unchanged(work, exported, tmp_path):
     csv_file, _ = exported["files"]["csv"]
     res = twomass("--config", work["small"], "archive", "import", csv_file, "--protocol", "tracking", "--controller", "fo",

@@ -191,7 +191,6 @@ def chain(request, tmp_path_factory):
             "gain": gain}
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_uss_recovered_within_2_percent_over_the_stroke(chain):
     ku = chain["ku"]
     assert _max_rel_error(ku.fit.coeffs, TRUE_USS) < 0.02
@@ -345,7 +344,6 @@ def ku_cli(tmp_path_factory):
     return {"root": root, "truth": truth, "doc": json.loads(out)}
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_ku_json(ku_cli):
     d = ku_cli["doc"]
     assert set(d) >= {"u_ss_coeffs", "ku_inv_mean", "points", "residual_rms_V", "u_ss_ci95", "run_ids", "out"}

@@ -1,8 +1,11 @@
 """The import graph: no cycles, every module importable on its own, and data flowing one way.
 
 The pipeline is parameters -> model -> design -> experiment plan -> driver ->
-run record -> archive -> metrics -> report; no stage imports a later one (not
-even lazily, inside a function).
+run record -> archive -> metrics -> report.  :data:`LAYERS` orders every part of
+the package (a top-level module or subpackage) from the bottom up; a part imports
+only parts of lower layers -- also lazily, inside a function -- and there is no
+import cycle between modules, lazy imports included.  docs/design.md ("A map of
+the house") says the same in words.
 """
 
 from __future__ import annotations
@@ -19,18 +22,27 @@ import twomass
 
 ROOT = Path(twomass.__file__).parent
 
-# stage -> the stages it must never import (the ones after it in the pipeline, and the CLI)
-LATER = ("design", "experiments", "drivers", "archive", "evaluate", "report", "cli")
-FORBIDDEN = {
-    "config": LATER,
-    "model": LATER,
-    "design": LATER[1:],
-    "experiments": LATER[2:],
-    "drivers": LATER[3:],
-    "archive": LATER[4:],
-    "evaluate": LATER[5:],
-    "report": LATER[6:],
-}
+LAYERS = (
+    ("twomass", "status"),
+    ("errors",),
+    ("names", "files", "timestamps", "processes", "record", "paper"),  # vocabulary and helpers
+    ("config",),                                  # parameters
+    ("model",),
+    ("design",),
+    ("experiments",),                             # plans
+    ("drivers",),
+    ("archive",),
+    ("evaluate",),                                # metrics
+    ("outputs",),
+    ("engine",),                                  # connects plans, drivers and the archive
+    ("report",),
+    ("campaign", "identify", "live", "sweep"),    # workflows over the engine
+    ("prediction",),
+    ("bench",),
+    ("cli",),
+)
+"""Every part of the package, bottom (imports nothing of twomass) to top (the command line)."""
+RANK = {part: i for i, layer in enumerate(LAYERS) for part in layer}
 
 
 def _modules() -> dict[str, Path]:
@@ -81,16 +93,31 @@ def test_the_module_level_import_graph_has_no_cycle():
     assert order.index("twomass.config.schema") < order.index("twomass.model.plant")
 
 
-def test_no_stage_imports_a_later_one_even_lazily():
+def _part(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else parts[0]
+
+
+def test_every_part_has_a_layer():
+    assert {_part(m) for m in MODULES} == set(RANK)
+
+
+def test_a_part_imports_only_lower_layers_even_lazily():
     bad = []
     for name, path in MODULES.items():
-        parts = name.split(".")
-        stage = parts[1] if len(parts) > 1 else ""
         for target in _imports(name, path, top_level_only=False):
-            tparts = target.split(".")
-            if len(tparts) > 1 and tparts[1] in FORBIDDEN.get(stage, ()):
+            if _part(target) != _part(name) and RANK[_part(target)] >= RANK[_part(name)]:
                 bad.append(f"{name} imports {target}")
     assert not bad, "\n".join(bad)
+
+
+def test_no_import_cycle_even_lazily():
+    """Within a part too: a function-level import is no way around a cycle."""
+    graph = {name: _imports(name, path, top_level_only=False) for name, path in MODULES.items()}
+    try:
+        graphlib.TopologicalSorter(graph).prepare()
+    except graphlib.CycleError as exc:
+        pytest.fail(f"import cycle (lazy imports included): {' -> '.join(exc.args[1])}")
 
 
 def test_the_model_depends_on_the_schema_only():

@@ -29,8 +29,6 @@ from .conftest import assert_one_line_error, run_twomass
         ("[rig]\nTs_s = 0.01\njitter_freq_rad_s = 400.0\n", "rig.jitter_freq_rad_s"),  # above pi/Ts = 314 rad/s
         ("[protocol.tracking]\nhorizon_s = 1e12\n", "protocol.tracking.horizon_s"),
         ("[protocol.disturbance]\nhorizon_s = 1e12\n", "protocol.disturbance.horizon_s"),
-        ("[protocol]\ndelay_factors = [1e9]\n", "protocol.delay_factors[0]"),
-        ("[protocol]\ndelay_factors = [1.0, 60.0]\n", "protocol.delay_factors[1]"),  # 60 tau_n = 23 s > the 21 s run
         ("[protocol]\ndelay_factors = []\n", "protocol.delay_factors"),
         ("[protocol]\ndelay_factors = [0.0]\n", "protocol.delay_factors"),
         ("[protocol]\nseed = 9223372036854775807\n", "protocol.seed"),
@@ -52,6 +50,25 @@ def test_values_that_would_crash_later_are_refused(tmp_path, text, key):
         load_config([f])
     msg = str(exc.value)
     assert key in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("text, key", [
+    ("[protocol]\ndelay_factors = [1e9]\n", "protocol.delay_factors[0]"),
+    ("[protocol]\ndelay_factors = [1.0, 60.0]\n", "protocol.delay_factors[1]"),  # 60 tau_n = 23 s > the 21 s run
+])
+def test_a_delay_longer_than_the_run_is_refused_by_the_model_check(tmp_path, text, key):
+    """The delays against the runs need the model (tau_n): :func:`twomass.model.check_delays`, which every
+    command applies to its configuration (the schema alone cannot, as the model depends on it)."""
+    from twomass.cli.main import main
+    from twomass.model import check_delays
+
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        check_delays(load_config([f]))
+    assert key in str(exc.value) and "not shorter than the 21 s" in str(exc.value)
+    assert main(["--config", str(f), "design", "--out", str(tmp_path / "d")]) == 2
+    assert not (tmp_path / "d").exists()
 
 
 def test_limits_are_inclusive_where_they_should_be():

@@ -23,7 +23,9 @@ from twomass.errors import InputError
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
 from twomass.experiments.plan import PLAN_FIELDS, ExperimentPlan, Limits, PlanField
 
-SHORT = {"protocol": {"tracking": {"horizon_s": 1.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.0}}}
+from .conftest import short_protocol
+
+SHORT = short_protocol(1.0)
 PLANS = ["tracking-fo", "tracking-hinf", "disturbance-hinf", "open-loop"]
 
 

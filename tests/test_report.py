@@ -20,9 +20,9 @@ from twomass.evaluate.table import comparison_table, fill_commands, missing_cell
 from twomass.report.build import build_report
 from twomass.report.render import to_latex, to_latex_document, to_markdown
 
-from .conftest import make_context
+from .conftest import make_context, short_protocol
 
-SMALL = {"protocol": {"repetitions": 1, "tracking": {"horizon_s": 4.0}, "disturbance": {"start_s": 1.0, "horizon_s": 4.0}}}
+SMALL = short_protocol(4.0, disturbance_start_s=1.0, repetitions=1)
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,6 @@ def test_metrics_against_hand_computed_arrays():
     assert m.u_max_V == pytest.approx(3.0)  # |u_max| uses the absolute value
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_evaluate_is_idempotent_and_incremental(campaign_archive, tmp_path, small_cfg):
     a = _copy(campaign_archive, tmp_path)
     first = evaluate_archive(a)
@@ -177,7 +176,6 @@ def _not_blank(png) -> bool:
     return img.std() > 0.02
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_report_writes_every_file(campaign_archive, tmp_path, small_cfg, cli):
     a = _copy(campaign_archive, tmp_path)
     rep = build_report(small_cfg, a, tmp_path / "rep", compare_paper=True)
@@ -199,7 +197,6 @@ def test_report_writes_every_file(campaign_archive, tmp_path, small_cfg, cli):
     assert len(tab) == 36 and set(tab["mark"].dropna()) == {"best", "worst"}
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_report_json_shape(campaign_archive, tmp_path, cli):
     a = _copy(campaign_archive, tmp_path)
     f = tmp_path / "small.toml"
@@ -269,7 +266,6 @@ def test_report_draws_the_uss_fit_once_identified(tmp_path, small_cfg):
     assert str(png) in rep.files and _not_blank(png)
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_run_missing_fills_exactly_the_missing_cells(campaign_archive, tmp_path, cli):
     a = _copy(campaign_archive, tmp_path)
     idx = a.index()
@@ -287,7 +283,6 @@ def test_run_missing_fills_exactly_the_missing_cells(campaign_archive, tmp_path,
     assert len(new) == 1 and after[after.run_id.isin(new)].iloc[0]["protocol"] == "disturbance"
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_measured_and_simulated_runs_are_overlaid(campaign_archive, tmp_path, small_cfg):
     """An imported measurement of an experiment is drawn as 'M.' beside the simulated 'S.' run."""
     from twomass.archive.exchange import export_run, import_measurement

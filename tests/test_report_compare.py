@@ -14,18 +14,17 @@ import pytest
 from twomass.archive import open_archive
 from twomass.campaign import run_campaign
 from twomass.cli.common import jsonable
-from twomass.config import load_config
+from twomass.config import dumps_toml, load_config
 from twomass.engine import RunSummary
 from twomass.errors import ArchiveError, InputError
 from twomass.report.build import build_report
 from twomass.report.render import REL_DIFF_DEFINITION
 
-from .conftest import assert_one_line_error, make_context, run_twomass
+from .conftest import assert_one_line_error, make_context, run_twomass, short_protocol
 
 # one delay, one repetition, short horizons: 4 runs per archive
-PROTO = {"repetitions": 1, "delay_factors": [1.0], "tracking": {"horizon_s": 4.0}, "disturbance": {"start_s": 1.0, "horizon_s": 4.0}}
-SMALL_TOML = ("[protocol]\nrepetitions = 1\ndelay_factors = [1.0]\n[protocol.tracking]\nhorizon_s = 4.0\n"
-              "[protocol.disturbance]\nstart_s = 1.0\nhorizon_s = 4.0\n")
+PROTO = short_protocol(4.0, disturbance_start_s=1.0, repetitions=1, delay_factors=[1.0])["protocol"]
+SMALL_TOML = dumps_toml({"protocol": PROTO})
 FIGURES = ("disturbance_response", "setpoint_response", "setpoint_control")
 
 
@@ -72,7 +71,6 @@ def _expected(root, cfg, cell):
 
 
 # ------------------------------------------------------------------ the numbers
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_every_json_cell_has_the_compare_archive_beside_it(report, archives, small_cfg):
     _, doc, out, _ = report
     a, b = archives
@@ -221,7 +219,6 @@ def test_the_library_refuses_bad_compare_archives(archives, small_cfg, tmp_path)
 
 
 # ------------------------------------------------------------------ the command line
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_missing_compare_archive_is_one_line_and_exit_2(archives, tmp_path):
     a, _ = archives
     before = _digests(a, "index")
@@ -234,7 +231,6 @@ def test_cli_missing_compare_archive_is_one_line_and_exit_2(archives, tmp_path):
     assert _digests(a, "index") == before  # nothing archived was touched
 
 
-@pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_refuses_a_non_archive_the_same_archive_and_an_output_inside_it(archives, tmp_path, cli):
     a, b = archives
     plain = tmp_path / "plain"
@@ -259,7 +255,6 @@ def test_cli_refuses_a_non_archive_the_same_archive_and_an_output_inside_it(arch
     assert sorted(p.name for p in plain.iterdir()) == ["notes.txt"]
 
 
-@pytest.mark.slow
 def test_cli_report_compare_archive_json(archives, tmp_path, cli):
     a, b = archives
     f = tmp_path / "small.toml"

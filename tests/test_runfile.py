@@ -16,8 +16,8 @@ import pytest
 from mcap.reader import make_reader
 
 from twomass.archive import open_archive
-from twomass.archive.layout import FORMAT_VERSION, SAMPLES_ENCODING
 from twomass.archive.mcapio import check_file, read_metadata, read_records, read_samples
+from twomass.archive.schemas import FORMAT_VERSION, SAMPLES_ENCODING
 from twomass.record import SAMPLE_FIELDS, SAMPLE_SCHEMA_NAME, decode_samples, encode_samples, metadata_strings, metadata_values, sample_schema
 
 from .conftest import run_twomass

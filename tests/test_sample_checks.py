@@ -22,9 +22,9 @@ from twomass.engine import execute
 from twomass.errors import RunAborted
 from twomass.experiments import tracking_plan
 
-from .conftest import assert_one_line_error
+from .conftest import assert_one_line_error, merge, short_protocol
 
-SHORT = {"protocol": {"tracking": {"horizon_s": 1.0}}, "link": {"reply_timeout_s": 0.5}}
+SHORT = merge(short_protocol(1.0), {"link": {"reply_timeout_s": 0.5}})
 K_BAD = 1500
 
 

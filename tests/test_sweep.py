@@ -19,7 +19,7 @@ import pandas as pd
 import pytest
 
 from tests.conftest import ROOT, assert_one_line_error, run_twomass
-from twomass.config import load_config
+from twomass.config import dumps_toml, load_config
 from twomass.design import build_controller
 from twomass.drivers.lanes import run_lanes
 from twomass.drivers.sim import SimSession, twin_from_config
@@ -31,8 +31,10 @@ from twomass.experiments.protocols import at_delay
 from twomass.sweep import parse_spec
 from twomass.sweep.points import draw_truth, make_batches, sweep_points, truth_config
 
+from .conftest import short_protocol
+
 # Runs of 7 s (tracking) / 8 s (disturbance) instead of 21 s / 22 s keep the tests short.
-SHORT = "[protocol.tracking]\nhorizon_s = 6.0\n[protocol.disturbance]\nhorizon_s = 6.0\n"
+SHORT = dumps_toml(short_protocol(6.0, disturbance_start_s=2.0))
 VERDICT = "[sweep.verdict]\nwindow_s = 1.5\n"
 
 
@@ -212,7 +214,7 @@ def test_a_diverging_lane_ends_diverged_and_leaves_the_healthy_lanes_bit_for_bit
     """A lane whose numerics blow up ends at the sample where its command or measurement is not finite, as
     SimSession's run does (kernel STATUS_NONFINITE, reason "diverged: ..."), with no metrics and the verdict
     "diverged"; the healthy lanes of the same batch are those of a batch without it, bit for bit."""
-    from twomass.sweep.spec import VerdictCriterion
+    from twomass.sweep.criterion import VerdictCriterion
     from twomass.sweep.verdict import classify
 
     cfg = short_cfg[0]
@@ -255,7 +257,7 @@ def test_a_diverging_lane_ends_diverged_and_leaves_the_healthy_lanes_bit_for_bit
 
 def test_verdict_rules():
     from twomass.drivers.lanes import LaneStats
-    from twomass.sweep.spec import VerdictCriterion
+    from twomass.sweep.criterion import VerdictCriterion
     from twomass.sweep.verdict import classify
 
     def stats(**kw):

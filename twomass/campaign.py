@@ -14,9 +14,9 @@ from .design import CONTROLLERS, build_controller, check_controller, design_verd
 from .design.export import controller_documents
 from .drivers import DriverSpec
 from .engine import RunContext, RunResult, check_loops, run_plans
-from .errors import InputError
-from .experiments import PROTOCOLS, campaign_plans
+from .experiments import campaign_plans
 from .experiments.protocols import check_repetitions, check_request
+from .names import check_protocol
 
 __all__ = [
     "controller_documents",
@@ -52,8 +52,7 @@ def prepare_protocol(cfg: Config, protocol: str, controllers: Sequence[str], *, 
 
     A plan whose loop the model predicts unstable is refused for a hardware ``driver`` unless
     ``allow_unstable`` (:func:`~twomass.engine.check_loops`)."""
-    if protocol not in PROTOCOLS:
-        raise InputError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
+    check_protocol(protocol)
     names = expand_controllers(controllers)
     if repetitions is not None:
         check_repetitions(repetitions, "--reps")

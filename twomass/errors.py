@@ -10,6 +10,12 @@ from __future__ import annotations
 from .status import RunStatus
 
 
+def reason(exc: BaseException) -> str:
+    """The first line of an exception's message (or its type when it has none): what a one-line error quotes."""
+    text = str(getattr(exc, "strerror", None) or exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 class TwomassError(Exception):
     """Base of all errors reported to the user as one line."""
 

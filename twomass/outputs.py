@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Collection
 from pathlib import Path
 
 from .errors import InputError
@@ -11,7 +12,7 @@ from .errors import InputError
 __all__ = ["ensure_out_dir", "ensure_out_file", "refuse_archive_files"]
 
 
-def ensure_out_dir(path: str | Path, option: str = "--out") -> Path:
+def ensure_out_dir(path: str | Path, option: str = "--out", allow: Collection[str] = ()) -> Path:
     """Create the directory ``path`` if needed and prove it writable.
 
     Parameters
@@ -20,6 +21,8 @@ def ensure_out_dir(path: str | Path, option: str = "--out") -> Path:
         The output directory.
     option : str
         The option that named it, for the message.
+    allow : collection of str
+        Owners of an archive's managed parts that may take it (``{"report"}``: its ``report/``).
 
     Returns
     -------
@@ -35,7 +38,7 @@ def ensure_out_dir(path: str | Path, option: str = "--out") -> Path:
     if str(path).strip() == "":
         raise InputError(f"{option} must name a directory, got an empty path")
     p = Path(path)
-    refuse_archive_files(p, option)
+    refuse_archive_files(p, option, allow)
     if p.exists() and not p.is_dir():
         raise InputError(f"{option} {p}: exists and is not a directory")
     try:
@@ -61,8 +64,9 @@ def ensure_out_file(path: str | Path, option: str = "--out") -> Path:
     return p
 
 
-def refuse_archive_files(path: str | Path, option: str = "--out") -> None:
-    """Refuse an output inside any archive's managed files: its ``runs/``, ``samples/``, ``index/``, marker, lock, claims.
+def refuse_archive_files(path: str | Path, option: str = "--out", allow: Collection[str] = ()) -> None:
+    """Refuse an output inside any archive's managed files: its ``runs/``, ``samples/``, ``index/``, ``sweeps/``,
+    ``report/`` (unless ``allow`` has ``"report"``), marker, lock, claims.
 
     The archive a command works on refuses them too (:meth:`twomass.archive.Archive.check_output_path`,
     which also refuses hard links); this finds any archive above ``path``
@@ -75,6 +79,6 @@ def refuse_archive_files(path: str | Path, option: str = "--out") -> None:
     """
     from .archive.layout import enclosing_archive
 
-    hit = enclosing_archive(path)
+    hit = enclosing_archive(path, allow)
     if hit is not None:
         raise InputError(f"refusing to write {option} {path}: it is inside the archive's {hit[1]} at {hit[0]}")

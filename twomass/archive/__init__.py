@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from .ids import check_run_id, new_run_id
 from .integrity import VerifyReport
-from .layout import FORMAT_VERSION, INDEX_SCHEMA, SAMPLE_COLUMNS
+from .schemas import FORMAT_VERSION, INDEX_SCHEMA, SAMPLE_COLUMNS
 from .store import DEFAULT_ARCHIVE, Archive, open_archive, resolve_path
 from .writer import RunWriter
 

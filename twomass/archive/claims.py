@@ -28,8 +28,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import ArchiveError
-from .layout import Layout, reason, utc_now
+from ..errors import ArchiveError, reason
+from ..timestamps import utc_now
+from .layout import Layout
 from .lock import held, hold_file, release_file
 
 __all__ = ["CLAIM_SUFFIX", "PlanClaims", "claim_files", "claim_held", "remove_stale_claim"]

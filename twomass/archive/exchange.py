@@ -14,7 +14,8 @@ from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED
 from ..errors import InputError
 from ..status import RunStatus
 from .ids import check_name
-from .store import SAMPLE_COLUMNS, Archive
+from .schemas import SAMPLE_COLUMNS
+from .store import Archive
 
 if TYPE_CHECKING:
     from ..config import RigParams
@@ -363,12 +364,11 @@ def check_import(path: Path, protocol: str, controller: str, delay_factor: float
     InputError
     """
     from ..design import CONTROLLERS
-    from ..experiments import PROTOCOLS
+    from ..names import check_protocol
 
     check_name("protocol", protocol)
     check_name("controller", controller)
-    if protocol not in PROTOCOLS:
-        raise InputError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
+    check_protocol(protocol)
     if controller not in CONTROLLERS:
         raise InputError(f"unknown controller '{controller}' (choose from {', '.join(CONTROLLERS)})")
     if not np.isfinite(delay_factor) or delay_factor <= 0:

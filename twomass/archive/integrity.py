@@ -30,32 +30,21 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pyarrow as pa
 
-from ..errors import ArchiveError
+from ..errors import ArchiveError, reason
 from ..files import fsync_dir, sha256_file
 from ..record import metadata_strings
+from ..timestamps import parse_utc
 from .claims import claim_files, claim_held, remove_stale_claim
-from .layout import (
-    INDEX_REL,
-    INDEX_SCHEMA,
-    PARQUET_ERRORS,
-    SAMPLES_ENCODING,
-    SAMPLES_FILE_SCHEMA,
-    TEMPORARY_KINDS,
-    encoding_problem,
-    mcap_rel,
-    parse_utc,
-    partial_path,
-    read_parquet,
-    reason,
-    samples_rel,
-)
-from .lock import writer_alive
+from .index import RunIndex
+from .layout import INDEX_REL, LOCK, TEMPORARY_GLOB, TEMPORARY_KINDS, Layout, mcap_rel, partial_path, samples_rel
+from .lock import archive_lock, held, hold_file, release_file, writer_alive
+from .parquetio import PARQUET_ERRORS, encoding_problem, read_parquet
+from .schemas import INDEX_SCHEMA, SAMPLES_ENCODING, SAMPLES_FILE_SCHEMA
 
 if TYPE_CHECKING:
     import pandas as pd
 
     from .mcapio import FileCheck
-    from .store import Archive
 
 __all__ = ["ARCHIVE_CHECKS", "INDEX_METADATA_FIELDS", "RUN_CHECKS", "IndexedRun", "Leftover", "LeftoverEntry", "VerifyReport", "complete_commits", "gc",
            "leftovers", "verify"]
@@ -101,7 +90,7 @@ def _index_schema_problem(schema: pa.Schema) -> str | None:
     return None
 
 
-def index_encoding_intact(archive: Archive, index: pd.DataFrame) -> list[Problem]:
+def index_encoding_intact(archive: Layout, index: pd.DataFrame) -> list[Problem]:
     """The run index file has the index's schema as stored, and the footer its content gives
     (:func:`~twomass.archive.layout.encoding_problem`).
 
@@ -116,13 +105,13 @@ def index_encoding_intact(archive: Archive, index: pd.DataFrame) -> list[Problem
     return [] if problem is None else [{"file": INDEX_REL, "problem": problem}]
 
 
-def index_run_ids_unique(archive: Archive, index: pd.DataFrame) -> list[Problem]:
+def index_run_ids_unique(archive: Layout, index: pd.DataFrame) -> list[Problem]:
     """Every run has one index row."""
     counts = index["run_id"].value_counts()
     return [{"file": INDEX_REL, "problem": f"run {rid} has {int(n)} index rows (duplicated)"} for rid, n in sorted(counts[counts > 1].items())]
 
 
-def other_tables_readable(archive: Archive, index: pd.DataFrame) -> list[Problem]:
+def other_tables_readable(archive: Layout, index: pd.DataFrame) -> list[Problem]:
     """Every index table besides the run index reads completely, with its page checksums, and has the footer its content gives."""
     if not archive.index_dir.is_dir():
         return []
@@ -141,7 +130,7 @@ def other_tables_readable(archive: Archive, index: pd.DataFrame) -> list[Problem
     return problems
 
 
-ArchiveCheck = Callable[["Archive", "pd.DataFrame"], list[Problem]]
+ArchiveCheck = Callable[[Layout, "pd.DataFrame"], list[Problem]]
 
 ARCHIVE_CHECKS: list[ArchiveCheck] = [
     index_encoding_intact,
@@ -157,7 +146,7 @@ class IndexedRun:
 
     Parameters
     ----------
-    archive : Archive
+    archive : Layout
         The archive.
     row : mapping
         The run's index row.
@@ -165,7 +154,7 @@ class IndexedRun:
         Whether the messages are decoded and compared with the samples.
     """
 
-    def __init__(self, archive: Archive, row: Mapping[str, Any], deep: bool) -> None:
+    def __init__(self, archive: Layout, row: Mapping[str, Any], deep: bool) -> None:
         self.archive = archive
         self.row = row
         self.deep = deep
@@ -425,9 +414,13 @@ class Leftover:
     removable: bool
     """True if ``gc`` removes it: the remains of a killed write, neither being written nor complete data; a stale claim."""
     run_id: str | None = None
-    """The run it belongs to (None for a claim)."""
+    """The run it belongs to (None for a claim or a temporary file of a sweep or a report)."""
     damage: bool = False
     """True if it is a problem rather than a leftover: a complete run file the index has no row for."""
+    claim: bool = False
+    """A plan claim (gc takes it over for an instant before it removes it)."""
+    lock: Path | None = None
+    """The lock its writer would hold (a sweep's, a report's): gc removes it only holding that lock itself."""
 
 
 _ORPHAN_COMPLETE = ("a complete run file without an index row: its index row was deleted or lost "
@@ -442,7 +435,7 @@ def _complete_orphan(files: Mapping[str, Path]) -> bool:
     return mcap is not None and check_file(mcap).ok
 
 
-def leftovers(archive: Archive, indexed: set[str]) -> list[Leftover]:
+def leftovers(archive: Layout, indexed: set[str]) -> list[Leftover]:
     """The files on disk that no finished run accounts for.
 
     A run's temporary MCAP whose index row exists while its final MCAP does not is
@@ -450,7 +443,7 @@ def leftovers(archive: Archive, indexed: set[str]) -> list[Leftover]:
 
     Parameters
     ----------
-    archive : Archive
+    archive : Layout
         The archive.
     indexed : set of str
         The run ids of the index (which must be trustworthy: without it every run file would be a leftover).
@@ -485,13 +478,29 @@ def leftovers(archive: Archive, indexed: set[str]) -> list[Leftover]:
                 found.append(Leftover(p, "orphan: no index row (the writer was killed before finishing)", True, rid))
     for claim in claim_files(archive):
         if claim_held(claim):
-            found.append(Leftover(claim, "plan claimed by a running campaign", False))
+            found.append(Leftover(claim, "plan claimed by a running campaign", False, claim=True))
         else:
-            found.append(Leftover(claim, "stale plan claim (its campaign is gone)", True))
+            found.append(Leftover(claim, "stale plan claim (its campaign is gone)", True, claim=True))
+    return found + writer_temporaries(archive)
+
+
+def writer_temporaries(archive: Layout) -> list[Leftover]:
+    """The temporary files (:data:`~twomass.archive.layout.TEMPORARY_GLOB`) in each sweep's directory and in
+    ``report/``: removable unless their writer (a sweep, a report) still holds the directory's lock."""
+    found = []
+    dirs = sorted(p for p in archive.sweeps_dir.iterdir() if p.is_dir()) if archive.sweeps_dir.is_dir() else []
+    for d, what in [*((d, f"sweep '{d.name}'") for d in dirs), (archive.report_dir, "report")]:
+        if not d.is_dir():
+            continue
+        live = held(d / LOCK)
+        for p in sorted(d.rglob(TEMPORARY_GLOB)):
+            if p.is_file():
+                found.append(Leftover(p, f"being written (the {what} is running)" if live else
+                                      f"leftover temporary file of a killed {what}", not live, lock=d / LOCK))
     return found
 
 
-def complete_commits(archive: Archive) -> list[str]:
+def complete_commits(archive: Layout, index: RunIndex) -> list[str]:
     """Complete the commits that writers killed between their index row and their MCAP's rename left.
 
     Call under the archive's lock.  An indexed run whose final MCAP is missing, and
@@ -500,8 +509,10 @@ def complete_commits(archive: Archive) -> list[str]:
 
     Parameters
     ----------
-    archive : Archive
-        The archive (its index readable).
+    archive : Layout
+        The archive.
+    index : RunIndex
+        Its run index (readable).
 
     Returns
     -------
@@ -518,8 +529,8 @@ def complete_commits(archive: Archive) -> list[str]:
     partials = sorted(p for p in archive.runs_dir.iterdir() if p.name.startswith(".") and p.name.endswith(".mcap.partial"))
     if not partials:
         return []
-    index = archive.index_table()
-    sha = dict(zip(index.column("run_id").to_pylist(), index.column("sha256").to_pylist(), strict=True))
+    table = index.table()
+    sha = dict(zip(table.column("run_id").to_pylist(), table.column("sha256").to_pylist(), strict=True))
     done = []
     for p in partials:
         rid = p.name[1:-len(".mcap.partial")]
@@ -540,34 +551,36 @@ def complete_commits(archive: Archive) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- the drivers
-def _read_index(archive: Archive) -> tuple[pd.DataFrame, str | None]:
+def _read_index(index: RunIndex) -> tuple[pd.DataFrame, str | None]:
     """The run index, and what is wrong with it: unreadable, or missing while run files exist."""
     try:
-        index = archive.index()
+        frame = index.frame()
     except ArchiveError as exc:
         return INDEX_SCHEMA.empty_table().to_pandas(), str(exc)
-    lost = archive.runs_without_index()
+    lost = index.orphans()
     if lost:
-        return index, (f"the run index is missing but runs/ holds {len(lost)} "
+        return frame, (f"the run index is missing but runs/ holds {len(lost)} "
                        "run file(s) (restore it from a backup; gc refuses to run meanwhile)")
-    return index, None
+    return frame, None
 
 
-def _indexed_now(archive: Archive) -> set[str]:
+def _indexed_now(index: RunIndex) -> set[str]:
     """The run ids of the index as it is now (empty if it cannot be read)."""
     try:
-        return set(archive.index_table().column("run_id").to_pylist())
+        return index.run_ids()
     except ArchiveError:
         return set()
 
 
-def verify(archive: Archive, deep: bool = False) -> VerifyReport:
+def verify(archive: Layout, index: RunIndex, deep: bool = False) -> VerifyReport:
     """Check the archive; touches nothing, takes no lock.
 
     Parameters
     ----------
-    archive : Archive
+    archive : Layout
         The archive.
+    index : RunIndex
+        Its run index.
     deep : bool
         Also decode every MCAP message and compare the samples parquet with it value
         by value, and check the samples files' footers.
@@ -580,12 +593,12 @@ def verify(archive: Archive, deep: bool = False) -> VerifyReport:
         without an index row; and the leftovers -- none while the index is not trustworthy.
     """
     rep = VerifyReport()
-    index, index_problem = _read_index(archive)
+    frame, index_problem = _read_index(index)
     if index_problem is not None:
         rep.problems.append({"file": INDEX_REL, "problem": index_problem})
     for archive_check in ARCHIVE_CHECKS:
-        rep.problems += archive_check(archive, index)
-    for record in index.to_dict("records"):
+        rep.problems += archive_check(archive, frame)
+    for record in frame.to_dict("records"):
         rep.checked += 1
         run = IndexedRun(archive, {str(k): v for k, v in record.items()}, deep)
         if run.committing:  # its index row is written, the rename comes next
@@ -598,9 +611,9 @@ def verify(archive: Archive, deep: bool = False) -> VerifyReport:
                 rep.problems.append({"run_id": run.run_id, "problem": problem})
                 break
     if index_problem is None:  # without a trustworthy index no run file is a leftover
-        indexed = set(index["run_id"])
+        indexed = set(frame["run_id"])
         found = leftovers(archive, indexed)
-        late = _indexed_now(archive) - indexed if any(x.run_id is not None for x in found) else set()
+        late = _indexed_now(index) - indexed if any(x.run_id is not None for x in found) else set()
         for x in found:
             if x.run_id in late:  # committed while this ran (its row is written before its MCAP's rename)
                 continue
@@ -611,16 +624,16 @@ def verify(archive: Archive, deep: bool = False) -> VerifyReport:
     return rep
 
 
-def _indexed_for_gc(archive: Archive) -> set[str]:
+def _indexed_for_gc(index: RunIndex) -> set[str]:
     """The run ids of a trustworthy index, or an ArchiveError saying gc removed nothing."""
     try:
-        archive.check_index()
-        return set(archive.index_table().column("run_id").to_pylist())
+        index.check()
+        return index.run_ids()
     except ArchiveError as exc:
         raise ArchiveError(f"gc removed nothing: {exc}") from None
 
 
-def gc(archive: Archive, dry_run: bool = False) -> list[str]:
+def gc(archive: Layout, index: RunIndex, dry_run: bool = False) -> list[str]:
     """Remove the removable :func:`leftovers` (see :meth:`Archive.gc`), under the archive's lock.
 
     Under the lock no writer creates its temporary file or commits, so a run whose
@@ -630,8 +643,10 @@ def gc(archive: Archive, dry_run: bool = False) -> list[str]:
 
     Parameters
     ----------
-    archive : Archive
+    archive : Layout
         The archive.
+    index : RunIndex
+        Its run index.
     dry_run : bool
         Only list what would be removed (without the lock: nothing changes).
 
@@ -647,20 +662,28 @@ def gc(archive: Archive, dry_run: bool = False) -> list[str]:
         exist, or the archive is read-only; if a file cannot be removed.
     """
     if dry_run:
-        indexed = _indexed_for_gc(archive)
+        indexed = _indexed_for_gc(index)
         return [str(x.path.relative_to(archive.root)) for x in leftovers(archive, indexed) if x.removable]
     removed: list[str] = []
-    with archive._locked():
-        indexed = _indexed_for_gc(archive)
-        complete_commits(archive)
+    with archive_lock(archive):
+        indexed = _indexed_for_gc(index)
+        complete_commits(archive, index)
         for x in leftovers(archive, indexed):
             if not x.removable:
                 continue
             rel = str(x.path.relative_to(archive.root))
             try:
-                if x.run_id is None:  # a claim: taken over for an instant, so never one a campaign took meanwhile
+                if x.claim:  # taken over for an instant, so never one a campaign took meanwhile
                     if not remove_stale_claim(x.path):
                         continue
+                elif x.lock is not None:  # the writer's lock taken, so never a file of a sweep or report started meanwhile
+                    fd = hold_file(x.lock, wait=False)
+                    if fd is None:
+                        continue
+                    try:
+                        x.path.unlink()
+                    finally:
+                        release_file(fd, x.lock)
                 else:
                     x.path.unlink()
             except FileNotFoundError:

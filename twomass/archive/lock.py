@@ -24,11 +24,16 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
-from ..errors import ArchiveError
+from ..errors import ArchiveError, reason
 from ..files import FILE_MODE
-from .layout import partial_path, reason
+from .layout import Layout, partial_path
 
-__all__ = ["create_held", "held", "hold_file", "locked", "release_file", "writer_alive"]
+__all__ = ["archive_lock", "create_held", "held", "hold_file", "locked", "release_file", "writer_alive"]
+
+
+def archive_lock(layout: Layout) -> contextlib.AbstractContextManager[None]:
+    """The archive's lock (:func:`locked` on its ``.lock``), held while the index or a table changes."""
+    return locked(layout.lock_path, layout.root)
 
 
 @contextlib.contextmanager

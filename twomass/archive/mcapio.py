@@ -83,6 +83,7 @@ from ..record import (
     metadata_values,
     sample_schema,
 )
+from ..status import RunStatus
 
 __all__ = [
     "CHUNK_BYTES",
@@ -477,7 +478,7 @@ def _check_v2(path: Path, reader: McapReader, deep: bool) -> tuple[str, int]:
         step = np.diff(recs.log_ns)
         if not (step > 0).all() or not (step == step[0]).all():
             return "sample log times are not one period apart", n
-        if not recs.status or recs.status[-1].get("status") == "running":
+        if not recs.status or recs.status[-1].get("status") == RunStatus.RUNNING:
             return "no final status message", n
     return "", n
 

@@ -11,42 +11,29 @@ import contextlib
 import errno
 import json
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
 
-from ..errors import ArchiveError, InputError
+from ..errors import ArchiveError, InputError, reason
 from . import integrity
 from .ids import check_run_id
+from .index import RunIndex, read_archive_table
 from .integrity import VerifyReport
-from .layout import (
-    FORMAT_VERSION,
-    INDEX_SCHEMA,
-    MARKER,
-    PARQUET_ERRORS,
-    READABLE_FORMATS,
-    SAMPLE_COLUMNS,
-    VERIFY_HINT,
-    Layout,
-    enclosing_archive,
-    partial_path,
-    read_parquet,
-    reason,
-    resolved,
-    write_marker,
-    write_parquet,
-)
-from .lock import locked, writer_alive
+from .layout import MARKER, VERIFY_HINT, Layout, enclosing_archive, partial_path, resolved, write_marker
+from .lock import archive_lock
+from .parquetio import PARQUET_ERRORS, read_parquet, write_parquet
+from .schemas import FORMAT_VERSION, INDEX_SCHEMA, READABLE_FORMATS, SAMPLE_COLUMNS
 from .writer import RunWriter
 
 if TYPE_CHECKING:  # pandas and the MCAP codec are imported where used: listing an archive needs neither
     import pandas as pd
 
 # RunWriter, VerifyReport and the layout's constants are re-exported: they were defined here once
-__all__ = ["FORMAT_VERSION", "INDEX_SCHEMA", "SAMPLE_COLUMNS", "Archive", "RunWriter", "VerifyReport", "open_archive"]
+__all__ = ["DEFAULT_ARCHIVE", "Archive", "open_archive", "resolve_path"]
 
 
 class Archive(Layout):
@@ -78,6 +65,8 @@ class Archive(Layout):
 
     def __init__(self, root: str | Path, create: bool = False) -> None:
         super().__init__(Path(root).expanduser())
+        self.run_index = RunIndex(self)
+        """The run index (:class:`~twomass.archive.index.RunIndex`), read once while unchanged."""
         marker = self.marker_path
         outer = enclosing_archive(self.root)
         if outer is not None:
@@ -99,13 +88,13 @@ class Archive(Layout):
             raise ArchiveError(f"{self.root}: archive format {fmt_!r} is not supported (expected one of {READABLE_FORMATS})")
         if create:  # opened for writing: refuse now if the index is damaged, before any run is made
             self.check_index()
-            with self._locked():
-                integrity.complete_commits(self)
+            with self.locked():
+                integrity.complete_commits(self, self.run_index)
         self.format: int = int(info["format"])
         """The archive's format (the marker's); the first run written raises it to :data:`FORMAT_VERSION`."""
 
     # ------------------------------------------------------------------ layout
-    def check_output_path(self, path: str | Path) -> Path:
+    def check_output_path(self, path: str | Path, allow: Collection[str] = ()) -> Path:
         """Refuse an output path that lies in the archive's managed files or directories.
 
         Commands that write files a user names (export, report, ...) call this
@@ -118,6 +107,8 @@ class Archive(Layout):
         ----------
         path : str or Path
             The output file or directory.
+        allow : collection of str
+            Owners of managed parts that may take it (``{"report"}``: the report's own ``report/``).
 
         Returns
         -------
@@ -127,18 +118,18 @@ class Archive(Layout):
         Raises
         ------
         InputError
-            If ``path`` is, or is inside, ``runs/``, ``samples/``, ``index/``,
-            the marker file or the lock file.
+            If ``path`` is, or is inside, ``runs/``, ``samples/``, ``index/``, ``sweeps/``, ``report/``
+            (unless allowed), ``.claims/``, the marker file or the lock file.
         """
         out = Path(path).expanduser()
         target = resolved(out)
-        what = self.managed_part(target)
+        what = self.managed_part(target, allow)
         if what is not None:
             raise InputError(f"refusing to write {out}: it is inside the archive's {what} at {self.root}")
         if target.is_file():
             st = target.stat()
             if st.st_nlink > 1:
-                for managed, _what in self.managed():
+                for managed, _what, _owner in self.managed():
                     files = [managed] if managed.is_file() else (managed.rglob("*") if managed.is_dir() else [])
                     for f in files:
                         with contextlib.suppress(OSError):
@@ -155,7 +146,7 @@ class Archive(Layout):
             if not self.marker_path.exists():
                 # A new archive starts with an empty run index, so that a missing index always
                 # means damage (never "no run finished yet"), and the marker comes last.
-                with self._locked():  # a concurrent creator may have done both already (they share the temporary names)
+                with self.locked():  # a concurrent creator may have done both already (they share the temporary names)
                     if not self.index_path.exists():
                         write_parquet(INDEX_SCHEMA.empty_table(), self.index_path)
                     if not self.marker_path.exists():
@@ -169,85 +160,32 @@ class Archive(Layout):
         if not os.access(self.root, os.W_OK) or not os.access(self.runs_dir, os.W_OK):
             raise ArchiveError(f"archive directory {self.root} is read-only")
 
-    def _locked(self) -> contextlib.AbstractContextManager[None]:
-        """The archive's lock (see :func:`twomass.archive.lock.locked`), held while the index or a table changes."""
-        return locked(self.lock_path, self.root)
+    def locked(self) -> contextlib.AbstractContextManager[None]:
+        """The archive's lock (:func:`twomass.archive.lock.archive_lock`), held while the index or a table changes."""
+        return archive_lock(self)
 
     # ------------------------------------------------------------------ reading
-    def _read_index_file(self, path: Path, what: str, columns: list[str] | None = None) -> pa.Table:
-        """Read one parquet file of the archive, any failure as an :class:`ArchiveError` naming it."""
-        try:
-            return read_parquet(path, columns)
-        except PARQUET_ERRORS as exc:
-            raise ArchiveError(f"{what} {path} is unreadable ({reason(exc)}); {VERIFY_HINT}") from None
-
     def index_table(self) -> pa.Table:
-        """All finished runs (complete, aborted, failed), one row each, as an Arrow table.
-
-        Returns
-        -------
-        pyarrow.Table
-            With :data:`INDEX_SCHEMA`; empty when the archive has no index yet.
+        """All finished runs (complete, aborted, failed), one row each (:meth:`RunIndex.table`).
 
         Raises
         ------
         ArchiveError
             If ``index/runs.parquet`` is unreadable, fails its checksums or has another schema.
         """
-        try:
-            st = self.index_path.stat()
-        except FileNotFoundError:
-            return INDEX_SCHEMA.empty_table()
-        except OSError as exc:
-            raise ArchiveError(f"the run index {self.index_path} is unreadable ({reason(exc)}); {VERIFY_HINT}") from None
-        key = (st.st_ino, st.st_size, st.st_mtime_ns)
-        cached = getattr(self, "_index_cache", None)
-        if cached is not None and cached[0] == key:  # every write replaces the file (a new inode): unchanged
-            return cached[1]
-        return self._read_index_cached_miss(key)
-
-    def _read_index_cached_miss(self, key: tuple[int, int, int]) -> pa.Table:
-        """Read (and cast, for format 1) the index, and keep it for the next call while the file is unchanged."""
-        t = self._read_index_file(self.index_path, "the run index")
-        if not t.schema.equals(INDEX_SCHEMA, check_metadata=False):  # else no cast: it would load pyarrow.compute (45 ms)
-            try:
-                t = t.cast(INDEX_SCHEMA)  # an index of format 1 (its timestamps were strings)
-            except PARQUET_ERRORS as exc:
-                raise ArchiveError(f"the run index {self.index_path} has an unexpected schema ({reason(exc)}); {VERIFY_HINT}") from None
-        self._index_cache = (key, t)
-        return t
+        return self.run_index.table()
 
     def check_index(self) -> None:
-        """Refuse to work on an archive whose run index is unreadable, or missing while runs exist.
-
-        Raises
-        ------
-        ArchiveError
-            Naming the index file and suggesting ``twomass archive verify``.
-        """
-        self.index_table()
-        n = len(self.runs_without_index())
-        if n:
-            raise ArchiveError(f"the run index {self.index_path} is missing but {self.runs_dir} holds {n} run file(s); {VERIFY_HINT}")
+        """Refuse to work on an archive whose run index is unreadable, or missing while runs exist (:meth:`RunIndex.check`)."""
+        self.run_index.check()
 
     def runs_without_index(self) -> list[Path]:
-        """With no index file: the finished MCAPs whose writer is gone (empty if the index exists).
-
-        A writer holds its lock from before the rename of its MCAP until its index row is
-        written, so a first run still between the two is not mistaken for a lost index.
-
-        Returns
-        -------
-        list of Path
-        """
-        if self.index_path.exists():
-            return []
-        dead = [m for m in self.final_mcaps() if not writer_alive(m)]
-        return dead if dead and not self.index_path.exists() else []
+        """With no index file: the finished MCAPs whose writer is gone (:meth:`RunIndex.orphans`)."""
+        return self.run_index.orphans()
 
     def index(self) -> pd.DataFrame:
         """All finished runs (complete, aborted, failed), one row each (see :meth:`index_table`)."""
-        return self.index_table().to_pandas()
+        return self.run_index.frame()
 
     def runs_table(self, protocol: str | None = None, controller: str | None = None, delay_factor: float | None = None,
                    status: str | None = None, driver: str | None = None, repetition: int | None = None) -> pa.Table:
@@ -385,7 +323,7 @@ class Archive(Layout):
         path = self.table_path(name)
         if not path.exists():
             return pd.DataFrame()
-        return self._read_index_file(path, f"the table {name}").to_pandas()
+        return read_archive_table(path, f"the table {name}").to_pandas()
 
     def upsert_table(self, name: str, rows: pd.DataFrame, key: str = "run_id") -> None:
         """Insert or replace rows (by ``key``) of a derived table, atomically and under the lock.
@@ -402,7 +340,7 @@ class Archive(Layout):
         import pandas as pd
 
         path = self.table_path(name)
-        with self._locked():
+        with self.locked():
             old = self.read_table(name)
             if not old.empty:
                 old = old[~old[key].isin(rows[key])]
@@ -418,36 +356,10 @@ class Archive(Layout):
         """
         self.check_index()
         if self.format != FORMAT_VERSION:  # this run is written in this version's format: say so first
-            with self._locked():
+            with self.locked():
                 write_marker(self)
             self.format = FORMAT_VERSION
-        return RunWriter(self, meta, attachments or {})
-
-    def _append_index(self, row: dict[str, Any], then: Callable[[], None] | None = None) -> None:
-        """Append a finished run's row to the index under the lock: the run's commit.
-
-        Parameters
-        ----------
-        row : dict
-            The index row.
-        then : callable, optional
-            Called once the row is written, still under the lock (the writer renames its MCAP there).
-
-        Raises
-        ------
-        ArchiveError
-            If the run is already indexed, or the index is unreadable.
-        """
-        with self._locked():
-            new = pa.Table.from_pylist([row], schema=INDEX_SCHEMA)
-            if self.index_path.exists():
-                old = self.index_table()
-                if row["run_id"] in set(old.column("run_id").to_pylist()):
-                    raise ArchiveError(f"run {row['run_id']} is already in the index")
-                new = pa.concat_tables([old, new])
-            write_parquet(new, self.index_path)
-            if then is not None:
-                then()
+        return RunWriter(self, self.run_index, meta, attachments or {})
 
     # ------------------------------------------------------------------ integrity
     def verify(self, deep: bool = False) -> VerifyReport:
@@ -467,7 +379,7 @@ class Archive(Layout):
         -------
         VerifyReport
         """
-        return integrity.verify(self, deep)
+        return integrity.verify(self, self.run_index, deep)
 
     def gc(self, dry_run: bool = False) -> list[str]:
         """Remove the remains of killed writes: temporary files, files of runs without an index
@@ -492,7 +404,7 @@ class Archive(Layout):
             Removing nothing, if the run index is unreadable, or missing while run files exist;
             if the archive is read-only or a file cannot be removed.
         """
-        return integrity.gc(self, dry_run)
+        return integrity.gc(self, self.run_index, dry_run)
 
 
 DEFAULT_ARCHIVE = "twomass-archive"

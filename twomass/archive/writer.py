@@ -14,9 +14,9 @@ import contextlib
 import os
 import socket
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Self
+from typing import Any, Self
 
 import numpy as np
 
@@ -25,14 +25,19 @@ from ..errors import ArchiveError, InputError
 from ..files import fsync_dir, sha256_file
 from ..record import log_times_ns, metadata_strings, status_message
 from ..status import RunStatus
+from ..timestamps import parse_utc, utc_from_ns
 from .ids import check_name, check_run_id, new_run_id
-from .layout import SAMPLE_COLUMNS, SAMPLES_ENCODING, mcap_rel, parse_utc, partial_path, samples_rel, samples_table, utc_from_ns, write_parquet
-from .lock import create_held
+from .index import RunIndex
+from .layout import Layout, mcap_rel, partial_path, samples_rel
+from .lock import archive_lock, create_held
+from .parquetio import write_parquet
+from .schemas import SAMPLE_COLUMNS, SAMPLES_ENCODING, samples_table
 
-if TYPE_CHECKING:
-    from .store import Archive
+__all__ = ["FAULT_POINTS", "RunWriter"]
 
-__all__ = ["RunWriter"]
+FAULT_POINTS = ("samples_written", "index_written")
+"""The instants of the commit a crash test can stop a writer at (:attr:`RunWriter.fault`): after the samples
+file, before the index row; after the index row, before the MCAP's rename."""
 
 
 class RunWriter:
@@ -43,8 +48,10 @@ class RunWriter:
 
     Parameters
     ----------
-    archive : Archive
-        The archive the run goes to.
+    archive : Layout
+        The archive the run goes to (its paths).
+    index : RunIndex
+        Its run index, which the commit appends to.
     meta : mapping
         The run's metadata; needs ``protocol``, ``controller``, ``delay_factor``
         and ``repetition``, may name the ``run_id``.
@@ -59,8 +66,10 @@ class RunWriter:
         If the run is already being written or the archive is read-only.
     """
 
-    def __init__(self, archive: Archive, meta: Mapping[str, Any], attachments: Mapping[str, tuple[str, bytes]]) -> None:
+    def __init__(self, archive: Layout, index: RunIndex, meta: Mapping[str, Any],
+                 attachments: Mapping[str, tuple[str, bytes]]) -> None:
         self.archive = archive
+        self._index = index
         self.meta = dict(meta)
         for key in ("protocol", "controller", "delay_factor", "repetition"):
             if key not in self.meta:
@@ -81,7 +90,7 @@ class RunWriter:
         try:
             # held until after the commit: tells gc the writer is alive.  Created under the archive's
             # lock, so that gc (which works under it) never sees the file before it is locked.
-            with archive._locked():
+            with archive_lock(archive):
                 fd = create_held(self._partial)
         except FileExistsError:
             raise ArchiveError(f"run {self.run_id} is already being written") from None
@@ -100,6 +109,8 @@ class RunWriter:
         self.count = 0
         self._last_log_ns = self.start_ns
         self.finished: dict[str, Any] | None = None
+        self.fault: Callable[[str], None] | None = None
+        """A crash test's hook, called with each of :data:`FAULT_POINTS` as the commit passes it (it may raise)."""
 
     def append(self, cols: Mapping[str, np.ndarray], published_ns: int | None = None) -> None:
         """Append samples.
@@ -197,14 +208,21 @@ class RunWriter:
             "host": text["host"],
         }
         try:
-            a._append_index(row, then=self._rename)  # the commit: the row, then (under the lock) the rename
+            self._at("samples_written")
+            self._index.append(row, then=self._rename)  # the commit: the row, then (under the lock) the rename
         finally:
             self._file.close()  # releases the writer lock
         self.finished = row
         return row
 
+    def _at(self, point: str) -> None:
+        """Tell the crash test's hook (:attr:`fault`) that the commit reached ``point``."""
+        if self.fault is not None:
+            self.fault(point)
+
     def _rename(self) -> None:
         """Rename the finished MCAP into place (the writer holds its lock on it, so not through files.atomic_write)."""
+        self._at("index_written")
         os.replace(self._partial, self._final)
         fsync_dir(self.archive.runs_dir)
 

@@ -103,8 +103,9 @@ def config() -> Config:
     """The configuration of this invocation (defaults, then every ``--config`` file in order)."""
     if state._cfg is None:
         from ..config import load_config  # imported here: `archive list` and the like never load the configuration (50 ms)
+        from ..model import check_delays
 
-        state._cfg = load_config(state.config_paths)
+        state._cfg = check_delays(load_config(state.config_paths))
     return state._cfg
 
 

@@ -90,6 +90,7 @@ def register(app: typer.Typer) -> None:
         the configuration, the drawing code; recorded in .figures.json there).
         """
         from ..archive import open_archive
+        from ..archive.layout import REPORT
         from ..outputs import ensure_out_dir
         from ..report.build import build_report, open_compare_archive
 
@@ -97,8 +98,8 @@ def register(app: typer.Typer) -> None:
         arch = open_archive(archive, create=run_missing)
         other = open_compare_archive(arch, compare_archive, out) if compare_archive is not None else None  # checked before any work
         if out is not None:
-            arch.check_output_path(out)  # never into runs/, samples/ or index/
-            ensure_out_dir(out, "--out")
+            arch.check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
+            ensure_out_dir(out, "--out", allow={REPORT})
         if run_missing:
             from ..campaign import run_campaign  # the campaign designs controllers: only load it to run
             from ..engine import RunContext

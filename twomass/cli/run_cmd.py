@@ -172,10 +172,11 @@ def register(app: typer.Typer) -> None:
         plans, docs = prepare_campaign(cfg, driver=spec, allow_unstable=allow_unstable)  # a refused plan ends here, before the archive is created
         arch = _archive(archive)
         if out is not None:
+            from ..archive.layout import REPORT
             from ..outputs import ensure_out_dir
 
-            arch.check_output_path(out)  # never into runs/, samples/ or index/
-            ensure_out_dir(out, "--out")
+            arch.check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
+            ensure_out_dir(out, "--out", allow={REPORT})
         with live_observers(live, _announce) as observers:
             ctx = RunContext(arch, spec, workers, observers, allow_unstable)
             results = _execute(cfg, plans, docs, ctx, True, as_json, "campaign runs")

@@ -9,7 +9,7 @@ One object, :class:`Config`, holds every number the pipeline uses.
 The model depends on :mod:`.schema` only.
 """
 
-from .load import check_delays, default_config, load_config
+from .load import default_config, load_config, parse_toml, read_toml
 from .schema import (
     CROSSOVER_FROM_HINF,
     MAX_REPETITIONS,
@@ -51,8 +51,9 @@ __all__ = [
     "RigParams",
     "SimParams",
     "TrackingParams",
-    "check_delays",
     "default_config",
     "dumps_toml",
     "load_config",
+    "parse_toml",
+    "read_toml",
 ]

@@ -21,46 +21,9 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
-from .schema import TWIN_FROM_MODEL, Config, PlantParams, optional_keys, run_lengths_s
+from .schema import TWIN_FROM_MODEL, Config, optional_keys
 
-__all__ = ["check_delays", "default_config", "load_config"]
-
-
-def _nominal_delay_or_none(plant: PlantParams) -> float | None:
-    """``tau_n`` of the plant, or None if it cannot be computed (the design stage reports that)."""
-    import numpy as np
-
-    from ..model import (
-        nominal_delay,  # the loader is above the model (which depends on the schema only)
-    )
-
-    try:
-        with np.errstate(all="ignore"):
-            tau = float(nominal_delay(plant))
-    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
-        return None
-    return tau if math.isfinite(tau) and tau > 0 else None
-
-
-def check_delays(cfg: Config) -> Config:
-    """Check every protocol delay ``delay_factor * tau_n`` against the shorter run; return ``cfg``.
-
-    Raises
-    ------
-    ConfigError
-        If a delay is not shorter than the shorter run (``start_s + horizon_s``).
-    """
-    tau_n = _nominal_delay_or_none(cfg.plant)
-    if tau_n is None:
-        return cfg
-    runs = run_lengths_s(cfg.protocol)
-    shortest = min(runs, key=lambda k: sum(runs[k]))
-    duration = sum(runs[shortest])
-    for i, f in enumerate(cfg.protocol.delay_factors):
-        if not f * tau_n < duration:
-            raise ConfigError(f"config: 'protocol.delay_factors[{i}]' = {f:g} gives tau = {f * tau_n:.4g} s, not shorter than "
-                              f"the {duration:g} s {shortest} run (protocol.{shortest}.start_s + horizon_s; tau_n = {tau_n:.4g} s)")
-    return cfg
+__all__ = ["default_config", "load_config", "parse_toml", "read_toml"]
 
 
 TOML_MAX_BYTES = 1 << 20
@@ -94,9 +57,22 @@ def read_toml(path: Path, what: str = "config") -> dict[str, Any]:
     if len(text) > TOML_MAX_BYTES:
         raise ConfigError(f"{what}: {path} is larger than {TOML_MAX_BYTES // 1024} kB; not a configuration")
     try:
-        return tomllib.loads(text.decode("utf-8"))
+        decoded = text.decode("utf-8")
     except UnicodeDecodeError:
         raise ConfigError(f"{what}: {path} is not UTF-8 text") from None
+    return parse_toml(decoded, path, what)
+
+
+def parse_toml(text: str, path: str | Path, what: str = "config") -> dict[str, Any]:
+    """TOML ``text`` (of the file ``path``) as a dict: the one home of parsing TOML and of its one-line errors.
+
+    Raises
+    ------
+    ConfigError
+        Malformed or too deeply nested TOML.
+    """
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{what}: malformed TOML in {path}: {exc}") from None
     except RecursionError:
@@ -110,7 +86,7 @@ def _open_nonblocking(path: str, flags: int) -> int:
 
 def _defaults() -> dict[str, Any]:
     text = resources.files("twomass").joinpath("defaults.toml").read_text(encoding="utf-8")
-    return tomllib.loads(text)
+    return parse_toml(text, "twomass/defaults.toml", "defaults")
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any], path: str = "") -> dict[str, Any]:
@@ -242,7 +218,7 @@ def load_config(paths: Iterable[str | Path] = (), overrides: Mapping[str, Any] |
     for key, table in TWIN_FROM_MODEL.items():  # the twin is the model unless [sim] says otherwise
         data["sim"].setdefault(key, data[table][key])
     cfg = _build(Config, data, "")
-    return check_delays(dataclasses.replace(cfg, sources=tuple(sources)))
+    return dataclasses.replace(cfg, sources=tuple(sources))
 
 
 def _choose_gain_rule(data: dict[str, Any], given: Iterable[Mapping[str, Any]]) -> None:

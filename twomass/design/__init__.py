@@ -1,5 +1,6 @@
 """Stage 2: controller design and analysis (paper Sec. 3)."""
 
+from ..names import CONTROLLERS, DISPLAY, LABELS, LATEX, PAPER_ORDER, check_controller
 from .analysis import ControllerAnalysis, analyze
 from .controller import (
     Controller,
@@ -15,12 +16,9 @@ from .sensitivity import SydPeak, disturbance_responses, syd_peak, syd_response
 from .spec import SpecVerdict, check_spec
 from .stability import LoopStability, loop_stability
 from .stage import (
-    CONTROLLERS,
-    LABELS,
     analyze_controller,
     analyze_printed,
     build_controller,
-    check_controller,
     describe_loop,
     design_stage,
     design_verdict,
@@ -32,7 +30,10 @@ from .stage import (
 
 __all__ = [
     "CONTROLLERS",
+    "DISPLAY",
     "LABELS",
+    "LATEX",
+    "PAPER_ORDER",
     "Controller",
     "ControllerAnalysis",
     "DiscreteController",

@@ -14,6 +14,7 @@ import numpy as np
 from .. import model
 from ..config import CROSSOVER_FROM_HINF, Config
 from ..errors import DesignError, DesignWarning, InputError
+from ..names import CONTROLLERS, LABELS, check_controller
 from ..paper import (
     PAPER_ANALYSIS,
     PRINTED_TAU_N_S,
@@ -45,23 +46,6 @@ __all__ = [
     "plant_summary",
     "warn_if_violating",
 ]
-
-CONTROLLERS = ("fo", "hinf")
-
-
-def check_controller(name: str, also: tuple[str, ...] = ()) -> str:
-    """``name`` if it names a controller (or one of ``also``, e.g. ``"all"``); the one check of controller names.
-
-    Raises
-    ------
-    InputError
-        ``unknown controller 'pid' (choose from fo, hinf)``.
-    """
-    if name not in CONTROLLERS + also:
-        raise InputError(f"unknown controller '{name}' (choose from {', '.join(CONTROLLERS + also)})")
-    return name
-LABELS = {"fo": "C_FO", "hinf": "C_inf"}
-"""The printable name of each controller."""
 
 # What numerical code raises when the parameters are valid one by one but the
 # design cannot be computed with them (overflow, singular or non-finite matrices,

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import pandas as pd
 
+from ..names import PAPER_ORDER, TABLE2_ORDER
 from .metrics import METRICS
 
 __all__ = [
@@ -37,8 +38,8 @@ __all__ = [
     "relative_difference",
 ]
 
-EXPERIMENTS = ("disturbance", "tracking")
-CONTROLLER_ORDER = ("hinf", "fo")  # the paper lists C_inf first
+EXPERIMENTS = TABLE2_ORDER
+CONTROLLER_ORDER = PAPER_ORDER
 METRIC_LABELS = {"e_rms_mm": ("e_RMS", "mm"), "e_max_mm": ("|e_max|", "mm"), "u_max_V": ("|u_max|", "V")}
 
 

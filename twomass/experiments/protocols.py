@@ -15,6 +15,7 @@ from ..design.feedforward import flatness_feedforward
 from ..design.sensitivity import disturbance_responses
 from ..design.stage import design_verdict, loop_prediction
 from ..errors import InputError, LimitError
+from ..names import PROTOCOLS, check_protocol
 from .plan import ExperimentPlan, Limits
 from .signals import bandlimited_noise, transition
 
@@ -37,7 +38,6 @@ __all__ = [
     "tracking_plan",
 ]
 
-PROTOCOLS = ("tracking", "disturbance")
 
 
 def check_delay_factor(f: float, cfg: Config | None = None, duration_s: float | None = None) -> float:
@@ -334,8 +334,7 @@ def check_request(cfg: Config, protocols: Iterable[str] = PROTOCOLS, delay_facto
     check_seeds(base, reps)
     protocols = list(protocols)
     for protocol in protocols:
-        if protocol not in PROTOCOLS:
-            raise InputError(f"unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
+        check_protocol(protocol)
         for f in factors:
             check_delay_factor(f, cfg, run_duration_s(cfg, protocol))
     return protocols, factors, reps, base

@@ -11,7 +11,6 @@ simulation kernel, but with what the model believes — ``[plant]`` (Table 1),
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -22,7 +21,7 @@ import numpy as np
 
 from .. import model
 from ..archive import Archive
-from ..config import Config, dumps_toml, load_config
+from ..config import Config, dumps_toml, load_config, parse_toml
 from ..design import build_controller, loop_prediction
 from ..design.controller import Controller, DiscreteController
 from ..design.export import controller_documents
@@ -304,9 +303,9 @@ def write_identified(path: str | Path, updates: Mapping[str, Mapping[str, Any]],
             raise InputError(f"--out {path} is a directory")
         try:
             text = path.read_text(encoding="utf-8")
-            data = tomllib.loads(text)
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        except (OSError, UnicodeDecodeError) as exc:
             raise InputError(f"--out {path} exists and is not a TOML file ({exc})") from None
+        data = parse_toml(text, path, "--out")  # malformed: a one-line error, the file untouched
         for line in text.splitlines():
             if not line.startswith("#"):
                 break

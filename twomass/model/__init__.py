@@ -1,6 +1,7 @@
 """Stage 1: the plant model (paper Sec. 2)."""
 
 from .actuator import Precompensation, k_u, linearized_plant, mean_inverse_gain, precompensation, u_ss
+from .checks import check_delays
 from .delay import delay_frequency_response, pade, pade_nmp_zero
 from .plant import (
     StateMatrices,
@@ -17,6 +18,7 @@ from .plant import (
 __all__ = [
     "Precompensation",
     "StateMatrices",
+    "check_delays",
     "delay_frequency_response",
     "g_yu",
     "gravity_feedforward",

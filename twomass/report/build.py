@@ -26,7 +26,6 @@ import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +34,8 @@ import pandas as pd
 
 from .. import __version__
 from ..archive import Archive, open_archive
+from ..archive.layout import LOCK
+from ..archive.lock import hold_file, release_file
 from ..config import Config
 from ..errors import ArchiveError, InputError
 from ..evaluate.evaluation import Evaluation, evaluate_archive
@@ -46,6 +47,9 @@ from ..evaluate.table import (
     fill_commands,
     missing_cells,
 )
+from ..files import atomic_write_bytes
+from ..names import CONTROLLERS, DISPLAY
+from ..timestamps import utc_now
 from . import render
 from .figcache import FigureJob, Produced, figure_key, produce
 
@@ -179,7 +183,7 @@ def open_compare_archive(archive: Archive, compare: Archive | str | Path, out_di
     if same:
         raise InputError(f"--compare-archive {other.root} is the same archive as --archive {archive.root}; "
                          "compare two different archives (e.g. a copy)")
-    out = Path(out_dir) if out_dir is not None else archive.root / "report"
+    out = Path(out_dir) if out_dir is not None else archive.report_dir
     target = out.expanduser().resolve(strict=False)
     if target == b or b in target.parents:
         raise InputError(f"refusing to write the report to {out}: it is inside the compare archive {other.root}")
@@ -197,9 +201,8 @@ def _png_data_uri(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
 
 
-SAMPLE_COLUMNS = ["t_s", "r_m", "y_m", "u_V"]
-"""The columns the time-response figures draw."""
-FIGURE_CONTROLLERS = ("fo", "hinf")
+FIGURE_COLUMNS = ["t_s", "r_m", "y_m", "u_V"]
+"""The sample columns the time-response figures draw (of the archive's :data:`~twomass.archive.schemas.SAMPLE_COLUMNS`)."""
 """The controllers drawn, in their legend order (:data:`twomass.design.CONTROLLERS`; not imported: it loads the control toolbox)."""
 DESIGN_CODE = ("report/figures.py", "design", "model", "paper.py", "config")
 """The parts of twomass whose source enters the design figures' cache keys (they compute or draw them)."""
@@ -217,12 +220,12 @@ class _Samples:
     loaded: dict[tuple[str, str], dict[str, np.ndarray] | None] = field(default_factory=dict)
 
     def load(self, archive: Archive, run_id: str) -> dict[str, np.ndarray] | None:
-        """The run's :data:`SAMPLE_COLUMNS` as arrays, None if they cannot be read."""
+        """The run's :data:`FIGURE_COLUMNS` as arrays, None if they cannot be read."""
         k = (str(archive.root), run_id)
         if k not in self.loaded:
             try:
-                s = archive.samples(run_id, columns=SAMPLE_COLUMNS)
-                self.loaded[k] = {c: s[c].to_numpy() for c in SAMPLE_COLUMNS}
+                s = archive.samples(run_id, columns=FIGURE_COLUMNS)
+                self.loaded[k] = {c: s[c].to_numpy() for c in FIGURE_COLUMNS}
             except ArchiveError:
                 self.loaded[k] = None
         return self.loaded[k]
@@ -321,7 +324,7 @@ def _run_figure_jobs(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, d
     if not sources:
         return []
     note = f"\n({COMPARE_PREFIX.strip()}: compare archive {compare[0].root.name})" if compare is not None else ""
-    names = {"fo": "C_FO", "hinf": "C∞"}
+    names = DISPLAY
     samples = _Samples()
     figs: list[_TimeFigure] = []
 
@@ -331,7 +334,7 @@ def _run_figure_jobs(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, d
     # disturbance responses at tau_n, both controllers
     series = []
     for src, prefix, style, df in sources:
-        for ctrl in FIGURE_CONTROLLERS:
+        for ctrl in CONTROLLERS:
             s = _series(src, pick(df, "disturbance", ctrl, 1.0), f"{prefix}{names[ctrl]}", style, COLORS[ctrl], 0)
             if s:
                 series.append(s)
@@ -431,11 +434,22 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
     directory inside it raise :class:`ArchiveError` / :class:`InputError` before anything is done.
     """
     cmp_arch = open_compare_archive(archive, compare_archive, out_dir) if compare_archive is not None else None
-    out = Path(out_dir) if out_dir is not None else archive.root / "report"
+    out = Path(out_dir) if out_dir is not None else archive.report_dir
     try:
         out.mkdir(parents=True, exist_ok=True)
+        fd = hold_file(out / LOCK, wait=True)  # one report at a time into a directory; gc leaves its temporaries alone
     except OSError as exc:
         raise InputError(f"cannot create the report directory {out}: {exc.strerror}") from None
+    assert fd is not None  # wait=True
+    try:
+        return _write_report(cfg, archive, out, compare_paper, driver, any_config, figures, cmp_arch, workers)
+    finally:
+        release_file(fd, out / LOCK)
+
+
+def _write_report(cfg: Config, archive: Archive, out: Path, compare_paper: bool, driver: str, any_config: bool, figures: bool,
+                  cmp_arch: Archive | None, workers: int | None) -> Report:
+    """:func:`build_report` holding the report directory's lock."""
     ev, all_metrics = _evaluated_metrics(archive)
     source, drivers = _drivers_for(driver, all_metrics)
     sel = select_runs(all_metrics, cfg, drivers, any_config)
@@ -483,9 +497,7 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
         "table.json": render.to_json(cells),
     }
     for name, text in tables.items():
-        p = out / name
-        p.write_text(text, encoding="utf-8")
-        files.append(p)
+        files.append(atomic_write_bytes(out / name, text.encode()))
     figs: list[Path] = []
     shown: list[str] = []
     drawn: Produced | None = None
@@ -504,10 +516,9 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
         cmp_ids |= set(cmp_fig[1]["run_id"])
     shown_cmp = [r for r in shown if r in cmp_ids]
     shown = [r for r in shown if r not in cmp_ids]
-    md = out / "index.md"
-    md.write_text(_index_markdown(rep, cfg, tables["table.md"], figs, shown, shown_cmp), encoding="utf-8")
-    page = out / "index.html"
-    page.write_text(_index_html(rep, cfg, cells, compare_paper, figs, shown, sel, shown_cmp, cmp_sel), encoding="utf-8")
+    md = atomic_write_bytes(out / "index.md", _index_markdown(rep, cfg, tables["table.md"], figs, shown, shown_cmp).encode())
+    page = atomic_write_bytes(out / "index.html",
+                              _index_html(rep, cfg, cells, compare_paper, figs, shown, sel, shown_cmp, cmp_sel).encode())
     files += [md, page]
     rep.files = [str(p) for p in files]
     return rep
@@ -555,7 +566,7 @@ def _index_markdown(rep: Report, cfg: Config, table_md: str, figs: Sequence[Path
     lines = [
         "# twomass report",
         "",
-        (f"Generated {datetime.now(UTC).isoformat(timespec='seconds')} by twomass {__version__} from the archive "
+        (f"Generated {utc_now('seconds')} by twomass {__version__} from the archive "
         f"`{rep.archive}`; configuration digest `{rep.config_digest}`; runs from driver source **{rep.source}**."),
         "",
         "## Quantitative evaluation",
@@ -606,7 +617,7 @@ def _index_html(rep: Report, cfg: Config, cells: Sequence[Cell], compare_paper: 
         "table.runs td{border-bottom:1px solid #ddd;padding:1px 6px}",
         "</style></head><body>",
         "<h1>twomass report</h1>",
-        (f"<p>Generated {esc(datetime.now(UTC).isoformat(timespec='seconds'))} by twomass {esc(__version__)} from the archive "
+        (f"<p>Generated {esc(utc_now('seconds'))} by twomass {esc(__version__)} from the archive "
         f"<code>{esc(str(rep.archive))}</code>; configuration digest <code>{esc(rep.config_digest)}</code>; "
         f"runs from driver source <b>{esc(rep.source)}</b>. Hover a cell for n, the spread and its run ids.</p>"),
         "<h2>Quantitative evaluation</h2>",

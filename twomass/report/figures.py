@@ -32,6 +32,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..files import atomic_write
+from ..names import LATEX
+
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
@@ -57,7 +60,7 @@ __all__ = [
     "uss_fit",
 ]
 
-LABELS = {"fo": r"$C_\mathrm{FO}$", "hinf": r"$C_\infty$"}
+LABELS = LATEX
 COLORS = {"fo": "tab:blue", "hinf": "tab:red"}
 FIGURES_VERSION = 2
 """Part of every figure's cache key (2: layout solved once, time series drawn as their envelope, plain log tick labels)."""
@@ -133,8 +136,8 @@ def save(fig: Figure, out_dir: Path, stem: str) -> list[Path]:
     if fig.get_layout_engine() is not None:
         fig.draw_without_rendering()  # the layout, solved once
         fig.set_layout_engine(None)  # frozen: the axes and titles keep their places, and no file draws twice
-    fig.savefig(png, dpi=PNG_DPI)
-    fig.savefig(pdf)
+    atomic_write(png, lambda p: fig.savefig(p, format="png", dpi=PNG_DPI))  # whole or not at all, as every output
+    atomic_write(pdf, lambda p: fig.savefig(p, format="pdf"))
     if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
         import matplotlib.pyplot as plt
 

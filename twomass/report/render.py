@@ -18,6 +18,7 @@ from collections.abc import Iterable, Sequence
 
 from ..evaluate.metrics import METRICS
 from ..evaluate.table import CONTROLLER_ORDER, EXPERIMENTS, METRIC_LABELS, Cell
+from ..names import DISPLAY, LATEX
 
 __all__ = [
     "REL_DIFF_DEFINITION",
@@ -33,7 +34,8 @@ __all__ = [
 ]
 
 EXP_LABELS = {"disturbance": ("Dist. atten.", "disturbance attenuation"), "tracking": ("Ref. track.", "reference tracking")}
-CTRL_LABELS = {"hinf": ("$C_\\infty$", "C∞"), "fo": ("$C_\\mathrm{FO}$", "C_FO")}
+CTRL_LABELS = {name: (LATEX[name], DISPLAY[name]) for name in DISPLAY}
+"""(LaTeX, text) label of each controller (:mod:`twomass.names`)."""
 LATEX_METRICS = {"e_rms_mm": "$e_\\mathrm{RMS}$", "e_max_mm": "$\\left|e_\\mathrm{max}\\right|$", "u_max_V": "$\\left|u_\\mathrm{max}\\right|$"}
 MARK_COLORS = {"best": "green", "worst": "orange"}
 HTML_COLORS = {"best": "#7fdc7f", "worst": "#ffb347"}

@@ -10,7 +10,8 @@
 - :mod:`.run`: the whole command (:func:`run_sweep`).
 """
 
-from .spec import SweepSpec, VerdictCriterion, load_spec, parse_spec
+from .criterion import VerdictCriterion
+from .spec import SweepSpec, load_spec, parse_spec
 
 __all__ = ["SweepSpec", "VerdictCriterion", "load_spec", "parse_spec", "run_sweep"]
 

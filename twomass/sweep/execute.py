@@ -38,6 +38,7 @@ from ..errors import DriverError, InputError, TwomassError
 from ..experiments import disturbance_plan, tracking_plan
 from ..experiments.plan import ExperimentPlan
 from ..experiments.protocols import at_delay, check_delay_factor, run_duration_s
+from .criterion import VerdictCriterion, point_status
 from .points import (
     Batch,
     Point,
@@ -48,7 +49,7 @@ from .points import (
     sweep_points,
     truth_config,
 )
-from .spec import SweepSpec, VerdictCriterion
+from .spec import SweepSpec
 from .store import SweepStore
 from .verdict import classify, verdict_windows
 
@@ -154,7 +155,7 @@ def run_batch(job: BatchJob) -> dict[str, Any]:
                 cols["e_max_mm"].append(float(st.e_max_mm[j]))
                 cols["u_max_V"].append(float(st.u_max_V[j]))
                 cols["samples"].append(int(st.samples[j]))
-                cols["status"].append("diverged" if st.diverged[j] else ("watchdog" if st.watchdog[j] else "complete"))
+                cols["status"].append(point_status(bool(st.diverged[j]), bool(st.watchdog[j])))
                 cols["stable"].append(bool(stable[j]))
                 cols["verdict"].append(str(verdict[j]))
                 cols["sigma_prev_mm"].append(float(st.sigma_prev_mm[j]))
@@ -170,7 +171,7 @@ def code_digest() -> str:
     base = Path(drivers.__file__).parent.parent
     h = hashlib.sha256()
     for rel in ("drivers/kernel.py", "drivers/lanes.py", "drivers/sim.py", "sweep/execute.py", "sweep/points.py",
-                "sweep/verdict.py", "experiments/protocols.py", "experiments/plan.py", "experiments/signals.py",
+                "sweep/verdict.py", "sweep/criterion.py", "experiments/protocols.py", "experiments/plan.py", "experiments/signals.py",
                 "design/feedforward.py", "model/actuator.py", "model/plant.py", "evaluate/metrics.py"):
         h.update(rel.encode())
         h.update((base / rel).read_bytes())

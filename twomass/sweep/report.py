@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from ..files import atomic_write, atomic_write_bytes
+from ..names import LABELS
 from .spec import SweepSpec
 
 __all__ = ["STABLE_SHARE", "boundaries", "build_report", "summary_table"]
@@ -76,8 +77,9 @@ def _figures(summary: pd.DataFrame, bounds: Mapping[str, Any], linear: Mapping[s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colors = {"fo": "tab:blue", "hinf": "tab:red"}
-    labels = {"fo": "C_FO", "hinf": "C_inf"}
+    from ..report.figures import COLORS as colors
+
+    labels = LABELS
     files: list[Path] = []
     for key, gp in summary.groupby("protocol", sort=False):
         proto = str(key)

@@ -13,6 +13,7 @@ from ..archive import open_archive
 from ..config import Config
 from ..design import Controller
 from ..errors import InputError, RunAborted
+from ..status import RunStatus
 from .execute import (
     Cluster,
     SweepRun,
@@ -153,7 +154,7 @@ def run_sweep(spec: SweepSpec, cfg: Config, archive: str | Path | None = None, s
     validate_spec(spec, cfg)
     arch = open_archive(archive, create=True)
     factory = cluster_factory or (lambda: connect(scheduler, workers))
-    with SweepStore(arch.root / "sweeps" / spec.name, spec, cfg) as store:
+    with SweepStore(arch.sweep_dir(spec.name), spec, cfg) as store:
         ctrls = dict(controllers) if controllers is not None else None
         if ctrls is None:
             # reach the cluster first (an unreachable scheduler fails in seconds, not after the design)
@@ -170,5 +171,5 @@ def run_sweep(spec: SweepSpec, cfg: Config, archive: str | Path | None = None, s
         kept = keep_worst(spec, cfg, ctrls, pts, arch, keep_samples)
         rep = build_report(spec, pts, lin, store.report_dir, criterion_text(spec))
         return SweepResult(name=spec.name, directory=store.root, points=len(pts),
-                           complete=int((pts["status"] == "complete").sum()), stable=int(np.sum(pts["stable"])), run=run,
+                           complete=int((pts["status"] == RunStatus.COMPLETE).sum()), stable=int(np.sum(pts["stable"])), run=run,
                            boundaries=rep["boundaries"], linear=lin, files=rep["files"], kept=kept)

@@ -38,6 +38,7 @@ from ..config.load import read_toml
 from ..design import CONTROLLERS
 from ..errors import ConfigError
 from ..experiments import PROTOCOLS
+from .criterion import VERDICT_VERSION, VerdictCriterion
 
 __all__ = [
     "DISTRIBUTIONS",
@@ -80,33 +81,6 @@ class Uncertainty:
 
 
 @dataclass(frozen=True)
-class VerdictCriterion:
-    """The stability criterion (docs/design.md, "Stability verdict").
-
-    Attributes
-    ----------
-    window_s : float
-        Length [s] of the two windows ``prev`` and ``last`` at the end of each run.
-    decay_ratio : float
-        A tracking run whose error oscillation does not shrink below ``decay_ratio`` times
-        its value in ``prev`` (std of ``e`` in ``last`` >= ``decay_ratio`` x in ``prev``) ... [-]
-    floor_mm : float
-        ... while it is at least ``floor_mm`` [mm], is unstable (growing or sustained oscillation).
-    limit_fraction : float
-        A run with the actuator at a limit (command at u_min/u_max or the active mass at an
-        end stop) in at least this fraction of ``last`` is unstable (saturated limit cycle) [-].
-    """
-
-    window_s: float = 4.0
-    decay_ratio: float = 0.95
-    floor_mm: float = 0.05
-    limit_fraction: float = 0.01
-
-    def to_dict(self) -> dict[str, float]:
-        return dataclasses.asdict(self)
-
-
-@dataclass(frozen=True)
 class SweepSpec:
     """A validated sweep spec (see the module docstring)."""
 
@@ -140,7 +114,6 @@ class SweepSpec:
     def digest(self, cfg: Config) -> str:
         """sha256 (16 hex digits) of the spec and of the configuration that shapes its runs."""
         from ..evaluate.metrics import METRICS_VERSION
-        from .verdict import VERDICT_VERSION
 
         blob = json.dumps({"spec": self.to_dict(), "config": cfg.digest(), "metrics": METRICS_VERSION,
                            "verdict": VERDICT_VERSION}, sort_keys=True, separators=(",", ":"))

@@ -24,11 +24,8 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
 import json
-import os
 import platform
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self
 
@@ -36,9 +33,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .. import __version__
+from ..archive.layout import LOCK
+from ..archive.lock import hold_file, release_file
 from ..config import Config, dumps_toml
 from ..errors import ArchiveError, InputError
 from ..files import atomic_write, atomic_write_bytes
+from ..timestamps import utc_now
 from .points import truth_columns
 from .spec import SweepSpec
 
@@ -87,10 +87,6 @@ def versions() -> dict[str, str]:
             "distributed": distributed.__version__, "pyarrow": pa.__version__, "python": platform.python_version()}
 
 
-def _utc_now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
-
-
 def _write_table(table: pa.Table, path: Path) -> None:
     atomic_write(path, lambda p: pq.write_table(table, p, compression="zstd", write_page_checksum=True))
 
@@ -135,23 +131,24 @@ class SweepStore:
         return self.root / "report"
 
     # ------------------------------------------------------------------ lock and identity
+    @property
+    def lock_path(self) -> Path:
+        """``.lock``: held by the process running the sweep (:func:`twomass.archive.lock.hold_file`)."""
+        return self.root / LOCK
+
     def _lock(self) -> None:
         try:
-            fd = os.open(self.root / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+            fd = hold_file(self.lock_path, wait=False)
         except OSError as exc:
-            raise ArchiveError(f"cannot open {self.root / '.lock'}: {exc.strerror}") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise InputError(f"sweep '{self.spec.name}' is being run by another process ({self.root / '.lock'} is held)") from None
+            raise ArchiveError(f"cannot open {self.lock_path}: {exc.strerror}") from None
+        if fd is None:
+            raise InputError(f"sweep '{self.spec.name}' is being run by another process ({self.lock_path} is held)")
         self._lock_fd = fd
 
     def close(self) -> None:
-        """Release the lock."""
+        """Release the lock (its file goes with it)."""
         if self._lock_fd is not None:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
+            release_file(self._lock_fd, self.lock_path)
             self._lock_fd = None
 
     def __enter__(self) -> Self:
@@ -177,7 +174,7 @@ class SweepStore:
         atomic_write_bytes(self.root / "config.toml", cfg.to_toml().encode())
         atomic_write_bytes(self.root / "versions.json", json.dumps(versions(), indent=1).encode())
         meta = {"name": self.spec.name, "digest": self.digest, "config_digest": cfg.digest(), "points": self.spec.n_points,
-                "created_utc": _utc_now(), "software_version": __version__, "source": self.spec.source}
+                "created_utc": utc_now("seconds"), "software_version": __version__, "source": self.spec.source}
         atomic_write_bytes(meta_path, json.dumps(meta, indent=1).encode())  # last: it marks the sweep as started
 
     # ------------------------------------------------------------------ results

@@ -31,14 +31,9 @@ import numpy as np
 from ..drivers.lanes import LaneStats
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
-from .spec import VerdictCriterion
+from .criterion import VERDICT_VERSION, VERDICTS, VerdictCriterion
 
 __all__ = ["VERDICTS", "VERDICT_VERSION", "classify", "verdict_windows"]
-
-VERDICT_VERSION = 2
-"""Bump when the criterion changes: a sweep's digest includes it."""
-
-VERDICTS = ("stable", "watchdog", "diverged", "saturated", "not-decaying")
 
 
 def verdict_windows(plan: ExperimentPlan, crit: VerdictCriterion, quiet_from_s: float | None) -> tuple[int, int, int]:
