@@ -9,8 +9,11 @@ real plans.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import lzma
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -203,3 +206,99 @@ def test_plan_integers_out_of_their_wire_range_are_refused_on_the_host(plans):
             load_message(dataclasses.replace(plan, seed=seed))
     with pytest.raises(InputError, match="controller matrices do not match its order 3"):
         load_message(dataclasses.replace(plan, controller_x0=np.zeros(3)))
+
+
+# --------------------------------------------------------------------------
+# golden: the bytes of real plans, recorded before the field declarations were folded into the plan
+#
+# Four real plans (tracking fo; tracking hinf at an odd delay, 2173 samples, with the largest seed LOAD
+# carries; disturbance hinf; open loop) are stored as their to_json() in tests/data/golden-plans.jsonl.xz:
+# a designed controller differs in its last bits from one machine (BLAS, SIMD) to the next, so the plans
+# are fixed inputs, not rebuilt.  What the code makes of them -- the LOAD payload, to_json(), describe(),
+# the plan a target rebuilds from the LOAD -- must hash to the digests recorded with the code of commit
+# f9d0f37.  Rewrite the file (only on purpose: a format change) with ``python -m tests.test_plan_fields``.
+
+GOLDEN_FILE = Path(__file__).parent / "data" / "golden-plans.jsonl.xz"
+GOLDEN_OVERRIDES = {"protocol": {"tracking": {"start_s": 0.4, "horizon_s": 0.25}, "disturbance": {"start_s": 0.4, "horizon_s": 0.4}}}
+# the target that rebuilds the plans: only its Ts and limits matter (fixed here, not the defaults')
+GOLDEN_TARGET = {"rig": {"Ts_s": 2e-4, "u_min_V": 0.0, "u_max_V": 10.0, "y_min_m": -0.05, "y_max_m": 0.05}}
+GOLDEN = {
+    "tracking-fo": {
+        "load": "3b46728ddaed4f49b0a6c05d1d02cc8bab1fe0674ce0979ce3c4525c10bb7a27",
+        "to_json": "21fd4873be57e2f5d2535df929447d32c05803b37dc0b5bd2859a1456f863ffd",
+        "describe": "cd490e30f94d68f467e287ac1c2766cc13ef458703efdbd0e1c7893db8c7c1fd",
+        "target": "8d699f1f5821047bb6164334d714b4dc6883b6af7f7ec58e9c8aae6d2f1c1319",
+    },
+    "tracking-hinf": {
+        "load": "4e18bfc3c2b7e9a3427ff881965995fd420f9a7a9e25c9096df35bc42419265b",
+        "to_json": "4cfdef73fced99bfefd0eb2adf7daacc57135c4150a31c53258fc75a73a25b1d",
+        "describe": "6d38d4a610c98140c4ea45dcf4e348b189ee15fb6a23015cf01288fa83183cf4",
+        "target": "99c1a7e200062b151db8f533a284c5d95da8436b4c3f0236ad5e0933a5804229",
+    },
+    "disturbance-hinf": {
+        "load": "f08f992dcf6e39c0cab409c49e1bc58d8a6d24d85da328da83fb2f53df212d72",
+        "to_json": "037c8dffa4e4a085d6f822a858491807f21a5ffaba901bc62d342f7722afedcd",
+        "describe": "a81c44820cba5c89b401113b6cb695afea6800afa4f5d0dd6e811728a539fdbf",
+        "target": "31383bacd1f13cfbf19e4a82a1e55ae4b83fc07a51bdc143a54edcb7cb902d45",
+    },
+    "open-loop": {
+        "load": "86b32234e80159cc3c6abd6ea97c30ea0339b4eb20844900832f3b9f2df3ffee",
+        "to_json": "cceb25010af032c85df3d3ccebdbfdcacad013d4bd937322779b9cf00d2bfef4",
+        "describe": "8f8cb62da52d7ec138a89cb5f5c6facd3d7ff10faf068a99e2f80c91c9de4070",
+        "target": "ca0c17cf34d0ab36885f7ae645bc5bc7861bd37ef12cba3664c64a3c98fa66f1",
+    },
+}
+
+
+def _golden_plans() -> dict[str, ExperimentPlan]:
+    """The golden plans as built by this code on this machine (what :data:`GOLDEN_FILE` holds)."""
+    from twomass.design import build_controller
+
+    cfg = load_config(overrides=GOLDEN_OVERRIDES)
+    fo, hinf = build_controller(cfg, "fo"), build_controller(cfg, "hinf")
+    return {
+        "tracking-fo": tracking_plan(cfg, fo, 1.0, 1, 1),
+        "tracking-hinf": tracking_plan(cfg, hinf, 1.1305, 2, 2**64 - 1),
+        "disturbance-hinf": disturbance_plan(cfg, hinf, 1.0, 1, 3),
+        "open-loop": open_loop_plan(cfg, np.linspace(3.0, 5.0, 2000), (0.001, 0.0, 0.001, 0.0), "identify-gain",
+                                    info={"fit_start_s": 0.2}),
+    }
+
+
+def _digests(plan: ExperimentPlan, target_cfg) -> dict[str, str]:
+    payload = load_message(plan).encode()
+    return {
+        "load": hashlib.sha256(payload).hexdigest(),
+        "to_json": hashlib.sha256(plan.to_json()).hexdigest(),
+        "describe": hashlib.sha256(json.dumps(plan.describe()).encode()).hexdigest(),
+        "target": hashlib.sha256(plan_from_load(P.Load.decode(payload), target_cfg).to_json()).hexdigest(),
+    }
+
+
+@pytest.fixture(scope="module")
+def golden_plans() -> dict[str, ExperimentPlan]:
+    with lzma.open(GOLDEN_FILE, "rb") as fh:
+        docs = dict(zip(GOLDEN, fh.read().splitlines(), strict=True))
+    return {name: ExperimentPlan.from_json(doc) for name, doc in docs.items()}
+
+
+@pytest.mark.parametrize("which", list(GOLDEN))
+def test_real_plans_keep_their_bytes(golden_plans, which):
+    got = _digests(golden_plans[which], load_config(overrides=GOLDEN_TARGET))
+    assert got == GOLDEN[which]
+
+
+def test_the_golden_plans_are_what_they_say(golden_plans):
+    p = golden_plans
+    assert [x.controller_name for x in p.values()] == ["fo", "hinf", "hinf", "none"]
+    assert p["tracking-hinf"].delay_samples == 2173 and p["tracking-hinf"].tau_s / p["tracking-hinf"].Ts_s % 1 != 0
+    assert p["tracking-hinf"].seed == 2**64 - 1 and p["open-loop"].controller is None
+    assert all(x.loop and x.design_spec for x in list(p.values())[:3])
+
+
+if __name__ == "__main__":  # rewrite GOLDEN_FILE and print the digests of this code
+    built = _golden_plans()
+    with lzma.open(GOLDEN_FILE, "wb", preset=9) as out:
+        out.write(b"\n".join(plan.to_json() for plan in built.values()) + b"\n")
+    stored = {name: ExperimentPlan.from_json(plan.to_json()) for name, plan in built.items()}
+    print(json.dumps({name: _digests(plan, load_config(overrides=GOLDEN_TARGET)) for name, plan in stored.items()}, indent=4))
