@@ -24,7 +24,8 @@ from twomass.drivers.rig.client import load_message
 from twomass.drivers.rig.emulator import plan_from_load
 from twomass.errors import InputError
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
-from twomass.experiments.plan import PLAN_FIELDS, ExperimentPlan, Limits, PlanField
+from twomass.experiments import plan as plan_module
+from twomass.experiments.plan import DERIVED_FIELDS, PLAN_FIELDS, ExperimentPlan, Limits, PlanField
 
 SHORT = {"protocol": {"tracking": {"horizon_s": 1.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.0}}}
 PLANS = ["tracking-fo", "tracking-hinf", "disturbance-hinf", "open-loop"]
@@ -86,6 +87,23 @@ def test_table_lists_every_plan_field_once():
     # Limits.intersect tells lower from upper bounds by name
     assert all(("_min_" in x.name) != ("_max_" in x.name) for x in dataclasses.fields(Limits))
 
+
+
+def test_the_table_is_the_declaration():
+    # each row is declared once: as the metadata of its dataclass field, or (derived) in DERIVED_FIELDS after its field
+    for i, f in enumerate(PLAN_FIELDS):
+        if f.derived:
+            assert DERIVED_FIELDS[PLAN_FIELDS[i - 1].name] is f
+            continue
+        declared = {x.name: x for x in dataclasses.fields(Limits if f.group else ExperimentPlan)}[f.name]
+        assert declared.metadata["twomass.plan_field"]["doc"] == f.doc, f.name
+    # a plan field declared without its row fails at once
+    @dataclasses.dataclass
+    class Bare:
+        x: float
+
+    with pytest.raises(TypeError, match=r"Bare\.x has no row"):
+        list(plan_module._rows(Bare))
 
 @pytest.mark.parametrize("which", PLANS)
 def test_describe_round_trips_every_field_bit_exactly(plans, which):

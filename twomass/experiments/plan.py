@@ -15,10 +15,13 @@ Signal chain at sample ``k`` (all drivers, see docs/protocol.md)::
 with ``u[k - n_d] = u_hold`` for ``k < n_d``.
 
 :data:`PLAN_FIELDS` is the one table of the plan's fields (name, kind, dtype,
-unit, meaning, check, whether LOAD carries it).  :meth:`ExperimentPlan.describe`,
-:meth:`~ExperimentPlan.from_description`, the JSON form and the rig protocol's
-LOAD message (:mod:`twomass.drivers.rig.protocol`) are derived from it, so a new
-plan field is one row there (plus the code that uses it).
+unit, meaning, check, whether LOAD carries it).  It is not written out: each
+field of :class:`ExperimentPlan` and :class:`Limits` carries its row as dataclass
+metadata, and the derived properties theirs in :data:`DERIVED_FIELDS`.
+:meth:`ExperimentPlan.describe`, :meth:`~ExperimentPlan.from_description`, the
+JSON form and the rig protocol's LOAD message (:mod:`twomass.drivers.rig.protocol`)
+are derived from the table, so a new plan field is one declaration in the class
+(plus the code that uses it).
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import operator
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -34,7 +37,7 @@ import numpy as np
 
 from ..design.controller import DiscreteController
 
-__all__ = ["PLAN_FIELDS", "ExperimentPlan", "Limits", "PlanField", "check_problems"]
+__all__ = ["DERIVED_FIELDS", "PLAN_FIELDS", "ExperimentPlan", "Limits", "PlanField", "check_problems"]
 
 FieldKind = Literal["str", "int", "scalar", "array", "controller", "mapping"]
 
@@ -136,92 +139,31 @@ class PlanField:
         return v
 
 
-PLAN_FIELDS: tuple[PlanField, ...] = (
-    # in the order of describe() (the archived plan.json); then what only to_json() adds
-    PlanField("protocol", "str", "-", '"tracking", "disturbance", "identify-ku", "identify-eigen" or "identify-gain"',
-              wire=False),
-    PlanField("controller_name", "str", "-", '"fo", "hinf" or "none" (open loop)', key="controller", wire=False),
-    PlanField("delay_factor", "scalar", "-", "tau / tau_n", wire=False),
-    PlanField("tau_s", "scalar", "s", "input delay; realised as delay_samples"),
-    PlanField("delay_samples", "int", "samples", "the delay realised to the sample, round(tau / Ts)", "<u4", derived=True),
-    PlanField("Ts_s", "scalar", "s", "sample time", check="> 0"),
-    PlanField("n_samples", "int", "samples", "length of the plan (of r_m, u_ff_V, d_V)", "<u4", derived=True),
-    PlanField("u_bias_V", "scalar", "V", "pre-compensation bias: command = u_bias + u_gain (u_c + u_ff) (+ jitter)"),
-    PlanField("u_gain", "scalar", "-", "pre-compensation gain"),
-    PlanField("u_hold_V", "scalar", "V", "command assumed before the start (fills the delay line)"),
-    PlanField("jitter_amplitude_V", "scalar", "V", "square-wave jitter amplitude (0: off)", check=">= 0"),
-    PlanField("jitter_freq_rad_s", "scalar", "rad/s", "jitter frequency", check=">= 0"),
-    PlanField("jitter_phase_rad", "scalar", "rad", "jitter phase"),
-    PlanField("x0", "array", "m, m/s, m, m/s", "initial plant state [x1, x1', x3, x3'] of a simulated rig", size=4),
-    PlanField("u_min_V", "scalar", "V", "lowest command", check="< u_max_V", group="limits"),
-    PlanField("u_max_V", "scalar", "V", "highest command", group="limits"),
-    PlanField("y_min_m", "scalar", "m", "stroke watchdog: lowest measured load position", check="< y_max_m",
-              group="limits"),
-    PlanField("y_max_m", "scalar", "m", "stroke watchdog: highest measured load position", group="limits"),
-    PlanField("eval_start_s", "scalar", "s", "start of the evaluation window", wire=False),
-    PlanField("eval_stop_s", "scalar", "s", "end of the evaluation window", wire=False),
-    PlanField("seed", "int", "-", "seed of the (simulated) sensor noise", "<u8"),
-    PlanField("repetition", "int", "-", "repetition of the experiment", "<i8", wire=False),
-    PlanField("controller_x0", "array", "-", "initial controller state (empty without a controller)", size="nc",
-              optional=True),
-    PlanField("info", "mapping", "-", "what the protocol adds (JSON-ready)", wire=False, optional=True),
-    PlanField("loop", "mapping", "-", "the closed loop on the configured model at this plan's delay: stable, rhp_roots, "
-              "crossover_rad_s, phase_margin_deg, gain_margin (empty: open loop, or not predicted)", wire=False, optional=True),
-    PlanField("design_spec", "mapping", "-", "the controller's verdict on [design]'s specification: ok, violations "
-              "(empty: open loop, or not checked)", wire=False, optional=True),
-    PlanField("controller", "controller", "-", "what the target runs at Ts, inputs [r, y]; None: open loop",
-              key="controller_matrices"),
-    PlanField("r_m", "array", "m", "reference, one value per sample", size="N"),
-    PlanField("u_ff_V", "array", "V", "feedforward in model volts, one value per sample", size="N"),
-    PlanField("d_V", "array", "V", "input disturbance, one value per sample", size="N"),
-)
-"""The plan's fields: the one place that lists them (see :class:`PlanField`)."""
-
-_OPS: dict[str, Callable[[Any, Any], bool]] = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge}
+_ROW = "twomass.plan_field"
+_GROUP = "twomass.plan_group"
 
 
-def check_problems(values: Mapping[str, Any], fields: Iterable[PlanField] = PLAN_FIELDS) -> list[str]:
-    """The checks of ``fields`` that ``values`` fail, as ``"NAME must be CHECK"`` (NaN fails every check).
+def _row(kind: FieldKind, unit: str, doc: str, **attrs: Any) -> dict[str, Any]:
+    """The metadata of a plan's dataclass field: its row of :data:`PLAN_FIELDS` but the name (the field's own)."""
+    return {_ROW: {"kind": kind, "unit": unit, "doc": doc, **attrs}}
 
-    Parameters
-    ----------
-    values : mapping
-        Field name -> value (in the field's unit); fields (or bounds) absent here are not checked.
-    fields : iterable of PlanField
-        Whose ``check`` to apply (default: the whole table).
 
-    Returns
-    -------
-    list of str
-        One text per failed check, in table order; empty if all pass.
-    """
-    out = []
-    for f in fields:
-        if not f.check or f.name not in values:
-            continue
-        op, _, bound = f.check.partition(" ")
-        try:
-            ref: Any = float(bound)
-        except ValueError:
-            if bound not in values:
-                continue
-            ref = values[bound]
-        if not _OPS[op](values[f.name], ref):
-            out.append(f"{f.name} must be {f.check}")
-    return out
+def _group(cls: type) -> dict[str, Any]:
+    """The metadata of a plan's dataclass field that holds a group: dataclass ``cls``, whose fields are the rows."""
+    return {_GROUP: cls}
 
 
 @dataclass(frozen=True)
 class Limits:
-    """Safety limits enforced by the driver / target (see :data:`PLAN_FIELDS`, group ``"limits"``).
+    """Safety limits enforced by the driver / target (in :data:`PLAN_FIELDS`: group ``"limits"``).
 
     Lower bounds are named ``*_min_*``, upper bounds ``*_max_*``.
     """
 
-    u_min_V: float
-    u_max_V: float
-    y_min_m: float
-    y_max_m: float
+    u_min_V: float = field(metadata=_row("scalar", "V", "lowest command", check="< u_max_V"))
+    u_max_V: float = field(metadata=_row("scalar", "V", "highest command"))
+    y_min_m: float = field(metadata=_row("scalar", "m", "stroke watchdog: lowest measured load position", check="< y_max_m"))
+    y_max_m: float = field(metadata=_row("scalar", "m", "stroke watchdog: highest measured load position"))
 
     def to_dict(self) -> dict[str, float]:
         """``{name: value}`` in declaration order [V, m]."""
@@ -274,68 +216,49 @@ class Limits:
         return None
 
 
-_GROUPS: dict[str, type] = {"limits": Limits}
-
-
 @dataclass(frozen=True, eq=False)
 class ExperimentPlan:
-    """One run, fully specified: the fields of :data:`PLAN_FIELDS` (units and meaning there).
+    """One run, fully specified: each field with its row of :data:`PLAN_FIELDS` (unit, meaning, check).
 
-    Attributes
-    ----------
-    protocol : str
-        ``"tracking"``, ``"disturbance"``, ``"identify-ku"``, ``"identify-eigen"``, ``"identify-gain"``.
-    controller_name : str
-        ``"fo"``, ``"hinf"`` or ``"none"`` (open loop).
-    controller : DiscreteController or None
-        What the target runs at ``Ts``; ``None`` for open-loop plans.
-    controller_x0 : ndarray
-        Initial controller state.
-    delay_factor : float
-        ``tau / tau_n`` [-].
-    tau_s : float
-        Input delay [s]; realised as ``delay_samples = round(tau / Ts)``.
-    r_m, u_ff_V, d_V : ndarray
-        Reference [m], feedforward in model volts [V], input disturbance [V], one value per sample.
-    u_bias_V, u_gain : float
-        Pre-compensation: command = ``u_bias + u_gain (u_c + u_ff)`` (+ jitter).
-    u_hold_V : float
-        Command assumed before the start (fills the delay line) [V].
-    x0 : tuple
-        Initial plant state ``[x1, x1', x3, x3']`` for a simulated rig [m, m/s, m, m/s].
-    eval_start_s, eval_stop_s : float
-        Evaluation window [s].
-    loop : dict
-        The model's prediction of the closed loop at this plan's delay (stable, margins); empty for open loop.
-    design_spec : dict
-        The controller's verdict on the specification of ``[design]`` (``ok``, ``violations``).
+    The fields are declared in the order of :meth:`describe`; the controller and the per-sample
+    signals, which only :meth:`to_json` adds, stand before the fields with defaults.  Construct
+    plans with keywords (:meth:`from_values` converts and fills in).
     """
 
-    protocol: str
-    controller_name: str
-    controller: DiscreteController | None
-    controller_x0: np.ndarray
-    delay_factor: float
-    tau_s: float
-    Ts_s: float
-    r_m: np.ndarray
-    u_ff_V: np.ndarray
-    d_V: np.ndarray
-    u_bias_V: float
-    u_gain: float
-    u_hold_V: float
-    jitter_amplitude_V: float
-    jitter_freq_rad_s: float
-    jitter_phase_rad: float
-    x0: tuple[float, float, float, float]
-    limits: Limits
-    eval_start_s: float
-    eval_stop_s: float
-    seed: int
-    repetition: int
-    info: dict[str, Any] = field(default_factory=dict)
-    loop: dict[str, Any] = field(default_factory=dict)
-    design_spec: dict[str, Any] = field(default_factory=dict)
+    protocol: str = field(metadata=_row(
+        "str", "-", '"tracking", "disturbance", "identify-ku", "identify-eigen" or "identify-gain"', wire=False))
+    controller_name: str = field(metadata=_row("str", "-", '"fo", "hinf" or "none" (open loop)', key="controller", wire=False))
+    delay_factor: float = field(metadata=_row("scalar", "-", "tau / tau_n", wire=False))
+    tau_s: float = field(metadata=_row("scalar", "s", "input delay; realised as delay_samples"))
+    Ts_s: float = field(metadata=_row("scalar", "s", "sample time", check="> 0"))
+    u_bias_V: float = field(metadata=_row("scalar", "V", "pre-compensation bias: command = u_bias + u_gain (u_c + u_ff) (+ jitter)"))
+    u_gain: float = field(metadata=_row("scalar", "-", "pre-compensation gain"))
+    u_hold_V: float = field(metadata=_row("scalar", "V", "command assumed before the start (fills the delay line)"))
+    jitter_amplitude_V: float = field(metadata=_row("scalar", "V", "square-wave jitter amplitude (0: off)", check=">= 0"))
+    jitter_freq_rad_s: float = field(metadata=_row("scalar", "rad/s", "jitter frequency", check=">= 0"))
+    jitter_phase_rad: float = field(metadata=_row("scalar", "rad", "jitter phase"))
+    x0: tuple[float, float, float, float] = field(metadata=_row(
+        "array", "m, m/s, m, m/s", "initial plant state [x1, x1', x3, x3'] of a simulated rig", size=4))
+    limits: Limits = field(metadata=_group(Limits))
+    eval_start_s: float = field(metadata=_row("scalar", "s", "start of the evaluation window", wire=False))
+    eval_stop_s: float = field(metadata=_row("scalar", "s", "end of the evaluation window", wire=False))
+    seed: int = field(metadata=_row("int", "-", "seed of the (simulated) sensor noise", dtype="<u8"))
+    repetition: int = field(metadata=_row("int", "-", "repetition of the experiment", dtype="<i8", wire=False))
+    controller_x0: np.ndarray = field(metadata=_row(
+        "array", "-", "initial controller state (empty without a controller)", size="nc", optional=True))
+    controller: DiscreteController | None = field(metadata=_row(
+        "controller", "-", "what the target runs at Ts, inputs [r, y]; None: open loop", key="controller_matrices"))
+    r_m: np.ndarray = field(metadata=_row("array", "m", "reference, one value per sample", size="N"))
+    u_ff_V: np.ndarray = field(metadata=_row("array", "V", "feedforward in model volts, one value per sample", size="N"))
+    d_V: np.ndarray = field(metadata=_row("array", "V", "input disturbance, one value per sample", size="N"))
+    info: dict[str, Any] = field(default_factory=dict, metadata=_row(
+        "mapping", "-", "what the protocol adds (JSON-ready)", wire=False, optional=True))
+    loop: dict[str, Any] = field(default_factory=dict, metadata=_row(
+        "mapping", "-", "the closed loop on the configured model at this plan's delay: stable, rhp_roots, "
+        "crossover_rad_s, phase_margin_deg, gain_margin (empty: open loop, or not predicted)", wire=False, optional=True))
+    design_spec: dict[str, Any] = field(default_factory=dict, metadata=_row(
+        "mapping", "-", "the controller's verdict on [design]'s specification: ok, violations "
+        "(empty: open loop, or not checked)", wire=False, optional=True))
 
     @property
     def predicted_unstable(self) -> bool:
@@ -466,3 +389,67 @@ class ExperimentPlan:
             (groups[f.group] if f.group else args)[f.name] = v
         args.update({g: _GROUPS[g](**kw) for g, kw in groups.items()})
         return cls(**args)
+
+
+DERIVED_FIELDS: dict[str, PlanField] = {
+    # properties of ExperimentPlan, each described (and sent) right after the field it is keyed by
+    "tau_s": PlanField("delay_samples", "int", "samples", "the delay realised to the sample, round(tau / Ts)", "<u4", derived=True),
+    "Ts_s": PlanField("n_samples", "int", "samples", "length of the plan (of r_m, u_ff_V, d_V)", "<u4", derived=True),
+}
+"""The rows of the plan's derived properties (:attr:`ExperimentPlan.delay_samples`, :attr:`~ExperimentPlan.n_samples`)."""
+
+
+def _rows(cls: type, group: str = "", derived: Mapping[str, PlanField] | None = None) -> Iterator[PlanField]:
+    """The rows that the fields of dataclass ``cls`` declare, in order: a group's members in its place, each
+    derived row after the field it follows."""
+    for f in dataclasses.fields(cls):
+        if _GROUP in f.metadata:
+            yield from _rows(f.metadata[_GROUP], group=f.name)
+            continue
+        if _ROW not in f.metadata:
+            raise TypeError(f"{cls.__name__}.{f.name} has no row: declare it with field(metadata=_row(...))")
+        yield PlanField(f.name, **f.metadata[_ROW], group=group)
+        if derived and f.name in derived:
+            yield derived[f.name]
+
+
+PLAN_FIELDS: tuple[PlanField, ...] = tuple(sorted(_rows(ExperimentPlan, derived=DERIVED_FIELDS), key=lambda f: not f.described))
+"""The plan's fields in the order of :meth:`~ExperimentPlan.describe`, then what only :meth:`~ExperimentPlan.to_json`
+adds (see :class:`PlanField`): derived from the declarations of :class:`ExperimentPlan`, :class:`Limits` and
+:data:`DERIVED_FIELDS`."""
+
+_GROUPS: dict[str, type] = {f.name: f.metadata[_GROUP] for f in dataclasses.fields(ExperimentPlan) if _GROUP in f.metadata}
+
+
+_OPS: dict[str, Callable[[Any, Any], bool]] = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge}
+
+
+def check_problems(values: Mapping[str, Any], fields: Iterable[PlanField] = PLAN_FIELDS) -> list[str]:
+    """The checks of ``fields`` that ``values`` fail, as ``"NAME must be CHECK"`` (NaN fails every check).
+
+    Parameters
+    ----------
+    values : mapping
+        Field name -> value (in the field's unit); fields (or bounds) absent here are not checked.
+    fields : iterable of PlanField
+        Whose ``check`` to apply (default: the whole table).
+
+    Returns
+    -------
+    list of str
+        One text per failed check, in table order; empty if all pass.
+    """
+    out = []
+    for f in fields:
+        if not f.check or f.name not in values:
+            continue
+        op, _, bound = f.check.partition(" ")
+        try:
+            ref: Any = float(bound)
+        except ValueError:
+            if bound not in values:
+                continue
+            ref = values[bound]
+        if not _OPS[op](values[f.name], ref):
+            out.append(f"{f.name} must be {f.check}")
+    return out
