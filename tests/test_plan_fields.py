@@ -173,6 +173,9 @@ def test_a_plan_field_missing_from_load_fails():
     # and a LOAD field whose plan field is gone has no description
     with pytest.raises(TypeError, match="seed"):
         P.load_layout(tuple(f for f in PLAN_FIELDS if f.name != "seed"))
+    # the controller's matrices are the protocol's own fields, not names for the table to resolve
+    with pytest.raises(TypeError, match=r"LOAD fields \['A'\] have no description"):
+        P.load_layout(layout=["A" if isinstance(it, P.WireItem) and it.name == "A" else it for it in P.LOAD_LAYOUT])
 
 
 def test_load_layout_is_the_documented_one():
@@ -181,6 +184,9 @@ def test_load_layout_is_the_documented_one():
     assert names == ["n_samples", "delay_samples", "nc", "flags", "seed", "Ts_s", "tau_s", "u_bias_V", "u_gain", "u_hold_V",
                      "jitter_amplitude_V", "jitter_freq_rad_s", "jitter_phase_rad", "u_min_V", "u_max_V", "y_min_m", "y_max_m",
                      "x0", "label", "A", "B", "C", "D", "xc0", "r_m", "u_ff_V", "d_V"]
+    # the message is made from the layout: its fields in wire order, nc set from xc0
+    assert [x.name for x in dataclasses.fields(P.Load)] == names
+    assert [x.name for x in dataclasses.fields(P.Load) if not x.init] == ["nc"]
     assert P._LOAD_FIXED.format == struct.Struct("<IIIIQ" + "d" * 16).format and P._LOAD_FIXED.size == 152
     for n, nc, label in ((1, 0, ""), (105_000, 7, "tracking/fo/1/1/1"), (3, 64, "ü")):
         assert P.Load.size(n, nc, label) == 152 + 2 + len(label.encode()) + 8 * (nc * nc + 4 * nc + 2 + 3 * n)

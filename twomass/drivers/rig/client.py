@@ -30,9 +30,8 @@ import numpy as np
 
 from ... import __version__
 from ...config import Config, LinkParams, load_config
-from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError, Terminated
-from ...experiments.plan import PLAN_FIELDS, ExperimentPlan
+from ...experiments.plan import ExperimentPlan
 from ...status import RunStatus
 from ..base import RunEnd, SampleBatch, check_batch
 from . import protocol as P
@@ -74,9 +73,7 @@ def parse_target(target: str) -> tuple[str, int]:
 
 
 def load_message(plan: ExperimentPlan) -> P.Load:
-    """The LOAD that uploads ``plan``: every plan field the protocol carries (see :data:`PLAN_FIELDS`).
-
-    Open loop is a controller of order 0 with ``D = 0``; the label is the plan's key.
+    """The LOAD that uploads ``plan`` (:meth:`~twomass.drivers.rig.protocol.Load.from_plan`), checked.
 
     Raises
     ------
@@ -85,19 +82,10 @@ def load_message(plan: ExperimentPlan) -> P.Load:
         a negative seed, an inconsistent controller, a delay over the protocol's limit,
         non-finite or inconsistent values).
     """
-    values: dict[str, Any] = {"label": plan.key}
-    for f in PLAN_FIELDS:
-        if not f.wire:
-            continue
-        v = f.value(plan)
-        names = P.load_names(f)
-        if f.kind == "controller":
-            values.update(zip(names, _matrices(v), strict=True))
-            continue
-        if f.kind == "int" and not 0 <= v < 2 ** np.iinfo(f.dtype).bits:
-            raise InputError(f"plan {plan.key}: the rig protocol carries {f.name} in [0, 2^{np.iinfo(f.dtype).bits}), got {v}")
-        values[names[0]] = np.asarray(v, dtype=f.dtype) if f.kind == "array" else v
-    msg = P.Load(**values)
+    try:
+        msg = P.Load.from_plan(plan)
+    except ValueError as exc:
+        raise InputError(f"plan {plan.key}: {exc}") from None
     if any(np.shape(getattr(msg, k)) != msg.shape_of(k) for k in P.LOAD_NAMES["controller"]):
         raise InputError(f"plan {plan.key}: controller matrices do not match its order {msg.order}")
     if msg.delay_samples > P.MAX_DELAY_SAMPLES:
@@ -106,13 +94,6 @@ def load_message(plan: ExperimentPlan) -> P.Load:
     if problems:
         raise InputError(f"plan {plan.key} cannot be uploaded: {'; '.join(problems)}")
     return msg
-
-
-def _matrices(c: DiscreteController | None) -> tuple[np.ndarray, ...]:
-    """``A, B, C, D`` of ``c`` as float arrays; open loop (``None``): order 0, ``D = 0``."""
-    if c is None:
-        return np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), np.zeros((1, 2))
-    return tuple(np.asarray(M, dtype=float) for M in (c.A, c.B, c.C, c.D))
 
 
 # --------------------------------------------------------------------------

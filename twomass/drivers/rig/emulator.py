@@ -40,7 +40,6 @@ import numpy as np
 
 from ... import __version__
 from ...config import Config, load_config
-from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError
 from ...experiments.plan import ExperimentPlan, Limits
 from ...processes import stop_process
@@ -169,12 +168,11 @@ def plan_from_load(msg: P.Load, cfg: Config) -> ExperimentPlan:
         problems.append("the plan's limits do not overlap the target's")
     if problems:
         raise P.ProtocolError("plan refused: " + "; ".join(problems), P.ErrorCode.BAD_PLAN)
-    has_ctrl = msg.order > 0 or bool(np.any(msg.D != 0.0))
-    ctrl = DiscreteController("uploaded", msg.Ts_s, msg.A, msg.B, msg.C, msg.D) if has_ctrl else None
+    ctrl = msg.controller("uploaded")
     values = msg.plan_values()
     values.update(lim.to_dict(), controller=ctrl, tau_s=msg.delay_samples * msg.Ts_s)
     # what LOAD does not carry (the host keeps its own values): this target's
-    values.update(protocol="uploaded", controller_name="uploaded" if has_ctrl else "none", delay_factor=1.0,
+    values.update(protocol="uploaded", controller_name="none" if ctrl is None else "uploaded", delay_factor=1.0,
                   eval_start_s=0.0, eval_stop_s=msg.duration_s, repetition=0, info={"label": msg.label})
     return ExperimentPlan.from_values(values)
 

@@ -30,17 +30,19 @@ import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, ClassVar, NamedTuple, Self
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, Self, TypeVar
 
 import numpy as np
 
+from ...design.controller import DiscreteController
 from ...errors import DriverError
-from ...experiments.plan import PLAN_FIELDS, PlanField, check_problems
+from ...experiments.plan import PLAN_FIELDS, ExperimentPlan, PlanField, check_problems
 
 __all__ = [
     "FLAG_REALTIME",
     "FLAG_SIMULATED",
     "HEADER_SIZE",
+    "LOAD_LAYOUT",
     "LOAD_NAMES",
     "MAGIC",
     "MAX_DELAY_SAMPLES",
@@ -366,8 +368,8 @@ class Hello:
 
 
 # --------------------------------------------------------------------------
-# LOAD: the plan on the wire.  Its fields are the plan's as listed by the plan table
-# (twomass.experiments.plan.PLAN_FIELDS: dtype, unit, checks); what the table cannot say is here.
+# LOAD: the plan on the wire.  Its fields are the plan's as the plan declares them
+# (twomass.experiments.plan.PLAN_FIELDS: dtype, unit, checks); the protocol adds their order and its own fields.
 
 LOAD_NAMES: dict[str, tuple[str, ...]] = {
     # plan field -> the LOAD fields that carry it, where these are not just its own name:
@@ -378,23 +380,6 @@ LOAD_NAMES: dict[str, tuple[str, ...]] = {
 
 Shape = tuple[int | str, ...]
 """An array's shape; ``"nc"`` stands for the controller order, ``"N"`` for the number of samples."""
-
-_LOAD_SPECS: dict[str, tuple[str, Shape]] = {
-    # (dtype, shape) of the LOAD fields the plan table does not describe (docs/protocol.md, "LOAD"):
-    "nc": ("<u4", ()),                # controller order (0: open loop), a field of its own on the wire
-    "flags": ("<u4", ()),             # reserved, 0
-    "label": ("str", ()),             # the plan's key, for logs
-    "A": ("<f8", ("nc", "nc")),       # the controller for inputs [r, y], row-major
-    "B": ("<f8", ("nc", 2)),
-    "C": ("<f8", (1, "nc")),
-    "D": ("<f8", (1, 2)),
-}
-_STRUCT_CODES = {"<u4": "I", "<u8": "Q", "<f8": "d"}
-
-
-def load_names(f: PlanField) -> tuple[str, ...]:
-    """The LOAD fields that carry plan field ``f`` (none if it stays on the host)."""
-    return LOAD_NAMES.get(f.name, (f.name,)) if f.wire else ()
 
 
 class WireItem(NamedTuple):
@@ -413,50 +398,112 @@ class WireItem(NamedTuple):
         return math.prod(self.dims(nc, n))
 
 
-@dataclass(frozen=True, eq=False, kw_only=True)
+LOAD_LAYOUT: tuple[str | WireItem, ...] = (
+    # docs/protocol.md, "LOAD", in wire order: a fixed part, the label, then the arrays.  A name is a LOAD
+    # field that carries a plan field (dtype and shape from the plan table), a WireItem one of the protocol's own.
+    "n_samples", "delay_samples",
+    WireItem("nc", "<u4", ()),            # controller order (0: open loop), = xc0.size
+    WireItem("flags", "<u4", ()),         # reserved, 0
+    "seed", "Ts_s", "tau_s", "u_bias_V", "u_gain", "u_hold_V", "jitter_amplitude_V", "jitter_freq_rad_s", "jitter_phase_rad",
+    "u_min_V", "u_max_V", "y_min_m", "y_max_m", "x0",
+    WireItem("label", "str", ()),         # the plan's key, for logs
+    WireItem("A", "<f8", ("nc", "nc")),   # the controller for inputs [r, y], row-major
+    WireItem("B", "<f8", ("nc", 2)),
+    WireItem("C", "<f8", (1, "nc")),
+    WireItem("D", "<f8", (1, 2)),
+    "xc0", "r_m", "u_ff_V", "d_V",
+)
+"""The layout of LOAD; :func:`load_layout` resolves it against the plan table."""
+
+_LOAD_DEFAULTS: dict[str, Any] = {"flags": 0, "label": ""}  # what a Load holds unless given
+_LOAD_SET = ("nc",)                                          # set from the others (nc = xc0.size), not given
+_STRUCT_CODES = {"<u4": "I", "<u8": "Q", "<f8": "d"}
+_PY_TYPES: dict[str, type] = {"<u4": int, "<u8": int, "<f8": float, "str": str}
+
+
+def load_names(f: PlanField) -> tuple[str, ...]:
+    """The LOAD fields that carry plan field ``f`` (none if it stays on the host)."""
+    return LOAD_NAMES.get(f.name, (f.name,)) if f.wire else ()
+
+
+def load_layout(fields: Sequence[PlanField] = PLAN_FIELDS, layout: Sequence[str | WireItem] = LOAD_LAYOUT) -> tuple[WireItem, ...]:
+    """The fields of :class:`Load` in wire order with their dtype and shape (from ``fields`` or ``layout``).
+
+    Raises
+    ------
+    TypeError
+        If ``fields`` and ``layout`` disagree: a plan field marked ``wire`` that LOAD
+        lacks (add it to :data:`LOAD_LAYOUT`, a protocol change, or mark it ``wire=False``), a LOAD field
+        nothing describes, or a layout that is not fixed part, label, arrays.
+    """
+    carried = {name: f for f in fields for name in load_names(f)}
+    declared = [it if isinstance(it, str) else it.name for it in layout]
+    missing = sorted(set(carried) - set(declared))
+    unknown = [it for it in layout if isinstance(it, str) and (it not in carried or carried[it].kind == "controller")]
+    if missing or unknown:
+        raise TypeError(f"LOAD and the plan table disagree: plan fields {missing} are not in LOAD, LOAD fields {unknown} have no description")
+    items = tuple(it if isinstance(it, WireItem) else
+                  WireItem(it, carried[it].dtype, (carried[it].size,) if carried[it].kind == "array" else ()) for it in layout)
+    strings = [i for i, it in enumerate(items) if it.dtype == "str"]
+    if len(strings) == 1:
+        head, tail = items[:strings[0]], items[strings[0] + 1:]
+        if (all(it.dtype in _STRUCT_CODES and all(isinstance(d, int) for d in it.shape) for it in head)
+                and all(it.dtype == "<f8" and it.shape for it in tail)):
+            return items
+    raise TypeError("LOAD must be fixed-size fields (u32, u64, f64), one string (the label), then f64 arrays; "
+                    f"got {[(it.name, it.dtype, it.shape) for it in items]}")
+
+
+_LOAD_ITEMS = load_layout()
+_LOAD_ITEM = {it.name: it for it in _LOAD_ITEMS}
+_LOAD_INIT = frozenset(_LOAD_ITEM) - set(_LOAD_SET)
+_LOAD_FIXED_ITEMS = _LOAD_ITEMS[:[it.dtype for it in _LOAD_ITEMS].index("str")]
+_LOAD_ARRAYS = _LOAD_ITEMS[len(_LOAD_FIXED_ITEMS) + 1:]
+_LOAD_FIXED = struct.Struct("<" + "".join(_STRUCT_CODES[it.dtype] * it.elements(0, 0) for it in _LOAD_FIXED_ITEMS))
+
+
+_T = TypeVar("_T")
+
+
+def _wire_fields(cls: type[_T]) -> type[_T]:
+    """``cls`` made a frozen, keyword-only dataclass whose fields are the layout's (:func:`load_layout`), in wire order."""
+    cls.__annotations__ = {it.name: np.ndarray if it.shape else _PY_TYPES[it.dtype] for it in _LOAD_ITEMS}
+    for name, default in _LOAD_DEFAULTS.items():
+        setattr(cls, name, default)
+    for name in _LOAD_SET:
+        setattr(cls, name, dataclasses.field(init=False))
+    return dataclass(frozen=True, eq=False, kw_only=True)(cls)
+
+
+def _matrices(c: DiscreteController | None) -> tuple[np.ndarray, ...]:
+    """``A, B, C, D`` of ``c`` as float arrays; open loop (``None``): order 0, ``D = 0``."""
+    if c is None:
+        return np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), np.zeros((1, 2))
+    return tuple(np.asarray(M, dtype=float) for M in (c.A, c.B, c.C, c.D))
+
+
+@_wire_fields
 class Load:
     """LOAD: everything a target needs to run one plan (see docs/protocol.md, "LOAD").
 
-    The fields are declared in wire order, and that declaration is the layout
-    (:func:`load_layout`): a fixed part, the label, then the arrays.  Those that
-    are plan fields (all but ``nc``, ``flags``, ``label`` and the controller
-    matrices ``A, B, C, D``) take their dtype, unit, meaning and checks from
-    :data:`~twomass.experiments.plan.PLAN_FIELDS`.  They are written out here,
-    not generated, so that type checkers know them and the byte order stays
-    the documented one whatever order the table has.
+    Its fields are those of :data:`LOAD_LAYOUT`, in wire order (a fixed part, the label,
+    then the arrays), and that is the layout of its payload.  Those that carry plan
+    fields (all but ``nc``, ``flags``, ``label`` and the controller matrices ``A, B, C, D``)
+    take their dtype, unit, meaning and checks from :data:`~twomass.experiments.plan.PLAN_FIELDS`;
+    to a type checker they are ``Any``.  Construct it with keywords (``nc`` is set from ``xc0``,
+    ``flags`` is 0 and ``label`` empty unless given), from a plan (:meth:`from_plan`) or
+    from zeros (:meth:`zeros`).
 
     Arrays are float64; the controller has inputs ``[r, y]`` and order ``nc``
     (``nc = 0`` and ``D = 0``: open loop, the command is the feedforward).
     """
 
     TYPE: ClassVar[MsgType] = MsgType.LOAD
-    n_samples: int
-    delay_samples: int
-    nc: int = dataclasses.field(init=False)   # = xc0.size, set from it
-    flags: int = 0
-    seed: int
-    Ts_s: float
-    tau_s: float
-    u_bias_V: float
-    u_gain: float
-    u_hold_V: float
-    jitter_amplitude_V: float
-    jitter_freq_rad_s: float
-    jitter_phase_rad: float
-    u_min_V: float
-    u_max_V: float
-    y_min_m: float
-    y_max_m: float
-    x0: np.ndarray          # (4,) [m, m/s, m, m/s]
-    label: str = ""
-    A: np.ndarray           # (nc, nc)
-    B: np.ndarray           # (nc, 2)
-    C: np.ndarray           # (1, nc)
-    D: np.ndarray           # (1, 2)
-    xc0: np.ndarray         # (nc,)
-    r_m: np.ndarray         # (N,)
-    u_ff_V: np.ndarray      # (N,)
-    d_V: np.ndarray         # (N,)
+
+    if TYPE_CHECKING:  # the fields are made by @_wire_fields
+        def __init__(self, **values: Any) -> None: ...
+
+        def __getattr__(self, name: str) -> Any: ...
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "nc", int(np.size(self.xc0)))
@@ -490,9 +537,40 @@ class Load:
                 base[it.name] = np.zeros(it.dims(order, n_samples)) if it.shape else zero
         return cls(**{**base, "n_samples": n_samples, **values})
 
+    @classmethod
+    def from_plan(cls, plan: ExperimentPlan) -> Load:
+        """The LOAD of ``plan``: every plan field the protocol carries (:func:`load_names`), the label its key.
+
+        Open loop (no controller) is a controller of order 0 with ``D = 0``.
+
+        Raises
+        ------
+        ValueError
+            An integer outside its wire range (e.g. a negative seed).
+        """
+        values: dict[str, Any] = {"label": plan.key}
+        for f in PLAN_FIELDS:
+            names = load_names(f)
+            if not names:
+                continue
+            v = f.value(plan)
+            if f.kind == "controller":
+                values.update(zip(names, _matrices(v), strict=True))
+                continue
+            if f.kind == "int" and not 0 <= v < 2 ** np.iinfo(f.dtype).bits:
+                raise ValueError(f"the rig protocol carries {f.name} in [0, 2^{np.iinfo(f.dtype).bits}), got {v}")
+            values[names[0]] = np.asarray(v, dtype=f.dtype) if f.kind == "array" else v
+        return cls(**values)
+
     def plan_values(self) -> dict[str, Any]:
-        """The plan fields this LOAD carries under a single LOAD field, by plan name (the controller is not among them)."""
+        """The plan fields this LOAD carries under a single LOAD field, by plan name (the controller: :meth:`controller`)."""
         return {f.name: getattr(self, names[0]) for f in PLAN_FIELDS if len(names := load_names(f)) == 1}
+
+    def controller(self, name: str = "uploaded") -> DiscreteController | None:
+        """The controller this LOAD carries, called ``name``; None for open loop (order 0 and ``D = 0``)."""
+        if self.order == 0 and not np.any(self.D != 0.0):
+            return None
+        return DiscreteController(name, self.Ts_s, self.A, self.B, self.C, self.D)
 
     def encode(self) -> bytes:
         fixed: list[Any] = []
@@ -538,47 +616,6 @@ class Load:
         if self.flags:
             out.append(f"unknown LOAD flags 0x{self.flags:08x}")
         return out + check_problems(self.plan_values())
-
-
-def load_layout(fields: Sequence[PlanField] = PLAN_FIELDS) -> tuple[WireItem, ...]:
-    """The fields of :class:`Load` in wire order with their dtype and shape (from ``fields`` or this module).
-
-    Raises
-    ------
-    TypeError
-        If ``fields`` and :class:`Load` disagree: a plan field marked ``wire`` that LOAD
-        lacks (add it to LOAD, a protocol change, or mark it ``wire=False``), a LOAD field
-        nothing describes, or a layout that is not fixed part, label, arrays.
-    """
-    specs: dict[str, tuple[str, Shape]] = dict(_LOAD_SPECS)
-    carried: set[str] = set()
-    for f in fields:
-        carried.update(load_names(f))
-        if f.wire and f.kind != "controller":
-            (name,) = load_names(f)
-            specs[name] = (f.dtype, (f.size,) if f.kind == "array" else ())
-    declared = [x.name for x in dataclasses.fields(Load)]
-    missing = sorted(carried - set(declared))
-    unknown = [n for n in declared if n not in specs]
-    if missing or unknown:
-        raise TypeError(f"LOAD and the plan table disagree: plan fields {missing} are not in LOAD, LOAD fields {unknown} have no description")
-    items = tuple(WireItem(n, *specs[n]) for n in declared)
-    strings = [i for i, it in enumerate(items) if it.dtype == "str"]
-    if len(strings) == 1:
-        head, tail = items[:strings[0]], items[strings[0] + 1:]
-        if (all(it.dtype in _STRUCT_CODES and all(isinstance(d, int) for d in it.shape) for it in head)
-                and all(it.dtype == "<f8" and it.shape for it in tail)):
-            return items
-    raise TypeError("LOAD must be fixed-size fields (u32, u64, f64), one string (the label), then f64 arrays; "
-                    f"got {[(it.name, it.dtype, it.shape) for it in items]}")
-
-
-_LOAD_ITEMS = load_layout()
-_LOAD_ITEM = {it.name: it for it in _LOAD_ITEMS}
-_LOAD_INIT = {f.name for f in dataclasses.fields(Load) if f.init}
-_LOAD_FIXED_ITEMS = _LOAD_ITEMS[:[it.dtype for it in _LOAD_ITEMS].index("str")]
-_LOAD_ARRAYS = _LOAD_ITEMS[len(_LOAD_FIXED_ITEMS) + 1:]
-_LOAD_FIXED = struct.Struct("<" + "".join(_STRUCT_CODES[it.dtype] * it.elements(0, 0) for it in _LOAD_FIXED_ITEMS))
 
 
 @dataclass(frozen=True)
