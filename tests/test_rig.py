@@ -31,6 +31,7 @@ from twomass.drivers.sim import SimDriver
 from twomass.engine import execute
 from twomass.errors import DriverError, InputError, RunAborted, Terminated
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
+from twomass.status import RunStatus
 
 from .conftest import ROOT, assert_one_line_error
 
@@ -255,6 +256,17 @@ def test_parse_target():
             parse_target(bad)
 
 
+
+def test_done_status_is_the_archive_status_on_the_wire():
+    ended = [RunStatus.COMPLETE, RunStatus.ABORTED, RunStatus.FAILED]
+    assert [int(P.DoneStatus.of(s)) for s in ended] == [0, 1, 2]
+    assert [P.DoneStatus.run_status(P.DoneStatus.of(s)) for s in ended] == ended
+    assert P.DoneStatus.run_status(7) is RunStatus.FAILED  # a code from a newer target
+    with pytest.raises(ValueError, match="running"):
+        P.DoneStatus.of(RunStatus.RUNNING)
+    done = P.Done.decode(P.Done(1, int(P.Cause.WATCHDOG), True, False, 5, 0, 1, 0.0, 0.0, 0.1).encode())
+    assert done.run_status is RunStatus.ABORTED and done.status == P.DoneStatus.ABORTED
+
 # --------------------------------------------------------------------------
 # (4) host silence: the target applies the safe output on its own and aborts
 
@@ -314,7 +326,7 @@ def test_host_silence_applies_the_safe_output_and_aborts(short_cfg, plan):
         done = next(m for m in got if isinstance(m, P.Done))
         assert _error_codes(got) == [P.ErrorCode.SILENCE]  # and then the target hangs up
         assert 0.3 <= dt < 1.0
-        assert done.status == P.RunStatus.ABORTED and done.cause == P.Cause.HOST_SILENCE
+        assert done.status == P.DoneStatus.ABORTED and done.cause == P.Cause.HOST_SILENCE
         assert done.safe_output and done.output_V == 1.5
         n = sum(len(m) for m in got if isinstance(m, P.Samples))
         assert 0 < n == done.n_samples < plan.n_samples

@@ -60,6 +60,7 @@ from .record import (
     sample_schema,
     status_message,
 )
+from .status import RunStatus
 
 if TYPE_CHECKING:
     from .config import Config
@@ -282,7 +283,7 @@ class LiveServer:
         self._Ts_s = float(meta.get("Ts_s", float("nan")))
         self._run_t = self._token_t = self._status_t = time.monotonic()
         self._tokens = self.preview_hz * PREVIEW_BURST_S if np.isfinite(self.preview_hz) else np.inf
-        self._status("running", "", 0, self._start_ns)
+        self._status(RunStatus.RUNNING, "", 0, self._start_ns)
 
     def samples(self, k: np.ndarray, cols: Mapping[str, np.ndarray], log_ns: np.ndarray) -> None:
         """Samples ``k`` on ``/samples``, each logged at its ``log_ns`` [ns, UTC] (every n-th when faster than the cap)."""
@@ -324,7 +325,7 @@ class LiveServer:
             self.sent += len(times)
         if n and now - self._status_t >= STATUS_PERIOD_S:
             self._status_t = now
-            self._status("running", "", int(k[-1]) + 1, int(log_ns[-1]))
+            self._status(RunStatus.RUNNING, "", int(k[-1]) + 1, int(log_ns[-1]))
 
     def run_finished(self, status: str, reason: str, samples: int) -> None:
         """The run ended: its status on ``/run``, logged one period after its last sample."""

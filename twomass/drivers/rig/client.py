@@ -426,14 +426,14 @@ class RigDriver:
             return None  # the target ran on past a bad sample
         if done is None:  # the DONE follows the bad sample at once
             done = link.wait_done(min(_ABORT_GRACE_S, self.lp.reply_timeout_s))
-        if done is not None and done.status != int(P.RunStatus.COMPLETE) and done.n_samples == st.k:
+        if done is not None and done.run_status != RunStatus.COMPLETE and done.n_samples == st.k:
             return done
         return None
 
     def _finish(self, done: P.Done, st: _Stream) -> None:
         if done.n_samples != st.k:
             self._fail(f"target {self.target} reports {done.n_samples} samples in DONE, the host received {st.k}", st)
-        status = RunStatus(done.status_name)
+        status = done.run_status
         reason = "" if status == RunStatus.COMPLETE else (done.reason or done.cause_name)
         self._end = RunEnd(status=status, reason=reason, n_samples=st.k, info=self._end_info(done, st))
 
@@ -486,7 +486,7 @@ class RigDriver:
             link.send(P.Stop("stopped by the host"))
             done = link.wait_done(self.lp.reply_timeout_s)
             if done is not None and self._plan is not None:
-                self._end = RunEnd(status=RunStatus(done.status_name), reason=done.reason, n_samples=done.n_samples,
+                self._end = RunEnd(status=done.run_status, reason=done.reason, n_samples=done.n_samples,
                                    info={"cause": done.cause_name, "output_V": done.output_V, "safe_output": done.safe_output})
         except DriverError:
             pass
@@ -593,7 +593,7 @@ def measure_stream(cfg: Config | None = None, target: str | None = None, realtim
         out = {
             "target": where, "realtime": bool(info.get("realtime")), "n_samples": n, "plan_s": plan.duration_s,
             "load_s": t1 - t0, "run_s": t2 - t1, "total_s": t2 - t0, "samples_per_s": n / (t2 - t1),
-            "speedup": plan.duration_s / (t2 - t1), "status": end.status if end else "failed",
+            "speedup": plan.duration_s / (t2 - t1), "status": end.status if end else RunStatus.FAILED,
             "deadline_misses": info.get("deadline_misses"), "max_lateness_s": info.get("max_lateness_s"),
             "blocks": info.get("blocks"), "host_busy_fraction": info.get("host_busy_fraction"),
             "host_max_gap_s": info.get("host_max_gap_s"),

@@ -117,7 +117,7 @@ class RunRecord:
     label: str
     n_plan: int
     n_samples: int = 0
-    status: str = RunStatus.RUNNING
+    status: RunStatus = RunStatus.RUNNING
     cause: str = ""
     reason: str = ""
     realtime: bool = False
@@ -610,7 +610,7 @@ class _Session:
         # outside a run: drop the plan, make safe, confirm
         self.plan, self.state = None, "idle"
         self.emu.output_V = self.emu.safe_output_V
-        self.send(P.Done(int(P.RunStatus.ABORTED), int(cause), True, self.emu.realtime, 0, 0, 0,
+        self.send(P.Done(int(P.DoneStatus.ABORTED), int(cause), True, self.emu.realtime, 0, 0, 0,
                          self.emu.output_V, 0.0, 0.0, reason))
 
     def on_host_error(self, msg: P.Error) -> None:
@@ -729,7 +729,7 @@ class _Session:
         raw[P.HEADER_SIZE + 8] ^= 0xFF  # first byte of r[k0]: the CRC no longer matches
         return bytes(raw)
 
-    def finish_run(self, status: str | None = None) -> None:
+    def finish_run(self, status: RunStatus | None = None) -> None:
         """End the run: safe output, record, DONE (if the link is up); back to idle."""
         run = self.run
         if run is None:
@@ -743,8 +743,7 @@ class _Session:
         rec.status, rec.cause, rec.reason = st, cause.name.lower(), reason
         rec.elapsed_s = time.monotonic() - run.t0
         rec.output_V, rec.safe_output = emu.output_V, True
-        codes: dict[str, P.RunStatus] = {RunStatus.COMPLETE: P.RunStatus.COMPLETE, RunStatus.ABORTED: P.RunStatus.ABORTED}
-        code = codes.get(st, P.RunStatus.FAILED)
+        code = P.DoneStatus.of(st)
         if not run.link_dead and self.open:
             rec.done_sent = self.send(P.Done(int(code), int(cause), True, rec.realtime, rec.n_samples, rec.deadline_misses,
                                              rec.n_blocks, rec.output_V, rec.max_lateness_s, rec.elapsed_s, reason))

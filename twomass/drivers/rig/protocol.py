@@ -37,6 +37,7 @@ import numpy as np
 from ...design.controller import DiscreteController
 from ...errors import DriverError
 from ...experiments.plan import PLAN_FIELDS, ExperimentPlan, PlanField, check_problems
+from ...status import RunStatus
 
 __all__ = [
     "FLAG_REALTIME",
@@ -55,6 +56,7 @@ __all__ = [
     "Abort",
     "Cause",
     "Done",
+    "DoneStatus",
     "Error",
     "ErrorCode",
     "Frame",
@@ -66,7 +68,6 @@ __all__ = [
     "MsgType",
     "ProtocolError",
     "Ready",
-    "RunStatus",
     "Samples",
     "Start",
     "Stop",
@@ -124,12 +125,38 @@ class ErrorCode(IntEnum):
     BAD_MESSAGE = 10   # payload does not match the layout of its type
 
 
-class RunStatus(IntEnum):
-    """Final status carried by DONE."""
+class DoneStatus(IntEnum):
+    """Final status carried by DONE: how the run ended, in the archive's words :class:`~twomass.status.RunStatus`.
+
+    :meth:`of` and :meth:`run_status` are the one translation between the two.
+    """
 
     COMPLETE = 0
     ABORTED = 1
     FAILED = 2
+
+    @classmethod
+    def of(cls, status: RunStatus) -> DoneStatus:
+        """The code DONE carries for a run that ended with ``status``.
+
+        Raises ``ValueError`` for ``RUNNING``: a run in progress sends no DONE.
+        """
+        try:
+            return _DONE_STATUS[RunStatus(status)]
+        except KeyError:
+            raise ValueError(f"a run that is {status} has no DONE status") from None
+
+    @classmethod
+    def run_status(cls, code: int) -> RunStatus:
+        """The archive's status for DONE's ``code``; a code this side does not know is ``FAILED``."""
+        return next((s for s, c in _DONE_STATUS.items() if c == code), RunStatus.FAILED)
+
+
+_DONE_STATUS: dict[RunStatus, DoneStatus] = {
+    RunStatus.COMPLETE: DoneStatus.COMPLETE,
+    RunStatus.ABORTED: DoneStatus.ABORTED,
+    RunStatus.FAILED: DoneStatus.FAILED,
+}
 
 
 class Cause(IntEnum):
@@ -733,7 +760,7 @@ _DONE_FIXED = struct.Struct("<BBBBIIIddd")
 
 @dataclass(frozen=True)
 class Done:
-    """DONE: how the run ended, the output now applied and the real-time statistics."""
+    """DONE: how the run ended (``status``: a :class:`DoneStatus`), the output now applied and the real-time statistics."""
 
     TYPE: ClassVar[MsgType] = MsgType.DONE
     status: int
@@ -762,11 +789,9 @@ class Done:
         return cls(status, cause, bool(safe), bool(realtime), n, misses, blocks, output, lateness, elapsed, reason)
 
     @property
-    def status_name(self) -> str:
-        try:
-            return RunStatus(self.status).name.lower()
-        except ValueError:
-            return "failed"
+    def run_status(self) -> RunStatus:
+        """:attr:`status` in the archive's words (:meth:`DoneStatus.run_status`)."""
+        return DoneStatus.run_status(self.status)
 
     @property
     def cause_name(self) -> str:
