@@ -345,7 +345,7 @@ def test_the_realtime_twin_hands_out_no_sample_before_its_time(cfg):
 
 
 def test_the_overhead_benchmark_measures_with_a_subscribed_client(cfg):
-    from twomass.live import measure_overhead
+    from twomass.bench.live import measure_overhead
 
     res = measure_overhead(cfg, repeat=1)
     assert set(res) == {"live_overhead", "live_run_s", "live_plain_run_s", "live_messages", "live_busy_s"}

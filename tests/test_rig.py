@@ -23,10 +23,11 @@ import numpy as np
 import pytest
 
 from twomass.archive import open_archive
+from twomass.bench.link import measure_stream
 from twomass.config import load_config
 from twomass.drivers.rig import RigDriver, start_emulator
 from twomass.drivers.rig import protocol as P
-from twomass.drivers.rig.client import load_message, measure_stream, parse_target, ping
+from twomass.drivers.rig.client import load_message, parse_target, ping
 from twomass.drivers.sim import SimDriver
 from twomass.engine import execute
 from twomass.errors import DriverError, InputError, RunAborted, Terminated

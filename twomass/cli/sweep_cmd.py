@@ -28,7 +28,7 @@ def _print(res: dict[str, Any]) -> None:
 
 def _bench(points: int, as_json: bool) -> None:
     """Run the sweep benchmark; its numbers on stdout, its progress on stderr."""
-    from ..sweep.bench import LABELS, sweep_bench
+    from ..bench.sweep import LABELS, sweep_bench
 
     def note(message: str) -> None:
         say(f"bench: {message} ...", err=True)

@@ -1,11 +1,11 @@
 """Driver ``rig``: a real-time target over protocol v1 (docs/protocol.md), and its emulator.
 
 * :mod:`.protocol` -- frames and messages (shared by both sides);
-* :mod:`.client` -- the host: :class:`RigDriver`, :func:`ping`, :func:`measure_stream`;
+* :mod:`.client` -- the host: :class:`RigDriver`, :func:`ping` (timing runs over the link: :mod:`twomass.bench.link`);
 * :mod:`.emulator` -- the target on the simulated rig: :class:`Emulator`, :func:`start_emulator`.
 """
 
-from .client import RigDriver, measure_stream, parse_target, ping
+from .client import RigDriver, parse_target, ping
 from .emulator import (
            DEFAULT_PORT,
            Emulator,
@@ -22,7 +22,6 @@ __all__ = [
            "EmulatorHandle",
            "ProtocolError",
            "RigDriver",
-           "measure_stream",
            "parse_fault",
            "parse_target",
            "ping",

@@ -7,7 +7,7 @@ corrupt frame, Ctrl-C or SIGTERM ends the run with ABORT (where the link still w
 and a :class:`~twomass.errors.DriverError` that the engine archives as
 ``aborted``.  ``x1`` is not measured on a rig: the batches carry NaN.
 
-:func:`ping` checks a target; :func:`measure_stream` times a run over the link.
+:func:`ping` checks a target (``twomass bench`` times runs over the link: :mod:`twomass.bench.link`).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from ...status import RunStatus
 from ..base import RunEnd, SampleBatch, check_batch
 from . import protocol as P
 
-__all__ = ["RigDriver", "load_message", "measure_stream", "parse_target", "ping"]
+__all__ = ["RigDriver", "load_message", "parse_target", "ping"]
 
 _RECV_BYTES = 1 << 20
 _ABORT_GRACE_S = 1.0
@@ -500,7 +500,7 @@ class RigDriver:
 
 
 # --------------------------------------------------------------------------
-# checks and measurements
+# checks
 
 
 def ping(target: str, cfg: Config | None = None, count: int = 3) -> dict[str, Any]:
@@ -545,60 +545,3 @@ def ping(target: str, cfg: Config | None = None, count: int = 3) -> dict[str, An
         "Ts_s": hello.Ts_s, "max_payload_bytes": hello.max_payload, "info": info, "connect_s": t_hello,
         "rtt_s": rtts, "rtt_min_s": min(rtts), "rtt_median_s": statistics.median(rtts), "rtt_max_s": max(rtts),
     }
-
-
-def measure_stream(cfg: Config | None = None, target: str | None = None, realtime: bool = False,
-                   horizon_s: float = 20.0, controller: str = "fo") -> dict[str, Any]:
-    """Time one tracking run over the link (an emulator in this process unless ``target`` is given).
-
-    Parameters
-    ----------
-    cfg : Config, optional
-        Host configuration (and the emulator's, when one is started here).
-    target : str, optional
-        ``HOST:PORT`` of a running target; default: a background emulator on 127.0.0.1.
-    realtime : bool
-        Pace the background emulator at Ts (ignored with ``target``).
-    horizon_s : float
-        Tracking horizon [s] (the run lasts ``start_s + horizon_s``).
-    controller : str
-        ``"fo"`` or ``"hinf"``.
-
-    Returns
-    -------
-    dict
-        ``n_samples``, ``plan_s`` (plan duration), ``load_s`` (connect + upload), ``run_s`` (START to DONE),
-        ``samples_per_s``, ``speedup`` (plan duration / run time), the target's ``deadline_misses``,
-        ``max_lateness_s`` and ``blocks``, the host's ``host_busy_fraction`` and ``host_max_gap_s``.
-    """
-    from ...design import build_controller
-    from ...experiments import tracking_plan
-    from .emulator import start_emulator
-
-    base = cfg or load_config()
-    tp = dataclasses.replace(base.protocol.tracking, horizon_s=float(horizon_s))
-    run_cfg = dataclasses.replace(base, protocol=dataclasses.replace(base.protocol, tracking=tp))
-    plan = tracking_plan(run_cfg, build_controller(run_cfg, controller), 1.0, 1, 1)
-    handle = None if target else start_emulator(run_cfg, realtime=realtime)
-    where = target or handle.target  # type: ignore[union-attr]
-    try:
-        drv = RigDriver(run_cfg, where)
-        t0 = time.monotonic()
-        drv.load(plan)
-        t1 = time.monotonic()
-        n = sum(len(b) for b in drv.run())
-        t2 = time.monotonic()
-        end = drv.end
-        info = end.info if end else {}
-        out = {
-            "target": where, "realtime": bool(info.get("realtime")), "n_samples": n, "plan_s": plan.duration_s,
-            "load_s": t1 - t0, "run_s": t2 - t1, "total_s": t2 - t0, "samples_per_s": n / (t2 - t1),
-            "speedup": plan.duration_s / (t2 - t1), "status": end.status if end else RunStatus.FAILED,
-            "deadline_misses": info.get("deadline_misses"), "max_lateness_s": info.get("max_lateness_s"),
-            "blocks": info.get("blocks"), "host_busy_fraction": info.get("host_busy_fraction"),
-            "host_max_gap_s": info.get("host_max_gap_s"),
-        }
-        return out
-    finally:
-        if handle is not None:
-            handle.stop()

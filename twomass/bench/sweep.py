@@ -24,7 +24,7 @@ from typing import Any, Self
 import numpy as np
 
 from ..config import Config
-from .spec import SweepSpec, parse_spec
+from ..sweep.spec import SweepSpec, parse_spec
 
 __all__ = ["LABELS", "bench_spec", "sweep_bench"]
 
@@ -133,7 +133,7 @@ def _per_run(cfg: Config, ctrls: dict[str, Any]) -> dict[str, float]:
 
 
 def _sweep(cfg: Config, ctrls: dict[str, Any], root: Path, name: str, points: int, workers: int) -> dict[str, Any]:
-    from .run import run_sweep
+    from ..sweep.run import run_sweep
 
     spec = bench_spec(name, points)
     t0 = time.perf_counter()
@@ -150,7 +150,7 @@ def _sweep(cfg: Config, ctrls: dict[str, Any], root: Path, name: str, points: in
 
 def sweep_bench(cfg: Config, points: int = 10_000, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the benchmark; returns the numbers of :data:`LABELS` (and a few more)."""
-    from .execute import design_controllers
+    from ..sweep.execute import design_controllers
 
     say = progress or (lambda _m: None)
     out: dict[str, Any] = {}
