@@ -84,7 +84,7 @@ def load_message(plan: ExperimentPlan) -> P.Load:
     """
     try:
         msg = P.Load.from_plan(plan)
-    except ValueError as exc:
+    except P.ProtocolError as exc:
         raise InputError(f"plan {plan.key}: {exc}") from None
     if any(np.shape(getattr(msg, k)) != msg.shape_of(k) for k in P.LOAD_NAMES["controller"]):
         raise InputError(f"plan {plan.key}: controller matrices do not match its order {msg.order}")

@@ -572,8 +572,8 @@ class Load:
 
         Raises
         ------
-        ValueError
-            An integer outside its wire range (e.g. a negative seed).
+        ProtocolError
+            (code BAD_PLAN) an integer outside its wire range (e.g. a negative seed).
         """
         values: dict[str, Any] = {"label": plan.key}
         for f in PLAN_FIELDS:
@@ -585,7 +585,7 @@ class Load:
                 values.update(zip(names, _matrices(v), strict=True))
                 continue
             if f.kind == "int" and not 0 <= v < 2 ** np.iinfo(f.dtype).bits:
-                raise ValueError(f"the rig protocol carries {f.name} in [0, 2^{np.iinfo(f.dtype).bits}), got {v}")
+                raise ProtocolError(f"the rig protocol carries {f.name} in [0, 2^{np.iinfo(f.dtype).bits}), got {v}", ErrorCode.BAD_PLAN)
             values[names[0]] = np.asarray(v, dtype=f.dtype) if f.kind == "array" else v
         return cls(**values)
 
