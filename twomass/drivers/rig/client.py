@@ -7,7 +7,7 @@ corrupt frame, Ctrl-C or SIGTERM ends the run with ABORT (where the link still w
 and a :class:`~twomass.errors.DriverError` that the engine archives as
 ``aborted``.  ``x1`` is not measured on a rig: the batches carry NaN.
 
-:func:`ping` checks a target; :func:`measure_stream` times a run over the link.
+:func:`ping` checks a target (``twomass bench`` times runs over the link: :mod:`twomass.bench.link`).
 """
 
 from __future__ import annotations
@@ -30,15 +30,14 @@ import numpy as np
 
 from ... import __version__
 from ...config import Config, LinkParams, load_config
-from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError, Terminated
-from ...experiments.plan import PLAN_FIELDS, ExperimentPlan
+from ...experiments.plan import ExperimentPlan
 from ...processes import terminated
 from ...status import RunStatus
 from ..base import RunEnd, SampleBatch, check_batch
 from . import protocol as P
 
-__all__ = ["RigDriver", "load_message", "measure_stream", "parse_target", "ping"]
+__all__ = ["RigDriver", "load_message", "parse_target", "ping"]
 
 _RECV_BYTES = 1 << 20
 _ABORT_GRACE_S = 1.0
@@ -75,9 +74,7 @@ def parse_target(target: str) -> tuple[str, int]:
 
 
 def load_message(plan: ExperimentPlan) -> P.Load:
-    """The LOAD that uploads ``plan``: every plan field the protocol carries (see :data:`PLAN_FIELDS`).
-
-    Open loop is a controller of order 0 with ``D = 0``; the label is the plan's key.
+    """The LOAD that uploads ``plan`` (:meth:`~twomass.drivers.rig.protocol.Load.from_plan`), checked.
 
     Raises
     ------
@@ -86,19 +83,10 @@ def load_message(plan: ExperimentPlan) -> P.Load:
         a negative seed, an inconsistent controller, a delay over the protocol's limit,
         non-finite or inconsistent values).
     """
-    values: dict[str, Any] = {"label": plan.key}
-    for f in PLAN_FIELDS:
-        if not f.wire:
-            continue
-        v = f.value(plan)
-        names = P.load_names(f)
-        if f.kind == "controller":
-            values.update(zip(names, _matrices(v), strict=True))
-            continue
-        if f.kind == "int" and not 0 <= v < 2 ** np.iinfo(f.dtype).bits:
-            raise InputError(f"plan {plan.key}: the rig protocol carries {f.name} in [0, 2^{np.iinfo(f.dtype).bits}), got {v}")
-        values[names[0]] = np.asarray(v, dtype=f.dtype) if f.kind == "array" else v
-    msg = P.Load(**values)
+    try:
+        msg = P.Load.from_plan(plan)
+    except P.ProtocolError as exc:
+        raise InputError(f"plan {plan.key}: {exc}") from None
     if any(np.shape(getattr(msg, k)) != msg.shape_of(k) for k in P.LOAD_NAMES["controller"]):
         raise InputError(f"plan {plan.key}: controller matrices do not match its order {msg.order}")
     if msg.delay_samples > P.MAX_DELAY_SAMPLES:
@@ -107,13 +95,6 @@ def load_message(plan: ExperimentPlan) -> P.Load:
     if problems:
         raise InputError(f"plan {plan.key} cannot be uploaded: {'; '.join(problems)}")
     return msg
-
-
-def _matrices(c: DiscreteController | None) -> tuple[np.ndarray, ...]:
-    """``A, B, C, D`` of ``c`` as float arrays; open loop (``None``): order 0, ``D = 0``."""
-    if c is None:
-        return np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), np.zeros((1, 2))
-    return tuple(np.asarray(M, dtype=float) for M in (c.A, c.B, c.C, c.D))
 
 
 # --------------------------------------------------------------------------
@@ -446,14 +427,14 @@ class RigDriver:
             return None  # the target ran on past a bad sample
         if done is None:  # the DONE follows the bad sample at once
             done = link.wait_done(min(_ABORT_GRACE_S, self.lp.reply_timeout_s))
-        if done is not None and done.status != int(P.RunStatus.COMPLETE) and done.n_samples == st.k:
+        if done is not None and done.run_status != RunStatus.COMPLETE and done.n_samples == st.k:
             return done
         return None
 
     def _finish(self, done: P.Done, st: _Stream) -> None:
         if done.n_samples != st.k:
             self._fail(f"target {self.target} reports {done.n_samples} samples in DONE, the host received {st.k}", st)
-        status = RunStatus(done.status_name)
+        status = done.run_status
         reason = "" if status == RunStatus.COMPLETE else (done.reason or done.cause_name)
         self._end = RunEnd(status=status, reason=reason, n_samples=st.k, info=self._end_info(done, st))
 
@@ -506,7 +487,7 @@ class RigDriver:
             link.send(P.Stop("stopped by the host"))
             done = link.wait_done(self.lp.reply_timeout_s)
             if done is not None and self._plan is not None:
-                self._end = RunEnd(status=RunStatus(done.status_name), reason=done.reason, n_samples=done.n_samples,
+                self._end = RunEnd(status=done.run_status, reason=done.reason, n_samples=done.n_samples,
                                    info={"cause": done.cause_name, "output_V": done.output_V, "safe_output": done.safe_output})
         except DriverError:
             pass
@@ -520,7 +501,7 @@ class RigDriver:
 
 
 # --------------------------------------------------------------------------
-# checks and measurements
+# checks
 
 
 def ping(target: str, cfg: Config | None = None, count: int = 3) -> dict[str, Any]:
@@ -565,60 +546,3 @@ def ping(target: str, cfg: Config | None = None, count: int = 3) -> dict[str, An
         "Ts_s": hello.Ts_s, "max_payload_bytes": hello.max_payload, "info": info, "connect_s": t_hello,
         "rtt_s": rtts, "rtt_min_s": min(rtts), "rtt_median_s": statistics.median(rtts), "rtt_max_s": max(rtts),
     }
-
-
-def measure_stream(cfg: Config | None = None, target: str | None = None, realtime: bool = False,
-                   horizon_s: float = 20.0, controller: str = "fo") -> dict[str, Any]:
-    """Time one tracking run over the link (an emulator in this process unless ``target`` is given).
-
-    Parameters
-    ----------
-    cfg : Config, optional
-        Host configuration (and the emulator's, when one is started here).
-    target : str, optional
-        ``HOST:PORT`` of a running target; default: a background emulator on 127.0.0.1.
-    realtime : bool
-        Pace the background emulator at Ts (ignored with ``target``).
-    horizon_s : float
-        Tracking horizon [s] (the run lasts ``start_s + horizon_s``).
-    controller : str
-        ``"fo"`` or ``"hinf"``.
-
-    Returns
-    -------
-    dict
-        ``n_samples``, ``plan_s`` (plan duration), ``load_s`` (connect + upload), ``run_s`` (START to DONE),
-        ``samples_per_s``, ``speedup`` (plan duration / run time), the target's ``deadline_misses``,
-        ``max_lateness_s`` and ``blocks``, the host's ``host_busy_fraction`` and ``host_max_gap_s``.
-    """
-    from ...design import build_controller
-    from ...experiments import tracking_plan
-    from .emulator import start_emulator
-
-    base = cfg or load_config()
-    tp = dataclasses.replace(base.protocol.tracking, horizon_s=float(horizon_s))
-    run_cfg = dataclasses.replace(base, protocol=dataclasses.replace(base.protocol, tracking=tp))
-    plan = tracking_plan(run_cfg, build_controller(run_cfg, controller), 1.0, 1, 1)
-    handle = None if target else start_emulator(run_cfg, realtime=realtime)
-    where = target or handle.target  # type: ignore[union-attr]
-    try:
-        drv = RigDriver(run_cfg, where)
-        t0 = time.monotonic()
-        drv.load(plan)
-        t1 = time.monotonic()
-        n = sum(len(b) for b in drv.run())
-        t2 = time.monotonic()
-        end = drv.end
-        info = end.info if end else {}
-        out = {
-            "target": where, "realtime": bool(info.get("realtime")), "n_samples": n, "plan_s": plan.duration_s,
-            "load_s": t1 - t0, "run_s": t2 - t1, "total_s": t2 - t0, "samples_per_s": n / (t2 - t1),
-            "speedup": plan.duration_s / (t2 - t1), "status": end.status if end else "failed",
-            "deadline_misses": info.get("deadline_misses"), "max_lateness_s": info.get("max_lateness_s"),
-            "blocks": info.get("blocks"), "host_busy_fraction": info.get("host_busy_fraction"),
-            "host_max_gap_s": info.get("host_max_gap_s"),
-        }
-        return out
-    finally:
-        if handle is not None:
-            handle.stop()

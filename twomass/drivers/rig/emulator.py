@@ -40,7 +40,6 @@ import numpy as np
 
 from ... import __version__
 from ...config import Config, load_config
-from ...design.controller import DiscreteController
 from ...errors import DriverError, InputError
 from ...experiments.plan import ExperimentPlan, Limits
 from ...processes import stop_process
@@ -118,7 +117,7 @@ class RunRecord:
     label: str
     n_plan: int
     n_samples: int = 0
-    status: str = RunStatus.RUNNING
+    status: RunStatus = RunStatus.RUNNING
     cause: str = ""
     reason: str = ""
     realtime: bool = False
@@ -169,12 +168,11 @@ def plan_from_load(msg: P.Load, cfg: Config) -> ExperimentPlan:
         problems.append("the plan's limits do not overlap the target's")
     if problems:
         raise P.ProtocolError("plan refused: " + "; ".join(problems), P.ErrorCode.BAD_PLAN)
-    has_ctrl = msg.order > 0 or bool(np.any(msg.D != 0.0))
-    ctrl = DiscreteController("uploaded", msg.Ts_s, msg.A, msg.B, msg.C, msg.D) if has_ctrl else None
+    ctrl = msg.controller("uploaded")
     values = msg.plan_values()
     values.update(lim.to_dict(), controller=ctrl, tau_s=msg.delay_samples * msg.Ts_s)
     # what LOAD does not carry (the host keeps its own values): this target's
-    values.update(protocol="uploaded", controller_name="uploaded" if has_ctrl else "none", delay_factor=1.0,
+    values.update(protocol="uploaded", controller_name="none" if ctrl is None else "uploaded", delay_factor=1.0,
                   eval_start_s=0.0, eval_stop_s=msg.duration_s, repetition=0, info={"label": msg.label})
     return ExperimentPlan.from_values(values)
 
@@ -612,7 +610,7 @@ class _Session:
         # outside a run: drop the plan, make safe, confirm
         self.plan, self.state = None, "idle"
         self.emu.output_V = self.emu.safe_output_V
-        self.send(P.Done(int(P.RunStatus.ABORTED), int(cause), True, self.emu.realtime, 0, 0, 0,
+        self.send(P.Done(int(P.DoneStatus.ABORTED), int(cause), True, self.emu.realtime, 0, 0, 0,
                          self.emu.output_V, 0.0, 0.0, reason))
 
     def on_host_error(self, msg: P.Error) -> None:
@@ -731,7 +729,7 @@ class _Session:
         raw[P.HEADER_SIZE + 8] ^= 0xFF  # first byte of r[k0]: the CRC no longer matches
         return bytes(raw)
 
-    def finish_run(self, status: str | None = None) -> None:
+    def finish_run(self, status: RunStatus | None = None) -> None:
         """End the run: safe output, record, DONE (if the link is up); back to idle."""
         run = self.run
         if run is None:
@@ -745,8 +743,7 @@ class _Session:
         rec.status, rec.cause, rec.reason = st, cause.name.lower(), reason
         rec.elapsed_s = time.monotonic() - run.t0
         rec.output_V, rec.safe_output = emu.output_V, True
-        codes: dict[str, P.RunStatus] = {RunStatus.COMPLETE: P.RunStatus.COMPLETE, RunStatus.ABORTED: P.RunStatus.ABORTED}
-        code = codes.get(st, P.RunStatus.FAILED)
+        code = P.DoneStatus.of(st)
         if not run.link_dead and self.open:
             rec.done_sent = self.send(P.Done(int(code), int(cause), True, rec.realtime, rec.n_samples, rec.deadline_misses,
                                              rec.n_blocks, rec.output_V, rec.max_lateness_s, rec.elapsed_s, reason))
