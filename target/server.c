@@ -335,7 +335,7 @@ static void finish_run(ctx_t *c) {
     uint32_t n_samples = s->stalled ? s->n_sent : res.n_samples;
     double elapsed_s = s_of(now_ns() - s->t_start_ns);
     int realtime = srv->opt->realtime;
-    if (!s->no_done && s->fd >= 0) {
+    if (!s->no_done && s->fd >= 0) { /* (the log line below says whether it went out) */
         done_msg_t d = {.status = (uint8_t)status,
                         .cause = (uint8_t)cause,
                         .safe_output = 1,
@@ -366,8 +366,10 @@ static void finish_run(ctx_t *c) {
                  res.deadline_misses, s_of(s->max_block_late_ns) * 1e3);
     char safe[32];
     fmt_g(safe, sizeof safe, srv->loop->output_V);
-    say("host %s: run '%s' %s (%s) after %u of %u samples%s; output at the safe %s V%s%s", s->peer, s->plan->label,
-        status_name(status), cause_name(cause), n_samples, s->plan->n, late, safe, reason[0] ? ": " : "", reason);
+    int done_sent = !s->no_done && s->fd >= 0;
+    say("host %s: run '%s' %s (%s) after %u of %u samples%s; output at the safe %s V; DONE %s%s%s", s->peer,
+        s->plan->label, status_name(status), cause_name(cause), n_samples, s->plan->n, late, safe,
+        done_sent ? "sent" : "not sent (the link is gone)", reason[0] ? ": " : "", reason);
     plan_free(s->plan);
     s->plan = NULL;
     s->run_active = 0;
@@ -433,7 +435,7 @@ static void pump_ring(ctx_t *c) {
     ring_t *ring = c->srv->ring;
     sample_block_t *b;
     while ((b = ring_consumer_slot(ring)) != NULL) {
-        int discard = s->fd < 0 || s->no_done || s->stalled || s->closing;
+        int discard = s->fd < 0 || s->no_done || s->stalled; /* (a closing link still gets its samples, then DONE) */
         if (!discard) {
             if (s->tx_len - s->tx_off >= TX_HIGH_WATER) return; /* the rest when the socket has taken this */
             fault_t *f = next_sample_fault(c);
@@ -859,7 +861,9 @@ static void session_free(ctx_t *c) {
     /* section 7: the safe output whenever a connection ends */
     srv->hal_ops->apply_safe_output(srv->hal, srv->cfg->rig.safe_output_V);
     srv->loop->output_V = srv->cfg->rig.safe_output_V;
-    say("host %s disconnected", s->peer);
+    char safe[32];
+    fmt_g(safe, sizeof safe, srv->loop->output_V);
+    say("host %s disconnected; output at the safe %s V", s->peer, safe);
     free(s);
     c->s = NULL;
     c->idle_since_ns = now_ns();
@@ -945,7 +949,7 @@ static void service_session(ctx_t *c, short revents) {
     if (c->stopping && !s->run_active) start_closing(s);
     if (s->fd >= 0) tx_write(c);
     if (s->fd >= 0) check_timeouts(c);
-    if (s->fd >= 0 && s->closing && s->tx_off == s->tx_len) {
+    if (s->fd >= 0 && s->closing && s->tx_off == s->tx_len && !s->run_active) {
         shutdown(s->fd, SHUT_WR);
         char sink[4096]; /* what the host sent meanwhile: read, so that close sends FIN, not RST */
         while (recv(s->fd, sink, sizeof sink, 0) > 0) {
