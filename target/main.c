@@ -100,6 +100,14 @@ static int parse_double(const char *flag, const char *s, double *out) {
     return 0;
 }
 
+static const struct {
+    const char *name;
+    int takes_value;
+} FLAGS[] = {{"--host", 1},        {"--port", 1},      {"--realtime", 0},     {"--rt-priority", 1},
+             {"--config", 1},      {"--fault", 1},     {"--block-ms", 1},     {"--max-sessions", 1},
+             {"--idle-exit", 1},   {"--hal", 1},       {"--print-config", 0}, {"--help", 0},
+             {"-h", 0}};
+
 static int parse_args(int argc, char **argv, options_t *o) {
     memset(o, 0, sizeof *o);
     o->host = OPT_DEFAULT_HOST;
@@ -118,8 +126,10 @@ static int parse_args(int argc, char **argv, options_t *o) {
             snprintf(flag, sizeof flag, "%s", arg);
         }
         if (strcmp(flag, "-c") == 0) snprintf(flag, sizeof flag, "--config");
-        int takes = !(strcmp(flag, "--realtime") == 0 || strcmp(flag, "--print-config") == 0 ||
-                      strcmp(flag, "--help") == 0 || strcmp(flag, "-h") == 0);
+        int takes = -1;
+        for (size_t k = 0; k < sizeof FLAGS / sizeof FLAGS[0]; k++)
+            if (strcmp(flag, FLAGS[k].name) == 0) takes = FLAGS[k].takes_value;
+        if (takes < 0) return fail("no such option: %s (see --help)", flag);
         if (takes && !val) {
             if (i + 1 >= argc) return fail("option %s requires a value", flag);
             val = argv[++i];

@@ -75,6 +75,7 @@ typedef struct {
     int64_t t_start_ns;
     uint32_t n_sent, n_blocks, blk_off;
     int stalled, corrupt_next;
+    int link_fault;    /* an injected drop or stall: the run ends as the fault says, with the samples sent */
     int no_done;       /* the link cannot carry DONE (lost, dropped, stopped reading) */
     int silence_after; /* after DONE: ERROR SILENCE and close */
     unsigned post_code;
@@ -303,7 +304,7 @@ static void finish_run(ctx_t *c) {
     run_result_t res = loop_collect(srv->loop);
     int cause = res.cause, status;
     char reason[REASON_MAX] = "";
-    if (res.stop == LOOP_STOP_REQUESTED || (s->stalled && s->end_requested)) {
+    if (res.stop == LOOP_STOP_REQUESTED || (s->link_fault && s->end_requested)) {
         cause = s->end_cause;
         snprintf(reason, sizeof reason, "%s", s->end_reason);
     } else if (res.stop == LOOP_STOP_WATCHDOG) {
@@ -332,7 +333,7 @@ static void finish_run(ctx_t *c) {
     }
     int hal_failed = res.stop >= LOOP_STOP_HAL_READ;
     status = cause == CAUSE_COMPLETE ? STATUS_COMPLETE : hal_failed ? STATUS_FAILED : STATUS_ABORTED;
-    uint32_t n_samples = s->stalled ? s->n_sent : res.n_samples;
+    uint32_t n_samples = s->link_fault ? s->n_sent : res.n_samples;
     double elapsed_s = s_of(now_ns() - s->t_start_ns);
     int realtime = srv->opt->realtime;
     if (!s->no_done && s->fd >= 0) { /* (the log line below says whether it went out) */
@@ -374,7 +375,7 @@ static void finish_run(ctx_t *c) {
     s->plan = NULL;
     s->run_active = 0;
     s->end_requested = 0;
-    s->stalled = s->corrupt_next = 0;
+    s->stalled = s->corrupt_next = s->link_fault = 0;
     s->blk_off = 0;
     if (s->fd >= 0) s->state = ST_IDLE;
     if (s->post_code && s->fd >= 0) send_error(c, s->post_code, s->post_text);
@@ -416,6 +417,7 @@ static void fire_fault(ctx_t *c, fault_t *f) {
     f->fired = 1;
     fault_spec(f, spec, sizeof spec);
     say("host %s: injected fault %s at sample %u", s->peer, spec, s->n_sent);
+    s->link_fault = f->kind == FAULT_DROP_AFTER || f->kind == FAULT_STALL_AFTER;
     if (f->kind == FAULT_DROP_AFTER) {
         char reason[128];
         snprintf(reason, sizeof reason, "injected fault %s: connection dropped", spec);
@@ -636,7 +638,7 @@ static void on_start(ctx_t *c, uint32_t flags) {
     s->run_active = 1;
     s->end_requested = 0;
     s->n_sent = s->n_blocks = s->blk_off = 0;
-    s->stalled = s->corrupt_next = s->no_done = s->silence_after = 0;
+    s->stalled = s->corrupt_next = s->link_fault = s->no_done = s->silence_after = 0;
     s->post_code = 0;
     s->late_len = 0;
     s->max_block_late_ns = 0;
@@ -829,7 +831,8 @@ static void read_input(ctx_t *c) {
         s->last_rx_ns = now_ns(); /* any byte is a sign of life */
         process_input(c);
         if (s->fd < 0 || s->closing || s->end_requested) return;
-        if ((size_t)r < room) return;
+        /* on until EAGAIN: a host that sent its last frame and hung up is seen to have hung up
+         * before a new connection is accepted (else the reconnecting host would be told BUSY) */
     }
 }
 
