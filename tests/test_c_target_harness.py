@@ -10,6 +10,7 @@ emulator can be pointed at the C target (see :data:`TARGET_KINDS`).
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import functools
 import os
 import re
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Self
 
+import numpy as np
 import pytest
 
 from twomass.config import Config, load_config
@@ -41,6 +43,11 @@ TARGET_KINDS = ("emulator", "c")
 HOST_FLAG_DONE_STATS = 0x01    # host HELLO flag: "I read DONE's statistics tail" (docs/protocol.md 8.1)
 TARGET_FLAG_DONE_STATS = 0x04  # target HELLO flag: "I append it when asked"
 _DONE_STATS = struct.Struct("<dII")  # p99_lateness_s, late_samples, lateness_count
+SHORT = {"protocol": {"tracking": {"horizon_s": 2.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.5}},
+         "link": {"reply_timeout_s": 0.5}}
+"""3 s tracking runs and a quick host (test_rig.py's)."""
+NO_NOISE = {"sim": {"sensor_noise_std_m": 0.0}}
+"""Without sensor noise the C target equals --driver sim to rounding (its generator differs from numpy's)."""
 SANITIZER_ENV = {"ASAN_OPTIONS": "abort_on_error=1:halt_on_error=1:detect_leaks=1",
                  "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1"}
 
@@ -55,7 +62,9 @@ def build(sanitize: bool = False) -> Path:
     if c_compiler() is None or shutil.which("make") is None:
         pytest.skip("no C compiler (cc/gcc/clang) or make on this machine: the C target cannot be built")
     goal = ["sanitize"] if sanitize else []
-    r = subprocess.run(["make", "-C", str(TARGET_DIR), *goal], capture_output=True, text=True, timeout=600)
+    with open(TARGET_DIR / ".build.lock", "w") as lock:  # pytest-xdist workers build one at a time
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        r = subprocess.run(["make", "-C", str(TARGET_DIR), *goal], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     warnings = [ln for ln in (r.stdout + r.stderr).splitlines() if "warning:" in ln]
     assert not warnings, "\n".join(warnings)
@@ -369,3 +378,51 @@ def error_codes(msgs: Iterable[Any]) -> list[int]:
 
 def samples_of(msgs: Iterable[Any]) -> int:
     return sum(len(m) for m in msgs if isinstance(m, P.Samples))
+
+
+# --------------------------------------------------------------------------
+# shared fixtures and shortcuts (imported by the test modules)
+
+
+def overrides(*parts: dict) -> dict:
+    """Nested config overrides merged table by table (later parts win)."""
+    out: dict = {}
+    for p in parts:
+        for k, v in p.items():
+            out[k] = {**out.get(k, {}), **v} if isinstance(v, dict) else v
+    return out
+
+
+def sim_run(cfg: Config, plan: Any) -> tuple[np.ndarray, np.ndarray, Any]:
+    """``plan`` on ``--driver sim``: y [m], u [V], the run's end."""
+    from twomass.drivers.sim import SimDriver
+
+    drv = SimDriver(cfg)
+    drv.load(plan)
+    bs = list(drv.run())
+    return np.concatenate([b.y_m for b in bs]), np.concatenate([b.u_V for b in bs]), drv.end
+
+
+def rig_run(cfg: Config, target: str, plan: Any) -> tuple[np.ndarray, np.ndarray, Any]:
+    """``plan`` through the project's host (RigDriver) on ``target``: y [m], u [V], the run's end."""
+    from twomass.drivers.rig import RigDriver
+
+    drv = RigDriver(cfg, target)
+    drv.load(plan)
+    bs = list(drv.run())
+    return np.concatenate([b.y_m for b in bs]), np.concatenate([b.u_V for b in bs]), drv.end
+
+
+def cli_env() -> dict[str, str]:
+    """The environment for a ``twomass`` process (no debug tracebacks)."""
+    e = dict(os.environ)
+    e.pop("TWOMASS_DEBUG", None)
+    return e
+
+
+def twomass_cli(*args: Any, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python -m twomass ARGS`` as a process, from the project's root."""
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "twomass", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=cli_env(), cwd=ROOT)
