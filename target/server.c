@@ -18,6 +18,7 @@
 #include <netinet/tcp.h>
 #include <poll.h>
 #include <stdarg.h>
+#include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -35,6 +36,7 @@
 #define TARGET_NAME "twomass-target"
 #define RX_MIN_BYTES (64u * 1024u)      /* receive buffer to start with */
 #define RX_CHUNK_BYTES (1u << 20)       /* at most this much per recv */
+#define RX_BUDGET_BYTES (4u << 20)      /* per wake-up: a host that floods the link does not starve the stream */
 #define TX_MAX_BYTES (16u * 1024u * 1024u) /* a host that lets more pile up has stopped reading */
 #define TX_HIGH_WATER (256u * 1024u)    /* move blocks from the ring while less is pending */
 #define POLL_MAX_MS 50                  /* the longest poll: stop requests and deadlines are seen within it */
@@ -364,7 +366,7 @@ static void finish_run(ctx_t *c) {
                  ", lateness max %.1f us, p99 %.0f us, %u of %u samples over Ts/2, %u deadline misses "
                  "(stream: max block lateness %.2f ms)",
                  res.max_lateness_s * US_PER_S, res.p99_lateness_s * US_PER_S, res.late_samples, res.lateness_count,
-                 res.deadline_misses, s_of(s->max_block_late_ns) * 1e3);
+                 res.deadline_misses, s->max_block_late_ns == INT64_MIN ? 0.0 : s_of(s->max_block_late_ns) * 1e3);
     char safe[32];
     fmt_g(safe, sizeof safe, srv->loop->output_V);
     int done_sent = !s->no_done && s->fd >= 0;
@@ -641,7 +643,7 @@ static void on_start(ctx_t *c, uint32_t flags) {
     s->stalled = s->corrupt_next = s->link_fault = s->no_done = s->silence_after = 0;
     s->post_code = 0;
     s->late_len = 0;
-    s->max_block_late_ns = 0;
+    s->max_block_late_ns = INT64_MIN; /* (negative: the frames leave before the end of their last period) */
     s->t_start_ns = now_ns();
     ring_reset(c->srv->ring);
     say("host %s: run '%s' started (%s)", s->peer, s->plan->label,
@@ -796,7 +798,7 @@ static void process_input(ctx_t *c) {
 
 static void read_input(ctx_t *c) {
     session_t *s = c->s;
-    for (;;) {
+    for (size_t budget = 0; budget < RX_BUDGET_BYTES;) {
         if (s->rx_len == s->rx_cap) {
             if (s->rx_off > 0) {
                 memmove(s->rx, s->rx + s->rx_off, s->rx_len - s->rx_off);
@@ -828,6 +830,7 @@ static void read_input(ctx_t *c) {
             return;
         }
         s->rx_len += (size_t)r;
+        budget += (size_t)r;
         s->last_rx_ns = now_ns(); /* any byte is a sign of life */
         process_input(c);
         if (s->fd < 0 || s->closing || s->end_requested) return;

@@ -380,8 +380,10 @@ def test_a_campaign_through_the_c_target_matches_the_emulator_s_table_2(tmp_path
     with serve_process() as target:
         tables["emulator"] = _campaign(tmp_path / "emulator", target)
     assert tables["c"].keys() == tables["emulator"].keys() and len(tables["c"]) == 36  # 2 x 2 x 3 cells x 3 metrics
+    worst = max(tables["c"], key=lambda cell: _rel(tables["c"][cell], tables["emulator"][cell]))
     for cell, v in tables["c"].items():
         assert _rel(v, tables["emulator"][cell]) < 0.01, (cell, v, tables["emulator"][cell])
+    print(f"Table 2, C target vs emulator: largest relative difference {_rel(tables['c'][worst], tables['emulator'][worst]):.2e} at {worst}")
 
 
 def _campaign(root: Path, target: str) -> dict:
