@@ -33,7 +33,10 @@ static void sleep_until_ns(int64_t t) {
 }
 
 static void wake(loop_t *l) {
-    ssize_t rc = write(l->wake_fd, "s", 1); /* non-blocking: a full pipe has woken the reader already */
+    /* 8 bytes: an eventfd's increment (a pipe takes them as 8 bytes); non-blocking, and a full
+     * counter or pipe has woken the reader already */
+    const uint64_t one = 1;
+    ssize_t rc = write(l->wake_fd, &one, sizeof one);
     (void)rc;
 }
 

@@ -19,6 +19,9 @@
 #include <string.h>
 #include <sys/mman.h>
 #include <unistd.h>
+#ifdef __linux__
+#include <sys/eventfd.h>
+#endif
 
 #include "config.h"
 #include "crc32.h"
@@ -223,6 +226,21 @@ static void print_config(const target_config_t *cfg, uint32_t block_samples) {
     fputs(buf, stdout);
 }
 
+static int make_pipe(int fds[2]);
+
+/* The loop's wake-up: on Linux an eventfd, whose write takes a spinlock only (a pipe's write takes
+ * the pipe's mutex, which the network thread may hold while preempted: a priority inversion). */
+static int make_wakeup(int fds[2]) {
+#ifdef __linux__
+    int fd = eventfd(0, EFD_NONBLOCK | EFD_CLOEXEC);
+    if (fd >= 0) {
+        fds[0] = fds[1] = fd;
+        return 0;
+    }
+#endif
+    return make_pipe(fds);
+}
+
 static int make_pipe(int fds[2]) {
     if (pipe(fds)) return -1;
     for (int i = 0; i < 2; i++) {
@@ -273,7 +291,7 @@ int main(int argc, char **argv) {
     if (hal_ops->open(&hal, &cfg, err, sizeof err)) return fail("%s", err);
     if (hal_ops->apply_safe_output(hal, cfg.rig.safe_output_V)) return fail("hal %s: cannot apply the safe output", hal_ops->name);
     int wake[2];
-    if (make_pipe(wake) || make_pipe(signal_pipe)) return fail("cannot create a pipe: %s", strerror(errno));
+    if (make_wakeup(wake) || make_pipe(signal_pipe)) return fail("cannot create a pipe: %s", strerror(errno));
     if (opt.realtime) {
         if (mlockall(MCL_CURRENT | MCL_FUTURE) == 0)
             srv.memory_locked = 1;

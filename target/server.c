@@ -1007,7 +1007,7 @@ int server_run(server_t *srv) {
             c->stopping = 1;
         }
         if (pf[1].revents & POLLIN) {
-            char b[4096];
+            uint64_t b[512]; /* an eventfd reads as one 8-byte counter, a pipe as its bytes */
             while (read(srv->wake_fd, b, sizeof b) > 0) {
             }
         }
