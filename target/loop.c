@@ -319,6 +319,7 @@ run_result_t loop_collect(loop_t *l) {
 }
 
 void loop_shutdown(loop_t *l) {
+    loop_request_end(l, CAUSE_TARGET_FAULT); /* a run still going ends before its next sample */
     atomic_store(&l->quit, 1);
     sem_post(&l->go);
     pthread_join(l->thread, NULL);

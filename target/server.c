@@ -43,7 +43,7 @@
 #define LISTEN_BACKLOG 8
 #define TEXT_MAX 1024                   /* ERROR texts */
 #define REASON_MAX (TEXT_MAX + 128)     /* DONE reasons: a text and what it is about */
-#define INFO_MAX 8192                   /* HELLO info */
+#define INFO_MAX 65000                  /* HELLO info: fits a str, with CONFIG_MAX_FILES long paths */
 #define LATE_FIFO 64                    /* SAMPLES frames whose completion time is tracked */
 #define CLOSE_FLUSH_MAX_NS (NS_PER_S)   /* at shutdown, the last frames get this long to leave */
 

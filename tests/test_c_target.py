@@ -27,7 +27,7 @@ from twomass.archive import open_archive
 from twomass.config import load_config
 from twomass.drivers.rig import RigDriver
 from twomass.drivers.rig import protocol as P
-from twomass.drivers.rig.client import load_message
+from twomass.drivers.rig.client import load_message, ping
 from twomass.drivers.sim import SimDriver, twin_from_config
 from twomass.engine import execute
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
@@ -317,6 +317,23 @@ def test_a_taken_port_is_one_line_and_exit_2(c_target_binary):
         port = busy.getsockname()[1]
         r = subprocess.run([str(BINARY), "--port", str(port)], capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and r.stderr.splitlines() == [f"error: cannot listen on 127.0.0.1:{port}: Address already in use"]
+
+
+def test_max_sessions_and_idle_exit_end_the_target_by_itself(c_target_binary, short_cfg):
+    t = CTarget(short_cfg, args=["--max-sessions", "2"])
+    try:
+        for _ in range(2):
+            assert ping(t.target, short_cfg, count=1)["protocol_version"] == 1
+        assert t.proc.wait(5) == 0 and t.log_lines()[-1].endswith("disconnected; output at the safe 0 V")
+    finally:
+        t.close()
+    t = CTarget(short_cfg, args=["--idle-exit", "0.3"])
+    try:
+        t0 = time.monotonic()
+        assert t.proc.wait(5) == 0 and 0.1 <= time.monotonic() - t0 < 2.0  # (the idle clock started before t0)
+        assert t.log_lines()[-1] == "no host for 0.3 s, exiting"
+    finally:
+        t.close()
 
 
 # --------------------------------------------------------------------------
