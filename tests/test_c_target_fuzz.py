@@ -24,13 +24,12 @@ from twomass.drivers.rig import protocol as P
 from twomass.drivers.rig.client import load_message, ping
 from twomass.experiments import tracking_plan
 
-from .test_c_target_harness import SHORT, CTarget, build, overrides, rig_run
+from .test_c_target_harness import SANITIZER_WORDS, SHORT, CTarget, build, overrides, rig_run
 
 N_FRAMES = 10_000
 SEED = 24  # the number: the same frames on every run
 SPECIAL = [0.0, -0.0, 1.0, -1.0, 2e-4, 1e308, -1e308, 5e-324, math.nan, math.inf, -math.inf]
 _FIXED_SIZES = {P.MsgType.READY: 24, P.MsgType.START: 4, P.MsgType.HEARTBEAT: 12}
-SANITIZER_WORDS = ("AddressSanitizer", "UndefinedBehaviorSanitizer", "runtime error:", "LeakSanitizer", "SUMMARY:")
 
 
 def _f64(rng: random.Random) -> float:

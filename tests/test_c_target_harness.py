@@ -48,6 +48,9 @@ SHORT = {"protocol": {"tracking": {"horizon_s": 2.0}, "disturbance": {"start_s":
 """3 s tracking runs and a quick host (test_rig.py's)."""
 NO_NOISE = {"sim": {"sensor_noise_std_m": 0.0}}
 """Without sensor noise the C target equals --driver sim to rounding (its generator differs from numpy's)."""
+SANITIZER_WORDS = ("AddressSanitizer", "UndefinedBehaviorSanitizer", "runtime error:", "LeakSanitizer")
+SANITIZE_ALL = os.environ.get("TWOMASS_CTARGET_SANITIZE") == "1"
+"""TWOMASS_CTARGET_SANITIZE=1: every test runs the sanitizer build (``make -C target sanitize``)."""
 SANITIZER_ENV = {"ASAN_OPTIONS": "abort_on_error=1:halt_on_error=1:detect_leaks=1",
                  "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1"}
 
@@ -140,6 +143,8 @@ class CTarget:
     def __init__(self, cfg: Config | None = None, *, config_paths: Iterable[str | Path] = (), realtime: bool = False,
                  faults: Iterable[Fault | str] = (), args: Iterable[str] = (), sanitize: bool = False,
                  env: dict[str, str] | None = None, timeout_s: float = 30.0) -> None:
+        sanitize = sanitize or SANITIZE_ALL
+        self.sanitize = sanitize
         self.binary = build(sanitize)
         self._tmp = tempfile.TemporaryDirectory(prefix="twomass-ctarget-")
         tmp = Path(self._tmp.name)
@@ -247,10 +252,17 @@ class CTarget:
         self.returncode = self.proc.returncode
         return self.returncode
 
+    def sanitizer_report(self) -> str | None:
+        """The sanitizer's report on stderr, if any."""
+        err = self.stderr()
+        return err if any(w in err for w in SANITIZER_WORDS) else None
+
     def close(self) -> None:
-        """Stop the target; its log stays readable until the handle is dropped."""
+        """Stop the target (its log stays readable until the handle is dropped); a sanitizer report fails the test."""
         with contextlib.suppress(AssertionError):
             self.stop()
+        report = self.sanitizer_report()
+        assert report is None, report[-4000:]
 
     def __enter__(self) -> Self:
         return self
