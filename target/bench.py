@@ -93,12 +93,14 @@ def c_target_numbers(cfg: Any = None, horizon_s: float = 20.0) -> dict[str, Any]
         m = measure_stream(cfg, target=target, horizon_s=horizon_s)
         line = _run_line(log)
         sched = re.search(r"scheduling ([^,]+(?:\([^)]*\))?)", log.read_text())
+        net = re.search(r"network thread ([^,)]+)", log.read_text())
     out.update({
         "c_target_lateness_p99_us": float(line["p99"]), "c_target_lateness_max_us": float(line["max"]),
         "c_target_late_samples": int(line["late"]), "c_target_deadline_misses": int(line["misses"]),
         "c_target_realtime_samples": int(line["count"]), "c_target_block_lateness_max_us": float(line["block"]) * 1e3,
         "c_target_done_max_lateness_us": m["max_lateness_s"] * 1e6, "c_target_realtime_run_s": m["run_s"],
         "c_target_host_busy_fraction": m["host_busy_fraction"], "c_target_scheduling": sched.group(1) if sched else None,
+        "c_target_network_scheduling": net.group(1) if net else None,
     })
     with c_target() as (target, _):
         m = measure_stream(cfg, target=target, horizon_s=horizon_s)

@@ -12,6 +12,7 @@
 #include <fcntl.h>
 #include <math.h>
 #include <pthread.h>
+#include <sched.h>
 #include <signal.h>
 #include <stdarg.h>
 #include <stdio.h>
@@ -313,6 +314,14 @@ int main(int argc, char **argv) {
     if (rc) return fail("%s", err);
     if (opt.realtime && opt.rt_priority > 0 && strncmp(sched, "SCHED_FIFO", 10) != 0)
         fprintf(stderr, "warning: %s: the control loop runs at normal priority\n", sched);
+    /* the network thread (this one) one step below the loop, so that the stream keeps up on a busy
+     * machine without ever delaying a sample (it blocks in poll, never spins) */
+    char net_sched[64] = "normal";
+    if (opt.realtime && opt.rt_priority > 1 && strncmp(sched, "SCHED_FIFO", 10) == 0) {
+        struct sched_param sp = {.sched_priority = opt.rt_priority - 1};
+        if (pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp) == 0)
+            snprintf(net_sched, sizeof net_sched, "SCHED_FIFO %d", sp.sched_priority);
+    }
     struct sigaction sa;
     memset(&sa, 0, sizeof sa);
     sa.sa_handler = on_signal;
@@ -326,6 +335,7 @@ int main(int argc, char **argv) {
     srv.wake_fd = wake[0];
     srv.signal_fd = signal_pipe[0];
     snprintf(srv.scheduling, sizeof srv.scheduling, "%s", sched);
+    snprintf(srv.network_scheduling, sizeof srv.network_scheduling, "%s", net_sched);
     char faults[512] = "";
     sbuf_t sb;
     sb_init(&sb, faults, sizeof faults);
@@ -336,8 +346,8 @@ int main(int argc, char **argv) {
     }
     char mode[256];
     if (opt.realtime)
-        snprintf(mode, sizeof mode, "realtime, scheduling %s, memory %s", sched,
-                 srv.memory_locked ? "locked" : "not locked");
+        snprintf(mode, sizeof mode, "realtime, scheduling %s, memory %s, network thread %s", sched,
+                 srv.memory_locked ? "locked" : "not locked", net_sched);
     else
         snprintf(mode, sizeof mode, "as fast as possible");
     printf("listening on %s (twomass C target, protocol v1, %s, %u samples per frame, hal %s%s)\n", srv.address, mode,

@@ -518,6 +518,8 @@ static void build_info(ctx_t *c, char *buf, size_t len) {
               srv->opt->realtime ? "true" : "false");
     sb_printf(&sb, "\"scheduling\": ");
     sb_json_string(&sb, srv->scheduling);
+    sb_printf(&sb, ", \"network_scheduling\": ");
+    sb_json_string(&sb, srv->network_scheduling);
     sb_printf(&sb, ", \"memory_locked\": %s, \"loop\": \"per sample, clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)\"",
               srv->memory_locked ? "true" : "false");
     sb_printf(&sb, ", \"Ts_s\": ");

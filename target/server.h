@@ -24,7 +24,8 @@ typedef struct {
     int signal_fd; /* read end of the signal pipe (SIGINT, SIGTERM) */
     uint32_t block_samples;
     char address[128]; /* HOST:PORT as listening */
-    char scheduling[128];
+    char scheduling[128];         /* the control thread's */
+    char network_scheduling[64];  /* this thread's */
     int memory_locked;
 } server_t;
 
