@@ -11,7 +11,7 @@ WARN = -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Wno-sign-conversion -Wstr
 BASE = -std=c11 -D_POSIX_C_SOURCE=200809L -ffp-contract=off -fno-fast-math $(WARN)
 LDLIBS = -lm -lpthread
 
-SRC = main.c options.c server.c loop.c ring.c plan.c msg.c frame.c crc32.c proto.c config.c config_table.c toml.c \
+SRC = main.c options.c server.c session.c loop.c ring.c plan.c msg.c frame.c crc32.c proto.c config.c config_table.c toml.c \
       text.c hal.c hal_twin.c hal_template.c expm.c
 HDR = $(wildcard *.h)
 OBJ = $(SRC:.c=.o)

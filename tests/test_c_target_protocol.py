@@ -82,11 +82,14 @@ def plan(short_cfg, ctrls):
 
 def _session(target: str, *frames: bytes, hello: bool = False, timeout: float = 2.0) -> list:
     with RawHost(target, timeout=timeout) as h:
-        if hello:
-            h.send(P.Hello())
-        for f in frames:
-            h.send_raw(f)
-        h.sock.shutdown(socket.SHUT_WR)
+        try:
+            if hello:
+                h.send(P.Hello())
+            for f in frames:
+                h.send_raw(f)
+            h.sock.shutdown(socket.SHUT_WR)
+        except OSError:  # the target hung up on a bad frame before the rest was sent
+            pass
         return h.messages()
 
 
@@ -177,14 +180,14 @@ def test_a_second_host_is_told_busy_and_the_first_runs_on(target_kind, short_cfg
         drv = RigDriver(short_cfg, t.target)
         drv.load(plan)
         it = drv.run()
-        next(it)
+        first = next(it)
         with RawHost(t.target) as second:
             got = second.messages()  # one frame, then the target hangs up
         assert [(type(m), m.code, m.text) for m in got] == [(P.Error, P.ErrorCode.BUSY, "target busy: another host is connected")]
         assert second.frames[0].seq == 0
         with pytest.raises(DriverError, match="BUSY"):
             RigDriver(short_cfg, t.target).load(plan)
-        n = sum(len(b) for b in it) + 50  # the first batch was taken before
+        n = len(first) + sum(len(b) for b in it)
         assert drv.end.status == "complete" and n >= plan.n_samples
         assert t.wait_idle() and t.emulator.refused == 2
 
