@@ -341,7 +341,7 @@ def test_max_sessions_and_idle_exit_end_the_target_by_itself(c_target_binary, sh
 
 
 def test_a_paced_run_reports_its_per_sample_lateness(c_target_binary, plan):
-    cfg = load_config(overrides=_overrides(SHORT, {"link": {"silence_timeout_s": 0.5}}))
+    cfg = load_config(overrides=_overrides(SHORT, {"link": {"silence_timeout_s": 1.0}}))  # a 3 s run
     with CTarget(cfg, realtime=True) as t:
         with RawHost(t.target, flags=HOST_FLAG_DONE_STATS) as h:
             hello = h.hello()
@@ -352,7 +352,7 @@ def test_a_paced_run_reports_its_per_sample_lateness(c_target_binary, plan):
             h.send(P.Start())
             got, hb = [], 0
             while not any(isinstance(m, P.Done) for m in got):  # heartbeats keep it alive past the silence timeout
-                got += h.messages(P.Done, timeout=0.2)
+                got += h.messages(P.Done, timeout=0.1)
                 h.send(P.Heartbeat(hb, time.monotonic()))
                 hb += 1
             dt = time.monotonic() - t0
