@@ -11,7 +11,11 @@
 * ``c_target_stream_samples_per_s``: an unpaced 21 s run through the project's host (RigDriver);
 * ``emulator_block_lateness_max_us``, ``emulator_deadline_misses`` (per 10 ms block): the same paced
   run on ``twomass rig serve --realtime``; ``emulator_stream_samples_per_s``: unpaced, in-process
-  (as ``twomass bench``'s ``rig_stream_samples_per_s``). The emulator has no per-sample lateness.
+  (as ``twomass bench``'s ``rig_stream_samples_per_s``). The emulator has no per-sample lateness;
+* ``machine_cyclictest_p99_us``, ``machine_cyclictest_max_us``: rt-tests' cyclictest at the same
+  period and priority for as long, if installed: what the machine allows (it skips the cycles it
+  missed, the target computes every sample late instead, so a stall counts once there and
+  stall/Ts times here).
 
 DONE carries the maximum and the misses; p99 and the count over Ts/2 are in DONE's statistics tail,
 which the project's host does not ask for yet, so this script reads them from the target's log line.
@@ -23,7 +27,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -110,7 +116,31 @@ def c_target_numbers(cfg: Any = None, horizon_s: float = 20.0) -> dict[str, Any]
     out.update({"emulator_block_lateness_max_us": m["max_lateness_s"] * 1e6, "emulator_deadline_misses": m["deadline_misses"],
                 "emulator_blocks": m["blocks"], "emulator_realtime_run_s": m["run_s"]})
     out["emulator_stream_samples_per_s"] = measure_stream(cfg, realtime=False, horizon_s=horizon_s)["samples_per_s"]
+    out.update(cyclictest_numbers(cfg.rig.Ts_s, cfg.protocol.tracking.start_s + horizon_s))
     return out
+
+
+def cyclictest_numbers(Ts_s: float, duration_s: float, priority: int = 10) -> dict[str, Any]:
+    """p99 and max wake-up latency [us] of ``cyclictest`` at period Ts (empty if it is not installed)."""
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        return {}
+    r = subprocess.run([exe, "--mlockall", f"--priority={priority}", f"--interval={round(Ts_s * 1e6)}",
+                        f"--duration={math.ceil(duration_s)}", "-q", "-t", "1", "-h", "20000"],
+                       check=False, capture_output=True, text=True)
+    hist = {int(a): int(b) for a, b in re.findall(r"^(\d+)\s+(\d+)$", r.stdout, re.M)}
+    mx = re.search(r"Max Latencies: (\d+)", r.stdout)
+    total = sum(hist.values())
+    if r.returncode != 0 or not total or mx is None:
+        return {"machine_cyclictest_error": (r.stderr or r.stdout).strip()[-200:]}
+    cum, p99 = 0, None
+    for us in sorted(hist):
+        cum += hist[us]
+        if cum >= 0.99 * total:
+            p99 = us
+            break
+    return {"machine_cyclictest_p99_us": p99, "machine_cyclictest_max_us": int(mx.group(1)),
+            "machine_cyclictest_cycles": total}
 
 
 def main(argv: list[str] | None = None) -> int:
