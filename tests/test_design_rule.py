@@ -9,6 +9,7 @@ delay, an analytic delay loop, and the nonlinear twin itself.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 
@@ -135,8 +136,10 @@ def test_the_verdict_reports_a_violation_and_design_still_exits_0(tmp_path):
     spec = json.loads(out)["controllers"]["fo"]["spec"]
     assert spec["ok"] is False
     assert any("phase margin 0.6° at 3.173 rad/s is below the specified 30°" in v for v in spec["violations"])
-    assert any("unstable (2 closed-loop roots in the right half plane) at 1.1 tau_n" in v for v in spec["violations"])
-    assert spec["stability"]["1"]["stable"] and not spec["stability"]["1.1"]["stable"]
+    assert any("at 1.1 tau_n unstable (2 closed-loop roots in the right half plane)" in v for v in spec["violations"])
+    # at tau_n the design model keeps its 0.6 deg, but the actuator's slope at the stroke's end tips it over
+    assert spec["stability"]["1"]["unstable_on"] == "the actuator linearised at x1 = 0 mm"
+    assert spec["stability"]["0.9"]["stable"] and not spec["stability"]["1.1"]["stable"]
     warnings = [line for line in err.splitlines() if line.startswith("warning:")]
     assert len(warnings) == 1 and "C_FO violates the specification" in warnings[0]
     code, out, err = _cli("--config", f, "design", "--controller", "fo", "--out", tmp_path / "d")
@@ -194,25 +197,26 @@ def test_an_unstable_plan_is_refused_before_any_upload(tmp_path, emulator):
     # a disturbance small enough for the limit check: the loop check is what refuses
     f = _toml(tmp_path, "a.toml", SMALL_TOML + "amplitude_V = 0.05\n[plant]\neta = 110.0\n[design.fo]\nkpil_gain = 213.0\n")
     arch = tmp_path / "arch"
-    for cmd in (["run", "tracking", "--controller", "fo", "--delay", "1.1"], ["campaign"]):
+    for cmd, first, margin in ((["run", "tracking", "--controller", "fo", "--delay", "1.1"], "1.1", "phase margin -6.4° at 3.173 rad/s"),
+                               (["campaign"], "1", "phase margin 0.6° at 3.173 rad/s")):
         code, _, err = _cli("--config", f, *cmd, "--driver", "rig", "--target", emulator, "--archive", arch)
         assert code == 2, err
         errors = [line for line in err.splitlines() if line.startswith("error:")]
         assert len(errors) == 1 and "Traceback" not in err
-        assert "refusing to run on the rig: C_FO at 1.1 tau_n: unstable (2 closed-loop roots" in errors[0]
-        assert "phase margin -6.4° at 3.173 rad/s" in errors[0] and "--allow-unstable" in errors[0]
+        assert f"refusing to run on the rig: C_FO at {first} tau_n: unstable (2 closed-loop roots" in errors[0]
+        assert margin in errors[0] and "--allow-unstable" in errors[0]
         assert not arch.exists()  # nothing archived, not even an empty archive
-    # with --allow-unstable the plan reaches the target, and the twin behind it diverges as predicted
+    # with --allow-unstable the plan reaches the target, and the twin behind it oscillates as predicted
     code, _, err = _cli("--config", f, "run", "tracking", "--controller", "fo", "--delay", "1.1", "--driver", "rig",
                         "--target", emulator, "--archive", arch, "--allow-unstable", "--json")
     runs = open_archive(arch).runs()
-    assert len(runs) == 1
+    assert len(runs) == 1 and code in (0, 1), err
     row = runs.iloc[0]
     spec = open_archive(arch).metadata(row["run_id"])["design_spec"]  # the run records the verdict
     assert spec["ok"] is False and "phase margin 0.6°" in spec["violations"][0]
     s = open_archive(arch).samples(row["run_id"])
     e = (s["r_m"] - s["y_m"]).to_numpy()
-    assert code == 1 or np.max(np.abs(e[-5000:])) > 5 * np.max(np.abs(e[:5000])) + 1e-3  # aborted, or the error grew
+    assert np.max(np.abs(e[-5000:])) > 1e-3  # the last second: > 1 mm of oscillation (the rule's stable loop: < 0.3 mm)
 
 
 def test_the_twin_runs_an_unstable_plan_with_a_warning(tmp_path):
@@ -273,3 +277,67 @@ def test_a_disturbance_that_would_hit_a_limit_is_refused_before_any_run(tmp_path
     assert not (tmp_path / "arch").exists()
     with pytest.raises(InputError, match=r"the stroke watchdog on y|the active mass' end stops"):
         disturbance_plan(cfg, ctrls["hinf"], 1.1, 2, 2)
+
+
+# --------------------------------------------------------------------------- after review: the edges
+
+def test_a_steep_u_ss_is_an_unstable_loop_on_the_model_and_on_the_twin():
+    """u_ss falling 60 V/m across the stroke acts as a negative spring on the active mass: the design model
+    (the paper's G_yu) still calls the loop stable, the actuator linearised at the stroke's end does not --
+    and the nonlinear twin agrees (the run swings from end stop to end stop)."""
+    cfg = load_config(overrides={"actuator": {"u_ss_coeffs": [4.3, -60.0, 100.0]}, "sim": {"sensor_noise_std_m": 0.0}})
+    for name in ("fo", "hinf"):
+        ctrl = build_controller(cfg, name)
+        plan = tracking_plan(cfg, ctrl, 1.0, 1, 1)
+        assert plan.loop["stable"] is False and plan.loop["unstable_on"] == "the actuator linearised at x1 = 0 mm"
+        drv = DriverSpec().make(cfg)
+        drv.load(plan)
+        x1 = np.concatenate([b.x1_m for b in drv.run()])
+        assert x1.min() <= cfg.rig.x1_min_m + 1e-6 and x1.max() >= cfg.rig.x1_max_m - 1e-6
+
+
+def test_the_guard_fails_closed_on_a_plan_without_a_prediction_for_its_delay(cfg, ctrls):
+    from twomass.engine import check_loops
+    from twomass.experiments.protocols import at_delay
+
+    rig = DriverSpec("rig", "127.0.0.1:1")
+    plan = tracking_plan(cfg, ctrls["hinf"], 1.0, 1, 1)
+    check_loops([plan], rig)  # predicted, stable: fine
+    for stale in (at_delay(cfg, plan, 2.0), dataclasses.replace(plan, tau_s=2 * plan.tau_s), dataclasses.replace(plan, loop={})):
+        with pytest.raises(InputError, match="carries no prediction of its loop at its delay"):
+            check_loops([stale], rig)
+    check_loops([at_delay(cfg, plan, 2.0)], DriverSpec())  # the twin runs it (sweeps build such plans)
+
+
+def test_high_order_loops_and_roots_on_the_axis_are_counted():
+    """Oustaloup N = 20 gave polynomials that overflow at the contour's far end ("marginal" everywhere before);
+    ``k e^{-tau s}/s`` at ``k tau = 5 pi / 2`` has a pair on the axis and a pair right of it."""
+    cfg = load_config(overrides={"design": {"fo": {"oustaloup_N": 20}}})
+    v = design_verdict(cfg, build_controller(cfg, "fo"))
+    assert v.ok, v.violations
+    assert rhp_roots([1.0], [1.0, 0.0], 5 * np.pi / 2) == (2, True)
+
+
+def test_a_constant_disturbance_and_the_resting_command_are_predicted(cfg, ctrls):
+    """The DC bin (0/0 at an integrator) is taken as its limit: a constant d is predicted finitely, and the
+    command rests at u_ss(x1_0) as the plan holds it, so the twin's extremes of u match to 1 mV."""
+    pk = predict_disturbance_peaks(cfg, ctrls["fo"], np.full(50000, 0.1), model.nominal_delay(cfg.plant))
+    assert all(np.isfinite(list(pk.values())))
+    twin = load_config(overrides={"sim": {"sensor_noise_std_m": 0.0}})
+    k0 = int(round(twin.protocol.disturbance.start_s / twin.rig.Ts_s))
+    for name in ("fo", "hinf"):
+        ctrl = build_controller(twin, name)
+        plan = disturbance_plan(twin, ctrl, 1.0, 1, 1)
+        drv = DriverSpec().make(twin)
+        drv.load(plan)
+        u = np.concatenate([b.u_V for b in drv.run()])
+        pk = predict_disturbance_peaks(twin, ctrl, plan.d_V[k0:], plan.tau_s)
+        assert abs(u.min() - pk["u_min_V"]) < 1e-3 and abs(u.max() - pk["u_max_V"]) < 1e-3
+
+
+def test_the_specification_judges_without_changing_the_runs():
+    """min_phase_margin_deg and min_gain_margin are not in the digest (a campaign resumes after a change), and the
+    crossover the rule solves for must lie in the band the margins are searched in."""
+    assert load_config(overrides={"design": {"min_phase_margin_deg": 45.0, "min_gain_margin": 1.5}}).digest() == load_config().digest()
+    with pytest.raises(ConfigError, match=r"crossover_rad_s' must lie in 0\.001\.\.1000"):
+        load_config(overrides={"design": {"fo": {"crossover_rad_s": 1e-5}}})

@@ -103,6 +103,8 @@ def _f(*checks: Callable[[Any], str | None], doc: str = "", optional: bool = Fal
     return field(metadata={"checks": checks, "doc": doc, "optional": optional, "coerce": coerce})
 
 
+CROSSOVER_RANGE_RAD_S = (1e-3, 1e3)
+"""Where a crossover can be: the band the margins are searched in (:func:`twomass.design.margins.default_grid`)."""
 CROSSOVER_FROM_HINF = "hinf"
 """``[design.fo] crossover_rad_s`` naming the re-synthesised ``C_inf``'s crossover instead of a frequency."""
 
@@ -193,6 +195,10 @@ class FODesignParams:
     def __post_init__(self) -> None:
         if not self.oustaloup_low_rad_s < self.oustaloup_high_rad_s:
             raise ConfigError("config: design.fo.oustaloup_low_rad_s must be < oustaloup_high_rad_s")
+        lo, hi = CROSSOVER_RANGE_RAD_S
+        if isinstance(self.crossover_rad_s, float) and not lo < self.crossover_rad_s < hi:
+            raise ConfigError(f"config: 'design.fo.crossover_rad_s' must lie in {lo:g}..{hi:g} rad/s (the design's analysis band), "
+                              f"got {self.crossover_rad_s:g}")
         if (self.kpil_gain is None) == (self.crossover_rad_s is None):  # the loader resolves the defaults' rule
             raise ConfigError("config: set exactly one of design.fo.kpil_gain (a literal gain) and design.fo.crossover_rad_s "
                               "(the rule that solves for it)")
@@ -357,12 +363,14 @@ class Config:
         """Short sha256 of every parameter that shapes a run (identifies a configuration).
 
         Left out: what only selects or names runs (the delay factors, the number
-        of repetitions and the base seed, which the plan key holds), and the
-        settings of identification and of the host-target link.
+        of repetitions and the base seed, which the plan key holds), what only
+        judges a design (``[design]``'s specification), and the settings of
+        identification and of the host-target link.
         """
         d = self.to_dict()
         proto = {k: v for k, v in d["protocol"].items() if k not in ("delay_factors", "repetitions", "seed")}
-        shaping = {k: d[k] for k in ("plant", "rig", "actuator", "design", "sim")} | {"protocol": proto}
+        design = {k: v for k, v in d["design"].items() if k in ("fo", "hinf")}
+        shaping = {k: d[k] for k in ("plant", "rig", "actuator", "sim")} | {"design": design, "protocol": proto}
         blob = json.dumps(shaping, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

@@ -14,20 +14,35 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
+from ..config.schema import CROSSOVER_RANGE_RAD_S
 from ..errors import DesignError
 
 __all__ = ["Margins", "default_grid", "delay_margins", "frequency_response"]
 
 
-def default_grid(w_min_rad_s: float = 1e-3, w_max_rad_s: float = 1e3, n: int = 60000) -> np.ndarray:
-    """Logarithmic frequency grid [rad/s]."""
+def default_grid(w_min_rad_s: float = CROSSOVER_RANGE_RAD_S[0], w_max_rad_s: float = CROSSOVER_RANGE_RAD_S[1],
+                 n: int = 60000) -> np.ndarray:
+    """Logarithmic frequency grid [rad/s] (by default the band a crossover may lie in)."""
     return np.logspace(np.log10(w_min_rad_s), np.log10(w_max_rad_s), n)
 
 
+PRUNE = 1.1
+"""A phase crossover whose grid value of ``1/|L|`` exceeds the best gain margin so far by this factor is not refined."""
+
+
 def frequency_response(sys, w_rad_s: np.ndarray, tau_s: float = 0.0) -> np.ndarray:
-    """Complex response of an LTI system at ``j w``, times ``exp(-j w tau)``."""
+    """Complex response of an LTI system at ``j w``, times ``exp(-j w tau)``.
+
+    A SISO transfer function is evaluated from its polynomials (python-control's call goes through
+    its MIMO machinery: 0.1 ms per call, which the margins' root finding pays thousands of times).
+    """
     w = np.asarray(w_rad_s, dtype=float)
-    resp = np.asarray(sys(1j * w), dtype=complex).reshape(w.shape)
+    num, den = getattr(sys, "num", None), getattr(sys, "den", None)
+    if num is not None and den is not None and len(num) == 1 and len(num[0]) == 1:
+        s = 1j * w
+        resp = np.polyval(num[0][0], s) / np.polyval(den[0][0], s)
+    else:
+        resp = np.asarray(sys(1j * w), dtype=complex).reshape(w.shape)
     return resp * np.exp(-1j * w * tau_s)
 
 
@@ -51,6 +66,9 @@ class Margins:
         All gain crossovers found on the grid [rad/s].
     phase_margins_deg : tuple of float
         The phase margin at each of them [deg].
+    gain_reduction_margin : float
+        Largest ``1/|L|`` below 1 at the phase crossovers [-]: the loop gain may fall to this factor
+        (a conditionally stable loop, e.g. with a double integrator, goes unstable below it); 0 if none.
     """
 
     crossover_rad_s: float
@@ -60,6 +78,7 @@ class Margins:
     delay_margin_s: float
     crossovers_rad_s: tuple[float, ...]
     phase_margins_deg: tuple[float, ...] = ()
+    gain_reduction_margin: float = 0.0
 
     @property
     def min_phase_margin_deg(self) -> float:
@@ -111,7 +130,11 @@ def delay_margins(L0, tau_s: float, w_rad_s: np.ndarray | None = None) -> Margin
     k = np.floor((ph + np.pi) / (2 * np.pi))
     pidx = np.where(np.diff(k) != 0)[0]
     gm, wpc = np.inf, np.nan
-    for i in pidx:
+    gm_down = 0.0
+    coarse = 1.0 / np.maximum(mag[pidx], mag[pidx + 1])  # 1/|L| near each crossing, from the grid (within 0.1 %)
+    for i, g0 in sorted(zip(pidx, coarse, strict=True), key=lambda t: t[1]):
+        if g0 > 1.0 and g0 > PRUNE * gm:  # no crossing further on can beat the best one (the delay's many
+            break                         # crossings at high frequency, where |L| is tiny, are never refined)
         target = (max(k[i], k[i + 1])) * 2 * np.pi - np.pi
         a, b = np.log10(w[i]), np.log10(w[i + 1])
 
@@ -130,6 +153,8 @@ def delay_margins(L0, tau_s: float, w_rad_s: np.ndarray | None = None) -> Margin
         g = 1.0 / np.exp(lmag(x))
         if 1.0 < g < gm:
             gm, wpc = g, x
+        elif g < 1.0:
+            gm_down = max(gm_down, g)
     return Margins(
         crossover_rad_s=wcs[0],
         phase_margin_deg=float(pms[0]),
@@ -138,4 +163,5 @@ def delay_margins(L0, tau_s: float, w_rad_s: np.ndarray | None = None) -> Margin
         delay_margin_s=float(delay_margin),
         crossovers_rad_s=tuple(wcs),
         phase_margins_deg=tuple(float(pm) for pm in pms),
+        gain_reduction_margin=float(gm_down),
     )

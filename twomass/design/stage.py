@@ -28,8 +28,8 @@ from .export import write_controller_files
 from .fo import design_fo
 from .hinf import design_hinf
 from .margins import delay_margins
-from .spec import SpecVerdict, check_spec
-from .stability import LoopStability, loop_stability
+from .spec import PlantsStability, SpecVerdict, check_spec
+from .stability import loop_stability
 
 __all__ = [
     "CONTROLLERS",
@@ -145,25 +145,29 @@ def analyze_controller(cfg: Config, ctrl: Controller) -> ControllerAnalysis:
 
 def design_verdict(cfg: Config, ctrl: Controller, analysis: ControllerAnalysis | None = None) -> SpecVerdict:
     """The specification of ``[design]`` checked on ``ctrl`` with the model (:func:`~twomass.design.spec.check_spec`):
-    the margins with ``tau_n``, and stability at every delay of ``[protocol] delay_factors``."""
-    key = (cfg.digest(), tuple(cfg.protocol.delay_factors), _fingerprint(ctrl))
+    the margins with ``tau_n``, and stability at every delay of ``[protocol] delay_factors`` on every plant of
+    :func:`model_plants`."""
+    d = cfg.design  # the specification is not in the digest (it judges a design, it shapes no run)
+    key = (cfg.digest(), tuple(cfg.protocol.delay_factors), d.min_phase_margin_deg, d.min_gain_margin, fingerprint(ctrl))
     if key in _VERDICTS:
         return _VERDICTS[key]
     with _design_numerics(f"the specification of {ctrl.label}"):
         an = analysis or analyze_controller(cfg, ctrl)
-        verdict = check_spec(ctrl.C_fb * model.g_yu(cfg.plant), an.margins, model.nominal_delay(cfg.plant),
-                             cfg.protocol.delay_factors, cfg.design.min_phase_margin_deg, cfg.design.min_gain_margin)
+        tau_n = model.nominal_delay(cfg.plant)
+        stability = {float(f): loop_check(cfg, ctrl, f * tau_n) for f in cfg.protocol.delay_factors}
+        verdict = check_spec(an.margins, stability, cfg.design.min_phase_margin_deg, cfg.design.min_gain_margin)
     if len(_VERDICTS) >= _DESIGN_CACHE_SIZE:
         _VERDICTS.pop(next(iter(_VERDICTS)))
     _VERDICTS[key] = verdict
     return verdict
 
 
-_VERDICTS: dict[tuple[str, tuple[float, ...], str], SpecVerdict] = {}
-"""Verdicts made in this process, by (configuration digest, protocol delays, controller): the delays are not in the digest."""
+_VERDICTS: dict[tuple[Any, ...], SpecVerdict] = {}
+"""Verdicts made in this process, by configuration digest, protocol delays, specification and controller
+(the delays and the specification are not in the digest)."""
 
 
-def _fingerprint(ctrl: Controller) -> str:
+def fingerprint(ctrl: Controller) -> str:
     """What identifies a designed controller: its name and state-space matrices, to the bit."""
     h = hashlib.sha256(ctrl.name.encode())
     for M in (ctrl.ss.A, ctrl.ss.B, ctrl.ss.C, ctrl.ss.D):
@@ -171,10 +175,31 @@ def _fingerprint(ctrl: Controller) -> str:
     return h.hexdigest()[:16]
 
 
-def loop_check(cfg: Config, ctrl: Controller, tau_s: float) -> LoopStability:
-    """Closed-loop stability of ``ctrl`` on the model with the exact delay ``tau_s`` [s]."""
-    with _design_numerics(f"the loop of {ctrl.label}"):
-        return loop_stability(ctrl.C_fb * model.g_yu(cfg.plant), tau_s)
+def model_plants(cfg: Config) -> dict[str, Any]:
+    """The plants a loop must be stable with, by name: the design model ``G_yu`` (the paper's), and the model
+    with its actuator linearised (:func:`~twomass.model.linearized_plant`: the slope of ``u_ss`` and
+    ``k_m k_u``) at both ends and the middle of the stroke, where a calibrated ``u_ss`` can make the
+    same controller unstable."""
+    plants = {"the design model": model.g_yu(cfg.plant)}
+    for x1 in (cfg.rig.x1_min_m, cfg.rig.stroke_mid_m, cfg.rig.x1_max_m):
+        plants[f"the actuator linearised at x1 = {x1 * 1e3:g} mm"] = model.transfer_function(model.linearized_plant(cfg, x1))
+    return plants
+
+
+def loop_check(cfg: Config, ctrl: Controller, tau_s: float) -> PlantsStability:
+    """Closed-loop stability of ``ctrl`` with the exact delay ``tau_s`` [s] on every plant of :func:`model_plants`."""
+    key = (cfg.digest(), fingerprint(ctrl), float(tau_s))
+    if key not in _STABILITY:
+        with _design_numerics(f"the loop of {ctrl.label}"):
+            each = {name: loop_stability(ctrl.C_fb * G, tau_s) for name, G in model_plants(cfg).items()}
+        if len(_STABILITY) >= 4 * _DESIGN_CACHE_SIZE:
+            _STABILITY.pop(next(iter(_STABILITY)))
+        _STABILITY[key] = PlantsStability(each)
+    return _STABILITY[key]
+
+
+_STABILITY: dict[tuple[str, str, float], PlantsStability] = {}
+"""Stability checks made in this process, by (configuration digest, controller, delay): a plan's and the verdict's share them."""
 
 
 def loop_prediction(cfg: Config, ctrl: Controller, tau_s: float) -> dict[str, Any]:
@@ -183,16 +208,20 @@ def loop_prediction(cfg: Config, ctrl: Controller, tau_s: float) -> dict[str, An
     Returns
     -------
     dict
-        ``stable``, ``rhp_roots``, ``crossover_rad_s`` [rad/s], ``phase_margin_deg`` [deg] (the smallest
-        over the gain crossovers) and ``gain_margin`` [-] (``inf`` when the phase never crosses -180°).
+        ``tau_s`` [s] it was predicted for, ``stable`` (on every plant of :func:`model_plants`),
+        ``rhp_roots`` and ``unstable_on`` (the plant, empty if stable), and on the design model
+        ``crossover_rad_s`` [rad/s], ``phase_margin_deg`` [deg] (the smallest over the gain crossovers)
+        and ``gain_margin`` [-] (``inf`` when the phase never crosses -180°).
     """
-    key = (cfg.digest(), _fingerprint(ctrl), float(tau_s))
+    key = (cfg.digest(), fingerprint(ctrl), float(tau_s))
     if key in _LOOPS:
         return dict(_LOOPS[key])
     stab = loop_check(cfg, ctrl, tau_s)
     with _design_numerics(f"the loop of {ctrl.label}"):
         m = delay_margins(ctrl.C_fb * model.g_yu(cfg.plant), tau_s)
-    out = {"stable": stab.stable, "rhp_roots": stab.rhp_roots, "crossover_rad_s": m.crossover_rad_s,
+    worst = stab.worst
+    out = {"tau_s": float(tau_s), "stable": stab.stable, "rhp_roots": stab.each[worst].rhp_roots,
+           "unstable_on": "" if stab.stable else worst, "crossover_rad_s": m.crossover_rad_s,
            "phase_margin_deg": m.min_phase_margin_deg, "gain_margin": m.gain_margin}
     if len(_LOOPS) >= 4 * _DESIGN_CACHE_SIZE:
         _LOOPS.pop(next(iter(_LOOPS)))
@@ -207,7 +236,10 @@ _LOOPS: dict[tuple[str, str, float], dict[str, Any]] = {}
 def describe_loop(label: str, delay_factor: float, loop: dict[str, Any]) -> str:
     """``"C_FO at 1.1 tau_n: unstable (2 closed-loop roots in the right half plane), phase margin -20.3° at 3.801 rad/s"``."""
     n = int(loop.get("rhp_roots", 0))
-    state = "stable" if loop.get("stable") else f"unstable ({n} closed-loop root{'' if n == 1 else 's'} in the right half plane)"
+    state = "stable" if loop.get("stable") else f"unstable ({n} closed-loop root{'' if n == 1 else 's'} in the right half plane"
+    if not loop.get("stable"):
+        on = loop.get("unstable_on", "")
+        state += f" on {on})" if on and on != "the design model" else ")"
     return (f"{label} at {delay_factor:g} tau_n: {state}, phase margin {loop['phase_margin_deg']:.1f}° at "
             f"{loop['crossover_rad_s']:.3f} rad/s, gain margin {loop['gain_margin']:.2f}")
 

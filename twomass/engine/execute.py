@@ -80,7 +80,8 @@ def check_loops(plans: Sequence[ExperimentPlan], driver: DriverSpec, allow_unsta
     """Refuse, before anything runs, plans whose closed loop the model predicts unstable on a hardware driver.
 
     Each plan carries the model's prediction at its own delay (:attr:`ExperimentPlan.loop`).  On a driver that
-    moves hardware (:attr:`DriverSpec.hardware`) such a plan is refused unless ``allow_unstable``; elsewhere (the
+    moves hardware (:attr:`DriverSpec.hardware`) a closed-loop plan without a prediction for its delay is
+    refused (fail closed), and one predicted unstable unless ``allow_unstable``; elsewhere (the
     twin, where sweeps explore instability on purpose) it runs, with one :class:`~twomass.errors.DesignWarning`
     per controller and delay.
 
@@ -91,6 +92,9 @@ def check_loops(plans: Sequence[ExperimentPlan], driver: DriverSpec, allow_unsta
     """
     unstable: dict[tuple[str, float], ExperimentPlan] = {}
     for plan in plans:
+        if driver.hardware and plan.controller is not None and not plan.loop_predicted:
+            raise InputError(f"refusing to run on the {driver.name}: plan {plan.key} carries no prediction of its loop at its "
+                             f"delay tau = {plan.tau_s:.4g} s (build it with its controller, e.g. at_delay(..., ctrl))")
         if plan.predicted_unstable:
             unstable.setdefault((plan.controller_name, plan.delay_factor), plan)
     if not unstable:

@@ -254,11 +254,17 @@ class ExperimentPlan:
     info: dict[str, Any] = field(default_factory=dict, metadata=_row(
         "mapping", "-", "what the protocol adds (JSON-ready)", wire=False, optional=True))
     loop: dict[str, Any] = field(default_factory=dict, metadata=_row(
-        "mapping", "-", "the closed loop on the configured model at this plan's delay: stable, rhp_roots, "
+        "mapping", "-", "the closed loop on the configured model at this plan's delay: tau_s, stable, rhp_roots, unstable_on, "
         "crossover_rad_s, phase_margin_deg, gain_margin (empty: open loop, or not predicted)", wire=False, optional=True))
     design_spec: dict[str, Any] = field(default_factory=dict, metadata=_row(
         "mapping", "-", "the controller's verdict on [design]'s specification: ok, violations "
         "(empty: open loop, or not checked)", wire=False, optional=True))
+
+    @property
+    def loop_predicted(self) -> bool:
+        """:attr:`loop` holds the model's prediction for this plan's own delay (not empty, not one for another delay)."""
+        tau = self.loop.get("tau_s")
+        return bool(self.loop) and isinstance(tau, float) and abs(tau - self.tau_s) <= 1e-12 * max(1.0, self.tau_s)
 
     @property
     def predicted_unstable(self) -> bool:

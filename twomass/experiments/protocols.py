@@ -13,7 +13,7 @@ from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED, Config
 from ..design.controller import Controller, DiscreteController
 from ..design.feedforward import flatness_feedforward
 from ..design.sensitivity import disturbance_responses
-from ..design.stage import design_verdict, loop_prediction
+from ..design.stage import design_verdict, fingerprint, loop_prediction
 from ..errors import InputError, LimitError
 from ..names import PROTOCOLS, check_protocol
 from .plan import ExperimentPlan, Limits
@@ -133,6 +133,30 @@ def _grid(cfg: Config, duration_s: float) -> np.ndarray:
     return np.arange(n) * cfg.rig.Ts_s
 
 
+def _tracking_signals(cfg: Config, feedforward: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Time [s], reference [m] and feedforward [V] of the tracking protocol: the same for every controller with
+    (or without) the feedforward, every delay and every repetition, so computed once (the arrays are shared
+    by the plans, which never write them)."""
+    key = (cfg.digest(), feedforward)
+    if key not in _SIGNALS:
+        tp = cfg.protocol.tracking
+        tau_n = model.nominal_delay(cfg.plant)
+        t = _grid(cfg, tp.start_s + tp.horizon_s)
+        r = transition(t, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=0)[0]
+        if feedforward:
+            ahead = transition(t + tau_n, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=3)
+            u_ff = flatness_feedforward(cfg.plant, t + tau_n, ahead)
+        else:
+            u_ff = np.zeros_like(t)
+        if len(_SIGNALS) >= 8:
+            _SIGNALS.pop(next(iter(_SIGNALS)))
+        _SIGNALS[key] = (t, np.ascontiguousarray(r, dtype=float), np.ascontiguousarray(u_ff, dtype=float))
+    return _SIGNALS[key]
+
+
+_SIGNALS: dict[tuple[str, bool], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
 def tracking_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition: int, seed: int,
                   disc: DiscreteController | None = None) -> ExperimentPlan:
     """Set-point change ``r0 -> r1`` by the 7th-order transition polynomial.
@@ -145,13 +169,7 @@ def tracking_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition
     tau_n = model.nominal_delay(cfg.plant)
     if ctrl.flatness_feedforward and tp.start_s < tau_n:
         raise InputError(f"protocol.tracking.start_s must be >= tau_n = {tau_n:.4f} s to issue the feedforward ahead of the delay")
-    t = _grid(cfg, tp.start_s + tp.horizon_s)
-    r = transition(t, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=0)[0]
-    if ctrl.flatness_feedforward:
-        ahead = transition(t + tau_n, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=3)
-        u_ff = flatness_feedforward(cfg.plant, t + tau_n, ahead)
-    else:
-        u_ff = np.zeros_like(t)
+    t, r, u_ff = _tracking_signals(cfg, ctrl.flatness_feedforward)
     disc = disc or ctrl.discretize(cfg.rig.Ts_s)
     x0 = (tp.r0_m, 0.0, tp.r0_m, 0.0)
     info = {"r0_m": tp.r0_m, "r1_m": tp.r1_m, "transition_s": tp.transition_s, "start_s": tp.start_s,
@@ -205,35 +223,57 @@ def predict_disturbance_peaks(cfg: Config, ctrl: Controller, d_segment_V: np.nda
     n = d_segment_V.size
     pre = model.precompensation(cfg)
     n_fft = 2 * n  # zero-padded: a response that outlasts the segment does not wrap around into its start
-    w = 2 * np.pi * np.fft.rfftfreq(n_fft, cfg.rig.Ts_s)
     D = np.fft.rfft(np.asarray(d_segment_V, dtype=float) / pre.gain, n_fft)  # model volts
-    live = np.abs(D) > 1e-12 * np.max(np.abs(D))
-    lin = model.linearized_plant(cfg, dp.x0[0])
-    T = disturbance_responses(ctrl.C_fb, ct.ss(lin.A, lin.B, lin.C, 0.0), tau_s, w[live])
-    T["v"] = 1.0 + np.exp(-1j * w[live] * tau_s) * T["u"]  # plant input (model volts): d plus the delayed command
-    resp = {}
-    for key in ("u", "v", "x1", "y"):
-        spec = np.zeros_like(D)
-        spec[live] = T[key] * D[live]
-        resp[key] = np.fft.irfft(spec, n_fft)[:n]
+    T = _disturbance_responses(cfg, ctrl, tau_s, n_fft)
+    resp = {key: np.fft.irfft(T[key] * D, n_fft)[:n] for key in ("u", "v", "x1", "y")}
     jit = cfg.rig.jitter_amplitude_V
-    u = pre.bias_V + pre.gain * resp["u"]
-    v = pre.bias_V + pre.gain * resp["v"]
+    u_rest = float(model.u_ss(cfg.actuator.u_ss_coeffs, dp.x0[0]))  # the command holding the resting point (the plan's u_hold)
+    u = u_rest + pre.gain * resp["u"]
+    v = u_rest + pre.gain * resp["v"]
     x1 = dp.x0[0] + resp["x1"]
     y = dp.x0[2] + resp["y"]
-    return {"u_min_V": float(u.min() - jit), "u_max_V": float(u.max() + jit),
-            "v_min_V": float(v.min() - jit), "v_max_V": float(v.max() + jit),
-            "x1_min_m": float(x1.min()), "x1_max_m": float(x1.max()), "y_min_m": float(y.min()), "y_max_m": float(y.max())}
+    out = {"u_min_V": float(u.min() - jit), "u_max_V": float(u.max() + jit),
+           "v_min_V": float(v.min() - jit), "v_max_V": float(v.max() + jit),
+           "x1_min_m": float(x1.min()), "x1_max_m": float(x1.max()), "y_min_m": float(y.min()), "y_max_m": float(y.max())}
+    if not all(np.isfinite(list(out.values()))):
+        raise InputError(f"the disturbance's response with {ctrl.label} at tau = {tau_s:.4g} s cannot be predicted (not finite); "
+                         "refusing to check its limits")
+    return out
+
+
+def _disturbance_responses(cfg: Config, ctrl: Controller, tau_s: float, n_fft: int) -> dict[str, np.ndarray]:
+    """The loop's responses from ``d`` to ``u, v, x1, y`` at the FFT's frequencies: the same for every seed, so
+    computed once per controller, delay and length (:func:`predict_disturbance_peaks`)."""
+    key = (cfg.digest(), fingerprint(ctrl), float(tau_s), n_fft)
+    if key not in _RESPONSES:
+        w = 2 * np.pi * np.fft.rfftfreq(n_fft, cfg.rig.Ts_s)
+        w[0] = 1e-9 * w[1]  # the constant part's response as its limit (with integral action the loop's at 0 is 0/0)
+        lin = model.linearized_plant(cfg, cfg.protocol.disturbance.x0[0])
+        T = disturbance_responses(ctrl.C_fb, ct.ss(lin.A, lin.B, lin.C, 0.0), tau_s, w)
+        T["v"] = 1.0 + np.exp(-1j * w * tau_s) * T["u"]  # plant input (model volts): d plus the delayed command
+        if len(_RESPONSES) >= 8:
+            _RESPONSES.pop(next(iter(_RESPONSES)))
+        _RESPONSES[key] = T
+    return _RESPONSES[key]
+
+
+_RESPONSES: dict[tuple, dict[str, np.ndarray]] = {}
 
 
 def disturbance_headroom(cfg: Config, ctrl: Controller, d_unit: np.ndarray, tau_s: float) -> dict[str, float]:
     """Largest peak [V] of the disturbance shape ``d_unit`` (peak 1) that keeps each signal of
-    :data:`DISTURBANCE_LIMITS` inside its limits on the linear model (``inf``: never reached)."""
-    pre = model.precompensation(cfg)
+    :data:`DISTURBANCE_LIMITS` inside its limits on the linear model (``inf``: never reached).
+
+    Raises
+    ------
+    InputError
+        If the response cannot be predicted (not finite): refused rather than passed.
+    """
     pk = predict_disturbance_peaks(cfg, ctrl, d_unit, tau_s)
     jit = cfg.rig.jitter_amplitude_V
     rig, x0 = cfg.rig, cfg.protocol.disturbance.x0
-    rest = {"u": pre.bias_V, "v": pre.bias_V, "x1": x0[0], "y": x0[2]}
+    u_rest = float(model.u_ss(cfg.actuator.u_ss_coeffs, x0[0]))
+    rest = {"u": u_rest, "v": u_rest, "x1": x0[0], "y": x0[2]}
     bounds = {"u": (rig.u_min_V + jit, rig.u_max_V - jit), "v": (rig.u_min_V + jit, rig.u_max_V - jit),
               "x1": (rig.x1_min_m, rig.x1_max_m), "y": (rig.y_min_m, rig.y_max_m)}
     unit = {"u": "V", "v": "V", "x1": "m", "y": "m"}

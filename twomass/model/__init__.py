@@ -12,6 +12,7 @@ from .plant import (
     omega0,
     plant_ss,
     state_matrices,
+    transfer_function,
     zeta0,
 )
 
@@ -33,6 +34,7 @@ __all__ = [
     "plant_ss",
     "precompensation",
     "state_matrices",
+    "transfer_function",
     "u_ss",
     "zeta0",
 ]

@@ -27,6 +27,7 @@ __all__ = [
     "omega0",
     "plant_ss",
     "state_matrices",
+    "transfer_function",
     "zeta0",
 ]
 
@@ -68,9 +69,16 @@ def plant_ss(p: PlantParams) -> ct.StateSpace:
 
 def g_yu(p: PlantParams) -> ct.TransferFunction:
     """``G_yu(s) = C (sI - A)^-1 B`` [m/V] (paper eq. 2)."""
+    return transfer_function(state_matrices(p))
+
+
+def transfer_function(sm: StateMatrices) -> ct.TransferFunction:
+    """``C (sI - A)^-1 B`` of ``sm`` [m/V], with the state-space conversion's round-off removed: leading
+    numerator coefficients below 1e-12 of the largest (a spurious zero near infinity), and the tiny
+    constant term a free integrator leaves in the denominator."""
     import control as ct
 
-    G = ct.tf(plant_ss(p))
+    G = ct.tf(ct.ss(sm.A, sm.B, sm.C, 0.0))
     num = np.real_if_close(G.num[0][0])
     den = np.real_if_close(G.den[0][0])
     # drop round-off leading zeros / the tiny constant term of the free integrator
