@@ -35,7 +35,10 @@ __all__ = [
     "TERMINATED_EXIT",
     "WorkerPool",
     "can_fork",
+    "child_env",
+    "deferred_interrupts",
     "die_with_parent",
+    "end_with_parent_if_asked",
     "fork_context",
     "install_sigterm",
     "limit_blas_threads",
@@ -62,6 +65,41 @@ class _State:
 
     terminated = False   # SIGTERM arrived
     busy = False         # a pool worker running a task
+    deferring = False    # inside deferred_interrupts(): an interrupt waits for its end
+    pending: BaseException | None = None
+
+
+def _interrupt(exc: BaseException) -> None:
+    """Raise ``exc`` here, or hold it until the end of the :func:`deferred_interrupts` block that is running."""
+    if _State.deferring:
+        if _State.pending is None:
+            _State.pending = exc
+        return
+    raise exc
+
+
+@contextlib.contextmanager
+def deferred_interrupts() -> Iterator[None]:
+    """Hold Ctrl-C and SIGTERM for the duration of the block; their exception is raised as it ends.
+
+    For the few steps that must happen together or not at all (one batch of a run into all its files,
+    a run's commit): a signal never lands between them.  The handlers of :func:`install_sigterm`
+    and of the pool's workers honour it; Python's own SIGINT handler is replaced by one that does.
+    A block that raises an exception of its own keeps it (the held interrupt then waits for the
+    next block, or is lost with the command that is failing anyway; :func:`terminated` still says
+    that SIGTERM came).
+    """
+    if _State.deferring:  # nested: the outer block decides
+        yield
+        return
+    _State.deferring, _State.pending = True, None
+    try:
+        yield
+    finally:
+        _State.deferring = False
+    held, _State.pending = _State.pending, None
+    if held is not None:
+        raise held
 
 
 def terminated() -> bool:
@@ -81,25 +119,33 @@ def _on_sigterm(signum: int, frame: FrameType | None) -> None:
     if _State.terminated:
         return
     _State.terminated = True
-    raise Terminated()
+    _interrupt(Terminated())
+
+
+def _on_sigint(signum: int, frame: FrameType | None) -> None:
+    """Ctrl-C: :class:`KeyboardInterrupt`, as Python's own handler raises it, but held by :func:`deferred_interrupts`."""
+    _interrupt(KeyboardInterrupt())
 
 
 @contextlib.contextmanager
 def install_sigterm() -> Iterator[None]:
     """Within the block, SIGTERM raises :class:`~twomass.errors.Terminated` (once) and :func:`terminated`
-    turns true; the previous handler comes back after it.  Only the main thread can set a handler:
-    elsewhere this does nothing."""
+    turns true, and Ctrl-C raises KeyboardInterrupt -- both held by :func:`deferred_interrupts`; the
+    previous handlers come back after it.  Only the main thread can set a handler: elsewhere this does nothing."""
     import threading
 
     _State.terminated = False
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    old_term = signal.signal(signal.SIGTERM, _on_sigterm)
+    old_int = signal.signal(signal.SIGINT, _on_sigint) if signal.getsignal(signal.SIGINT) is signal.default_int_handler else None
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, old)
+        signal.signal(signal.SIGTERM, old_term)
+        if old_int is not None:
+            signal.signal(signal.SIGINT, old_int)
 
 
 def die_with_parent(sig: int = signal.SIGTERM) -> None:
@@ -111,6 +157,27 @@ def die_with_parent(sig: int = signal.SIGTERM) -> None:
         with contextlib.suppress(OSError, AttributeError):
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+
+
+PARENT_PID_VARIABLE = "TWOMASS_PARENT_PID"
+"""Set by :func:`child_env` for a twomass command started as a child: the command then ends with its parent."""
+
+
+def child_env(env: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment for a twomass command started as a child of this process: it ends when this one does
+    (:func:`end_with_parent_if_asked`), which a ``preexec_fn`` could not do safely in a process with threads."""
+    return {**(os.environ if env is None else env), PARENT_PID_VARIABLE: str(os.getpid())}
+
+
+def end_with_parent_if_asked() -> None:
+    """In a twomass command started by :func:`child_env`: end with the parent (``PR_SET_PDEATHSIG``), or at once if
+    it is gone already; the variable is not passed on to this command's own children."""
+    want = os.environ.pop(PARENT_PID_VARIABLE, None)
+    if want is None:
+        return
+    die_with_parent()
+    if str(os.getppid()) != want:  # the parent died before prctl: no signal will come
+        os._exit(TERMINATED_EXIT)
 
 
 def can_fork() -> bool:
@@ -144,14 +211,15 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0, terminate: boo
 # ---------------------------------------------------------------------------- the worker pool
 
 def _on_worker_signal(signum: int, frame: FrameType | None) -> None:
-    """A pool worker's SIGTERM/SIGINT: interrupt the running task, or exit at once when idle."""
+    """A pool worker's SIGTERM/SIGINT: interrupt the running task (held by :func:`deferred_interrupts`), or exit
+    at once when idle."""
     if not _State.busy:
         os._exit(TERMINATED_EXIT)
     _State.busy = False
     _State.terminated = signum == signal.SIGTERM
     for sig in (signal.SIGTERM, signal.SIGINT):  # a second signal while the task cleans up: ignored
         signal.signal(sig, signal.SIG_IGN)
-    raise Terminated("interrupted (Ctrl-C)" if signum == signal.SIGINT else "terminated (SIGTERM)")
+    _interrupt(Terminated("interrupted (Ctrl-C)" if signum == signal.SIGINT else "terminated (SIGTERM)"))
 
 
 def _init_worker(parent_pid: int, pids: Any) -> None:
@@ -200,6 +268,10 @@ class WorkerPool:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Cancel what has not started, wait for what runs, end the workers (again: nothing happens)."""
         self._executor.shutdown(wait=True, cancel_futures=True)
 
     def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:

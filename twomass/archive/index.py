@@ -117,7 +117,7 @@ class RunIndex:
         if n:
             raise ArchiveError(f"the run index {self.path} is missing but {self.layout.runs_dir} holds {n} run file(s); {VERIFY_HINT}")
 
-    def append(self, row: dict[str, Any], then: Callable[[], None] | None = None) -> None:
+    def append(self, row: dict[str, Any], then: Callable[[], None] | None = None, replace: bool = False) -> None:
         """Append a finished run's row under the archive's lock: the run's commit.
 
         Parameters
@@ -126,19 +126,28 @@ class RunIndex:
             The index row.
         then : callable, optional
             Called once the row is written, still under the lock (the writer renames its MCAP there).
+        replace : bool
+            The run is indexed: its row is replaced (a repair), in its place.
 
         Raises
         ------
         ArchiveError
-            If the run is already indexed, or the index is unreadable.
+            If the run is already indexed (and not ``replace``), or not (and ``replace``), or the index is unreadable.
         """
         with archive_lock(self.layout):
             new = pa.Table.from_pylist([row], schema=INDEX_SCHEMA)
             if self.path.exists():
                 old = self.table()
-                if row["run_id"] in set(old.column("run_id").to_pylist()):
+                ids = old.column("run_id").to_pylist()
+                if replace:
+                    if row["run_id"] not in ids:
+                        raise ArchiveError(f"run {row['run_id']} is not in the index")
+                    i = ids.index(row["run_id"])
+                    new = pa.concat_tables([old.slice(0, i), new, old.slice(i + 1)])
+                elif row["run_id"] in set(ids):
                     raise ArchiveError(f"run {row['run_id']} is already in the index")
-                new = pa.concat_tables([old, new])
+                else:
+                    new = pa.concat_tables([old, new])
             write_parquet(new, self.path)
             if then is not None:
                 then()

@@ -33,6 +33,7 @@ import pyarrow as pa
 from ..errors import ArchiveError, reason
 from ..files import fsync_dir, sha256_file
 from ..record import metadata_strings
+from ..status import RunStatus
 from ..timestamps import parse_utc
 from .claims import claim_files, claim_held, remove_stale_claim
 from .index import RunIndex
@@ -385,6 +386,17 @@ def samples_encoding_intact(run: IndexedRun) -> str | None:
 
 RunCheck = Callable[[IndexedRun], str | None]
 
+def complete_run_has_every_planned_sample(run: IndexedRun) -> str | None:
+    """A complete run holds exactly the samples its plan has (a target that ended early is no complete run)."""
+    if run.row.get("status") != RunStatus.COMPLETE:
+        return None
+    plan = run.metadata.get("plan")
+    planned = plan.get("n_samples") if isinstance(plan, Mapping) else None
+    if planned is None or int(run.row["samples"]) == int(planned):
+        return None
+    return f"complete with {int(run.row['samples'])} samples, but its plan has {int(planned)}"
+
+
 RUN_CHECKS: list[RunCheck] = [
     mcap_present,
     mcap_intact,
@@ -397,6 +409,7 @@ RUN_CHECKS: list[RunCheck] = [
     mcap_metadata_names_run,
     index_file_names,
     index_matches_metadata,
+    complete_run_has_every_planned_sample,
     mcap_messages_decode,
     samples_match_messages,
     samples_encoding_intact,

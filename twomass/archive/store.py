@@ -26,6 +26,8 @@ from .integrity import VerifyReport
 from .layout import MARKER, VERIFY_HINT, Layout, enclosing_archive, partial_path, resolved, write_marker
 from .lock import archive_lock
 from .parquetio import PARQUET_ERRORS, read_parquet, write_parquet
+from .repair import Repair
+from .repair import repair as repair_runs
 from .schemas import FORMAT_VERSION, INDEX_SCHEMA, READABLE_FORMATS, SAMPLE_COLUMNS
 from .writer import RunWriter
 
@@ -380,6 +382,11 @@ class Archive(Layout):
         VerifyReport
         """
         return integrity.verify(self, self.run_index, deep)
+
+    def repair(self, dry_run: bool = False) -> tuple[list[Repair], list[str]]:
+        """Bring the committed runs whose files disagree (or complete runs short of their plan) back to a consistent
+        state, marked aborted (:mod:`twomass.archive.repair`); returns the repairs and the unreadable runs."""
+        return repair_runs(self, self.run_index, dry_run)
 
     def gc(self, dry_run: bool = False) -> list[str]:
         """Remove the remains of killed writes: temporary files, files of runs without an index

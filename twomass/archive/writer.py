@@ -23,6 +23,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ArchiveError, InputError
 from ..files import fsync_dir, sha256_file
+from ..processes import deferred_interrupts
 from ..record import log_times_ns, metadata_strings, status_message
 from ..status import RunStatus
 from ..timestamps import parse_utc, utc_from_ns
@@ -35,9 +36,10 @@ from .schemas import SAMPLE_COLUMNS, SAMPLES_ENCODING, samples_table
 
 __all__ = ["FAULT_POINTS", "RunWriter"]
 
-FAULT_POINTS = ("samples_written", "index_written")
-"""The instants of the commit a crash test can stop a writer at (:attr:`RunWriter.fault`): after the samples
-file, before the index row; after the index row, before the MCAP's rename."""
+FAULT_POINTS = ("batch_in_mcap", "samples_written", "index_written")
+"""The instants a crash test can stop a writer at (:attr:`RunWriter.fault`): a batch in the MCAP, not yet in
+the columns; in the commit, after the samples file and before the index row; after the index row and before
+the MCAP's rename."""
 
 
 class RunWriter:
@@ -57,6 +59,11 @@ class RunWriter:
         and ``repetition``, may name the ``run_id``.
     attachments : mapping
         ``name -> (media type, content)`` stored in the MCAP.
+    start_ns : int, optional
+        The run's start [ns since the epoch] (default now; a repair keeps the run's own).
+    replace : bool
+        The run is indexed already and this writes it anew (:mod:`twomass.archive.repair`): its commit
+        replaces its index row and its files.
 
     Raises
     ------
@@ -67,9 +74,10 @@ class RunWriter:
     """
 
     def __init__(self, archive: Layout, index: RunIndex, meta: Mapping[str, Any],
-                 attachments: Mapping[str, tuple[str, bytes]]) -> None:
+                 attachments: Mapping[str, tuple[str, bytes]], *, start_ns: int | None = None, replace: bool = False) -> None:
         self.archive = archive
         self._index = index
+        self._replace = replace
         self.meta = dict(meta)
         for key in ("protocol", "controller", "delay_factor", "repetition"):
             if key not in self.meta:
@@ -80,7 +88,7 @@ class RunWriter:
                                                                  float(self.meta["delay_factor"]), int(self.meta["repetition"]))
         check_run_id(self.run_id)
         self.meta["run_id"] = self.run_id
-        self.start_ns: int = time.time_ns()
+        self.start_ns: int = time.time_ns() if start_ns is None else int(start_ns)
         """The run's start [ns since the epoch, UTC]: sample ``k`` is logged at ``start_ns + k * Ts``."""
         self.meta.setdefault("started_utc", utc_from_ns(self.start_ns))
         self.meta.setdefault("software_version", __version__)
@@ -131,6 +139,10 @@ class RunWriter:
         """
         if self.finished is not None:
             raise ArchiveError(f"run {self.run_id} is finished")
+        with deferred_interrupts():  # the batch goes into the MCAP and the columns together, or into neither
+            self._append(cols, published_ns)
+
+    def _append(self, cols: Mapping[str, np.ndarray], published_ns: int | None) -> None:
         k = np.asarray(cols["k"], dtype=np.int64)
         n = k.size
         data = {c: np.asarray(cols.get(c, np.full(n, np.nan)), dtype=np.float64) for c in SAMPLE_COLUMNS[1:]}
@@ -139,6 +151,7 @@ class RunWriter:
         else:  # no period recorded (an imported run): the samples' own times
             log_ns = np.int64(self.start_ns) + np.round(np.nan_to_num(data["t_s"]) * 1e9).astype(np.int64)
         self._mcap.write_samples(data, log_ns, time.time_ns() if published_ns is None else published_ns)
+        self._at("batch_in_mcap")
         self._last_log_ns = int(log_ns[-1]) if n else self._last_log_ns
         self._cols["k"].append(k)
         for c, v in data.items():
@@ -164,7 +177,14 @@ class RunWriter:
         """
         if self.finished is not None:
             return self.finished
+        with deferred_interrupts():  # a signal never lands inside the commit: it comes after it
+            return self._finish(status, reason, extra)
+
+    def _finish(self, status: str, reason: str, extra: Mapping[str, Any] | None) -> dict[str, Any]:
         a = self.archive
+        if self._mcap.count != self.count:  # a batch reached one file and not the other: never commit that
+            raise ArchiveError(f"run {self.run_id}: its MCAP holds {self._mcap.count} samples and its columns {self.count}; "
+                               "not committed (gc removes its files)")
         finished_ns = time.time_ns()
         meta = {**self.meta, **(extra or {}), "status": status, "reason": reason, "samples": self.count,
                 "finished_utc": utc_from_ns(finished_ns)}
@@ -209,7 +229,7 @@ class RunWriter:
         }
         try:
             self._at("samples_written")
-            self._index.append(row, then=self._rename)  # the commit: the row, then (under the lock) the rename
+            self._index.append(row, then=self._rename, replace=self._replace)  # the commit: the row, then the rename
         finally:
             self._file.close()  # releases the writer lock
         self.finished = row

@@ -36,6 +36,7 @@ from ..design import build_controller
 from ..drivers.sim import SimDriver
 from ..engine import execute
 from ..experiments import tracking_plan
+from ..processes import child_env
 from .kernel import best_time, c_reference_ns_per_step, kernel_ns_per_step
 from .link import rig_numbers
 from .live import measure_overhead
@@ -83,7 +84,7 @@ def _cli_s(args: Sequence[str], repeat: int = 1, cache_dir: Path | None = None) 
     ``cache_dir``: their ``TWOMASS_CACHE_DIR`` (default: this process's)."""
     from ..report.figcache import STORE_ENV
 
-    env = dict(os.environ) if cache_dir is None else {**os.environ, STORE_ENV: str(cache_dir)}
+    env = child_env() if cache_dir is None else child_env({**os.environ, STORE_ENV: str(cache_dir)})  # ends with the bench
     best = None
     for _ in range(repeat):
         t0 = time.perf_counter()
@@ -120,7 +121,7 @@ def _campaign_cold(cfg: Config, root: Path) -> dict:
     t0 = time.perf_counter()
     from ..report.figcache import STORE_ENV
 
-    env = {**os.environ, STORE_ENV: str(root.with_name(root.name + "-cache"))}  # cold: an empty figure store
+    env = child_env({**os.environ, STORE_ENV: str(root.with_name(root.name + "-cache"))})  # cold: an empty figure store
     r = subprocess.run([sys.executable, "-m", "twomass", "--config", str(cfg_file), "campaign", "--archive", str(root), "--json"],
                        capture_output=True, check=False, env=env)
     wall = time.perf_counter() - t0

@@ -156,6 +156,24 @@ def gc(archive: Path | None = ARCHIVE_OPT, dry_run: bool = typer.Option(False, "
     say(f"{len(removed)} file(s)")
 
 
+@app.command("repair", cls=Command)
+def repair(archive: Path | None = ARCHIVE_OPT, dry_run: bool = typer.Option(False, "--dry-run", help="Only list what would be repaired."),
+           as_json: bool = JSON_OPT) -> None:
+    """Bring runs whose files disagree on their samples back to a consistent state: keep what every file holds,
+    mark them aborted with the reason (a complete run short of its plan too)."""
+    done, unreadable = _open(archive).repair(dry_run=dry_run)
+    if as_json:
+        emit_json({"repaired": [r.to_dict() for r in done], "unreadable": unreadable, "dry_run": dry_run})
+    else:
+        for r in done:
+            say(f"{'would repair' if dry_run else 'repaired'} {r.run_id}: {r.reason}")
+        for line in unreadable:
+            say(f"unreadable, left alone: {line}")
+        say(f"{len(done)} run(s)")
+    if unreadable:
+        raise typer.Exit(1)
+
+
 @app.command("export", cls=Command)
 def export(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (see twomass archive list)."),
            fmt_: str = typer.Option(..., "--format", metavar="FORMAT", help="csv, parquet or mat."),

@@ -22,7 +22,7 @@ import typer
 
 from .. import __version__
 from ..errors import Terminated, TwomassError, TwomassWarning
-from ..processes import install_sigterm, limit_blas_threads, terminated
+from ..processes import end_with_parent_if_asked, install_sigterm, limit_blas_threads, terminated
 from . import common
 from .common import state
 
@@ -40,7 +40,7 @@ COMMANDS: dict[str, tuple[str, str | None]] = {
     "evaluate": ("report_cmd", None),
     "report": ("report_cmd", None),
     "sweep": ("sweep_cmd", None),
-    "archive": ("archive_cmd", "List, show, verify, export, import and clean up archived runs."),
+    "archive": ("archive_cmd", "List, show, verify, repair, export, import and clean up archived runs."),
     "identify": ("identify_cmd", "Identify k_u, the eigenfrequency, k_m; validate the model."),
     "rig": ("rig_cmd", "The real-time target: its emulator and a connectivity check."),
 }
@@ -152,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     143 terminated (SIGTERM).
     """
     limit_blas_threads()  # before numpy loads (twomass.processes.BLAS_THREAD_VARIABLES)
+    end_with_parent_if_asked()  # a command that twomass started ends with it
     args = sys.argv[1:] if argv is None else list(argv)
     with install_sigterm():  # SIGTERM is Ctrl-C (in the main thread; elsewhere no handler can be set)
         return _main(args)

@@ -15,6 +15,7 @@ The loop is ``L = -C_inf,2 * G`` (positive-feedback convention of hinfsyn).
 
 from __future__ import annotations
 
+import signal
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -26,7 +27,7 @@ import scipy.linalg as sla
 from ..config import Config, HinfDesignParams
 from ..errors import DesignError
 from ..model import nominal_delay, pade, plant_ss
-from ..processes import fork_context
+from ..processes import die_with_parent, fork_context
 
 __all__ = ["HinfDesign", "design_hinf", "generalized_plant", "substitute_integrator", "weights"]
 
@@ -117,6 +118,11 @@ apart can make slycot's gamma iteration run for many minutes)."""
 
 
 def _hinfsyn_child(P: ct.StateSpace, conn: Connection) -> None:
+    # inside slycot's Fortran no Python handler runs: SIGTERM must end this process by itself, and the
+    # parent's death too (a SIGKILLed command left the child computing for 80 minutes)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    die_with_parent(signal.SIGKILL)
     try:
         K, _, gamma, _ = ct.hinfsyn(P, 2, 1)
         conn.send(("ok", (np.asarray(K.A), np.asarray(K.B), np.asarray(K.C), np.asarray(K.D), float(gamma))))

@@ -11,13 +11,14 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future
 from concurrent.futures import wait as futures_wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 from ..archive import open_archive
 from ..archive.claims import PlanClaims
 from ..config import Config
 from ..drivers import DriverSpec, Warmable
-from ..errors import RunAborted, TwomassError
+from ..errors import DriverError, RunAborted, TwomassError
 from ..experiments.plan import ExperimentPlan
 from ..processes import WorkerPool
 from ..status import RunStatus
@@ -56,6 +57,16 @@ def _work(task: PlanTask) -> RunResult | None:
         return claimed(task.plan, archive, task.cfg, task.claims, task.wait, run)
     except TwomassError as exc:  # the claim failed (a read-only archive), or the complete run there is unreadable
         return RunFailure(task.plan.key, RunStatus.FAILED, str(exc))
+
+
+MAX_BROKEN_POOLS = 3
+"""How often worker processes may die under a command before it gives up (each time the plans they held are lost)."""
+
+
+def _lost(plan: ExperimentPlan) -> RunFailure:
+    """The result of a plan whose worker process died (killed): failed, and a resumed campaign runs it again."""
+    return RunFailure(plan.key, RunStatus.FAILED, f"lost: the worker process running plan {plan.key} died (killed, e.g. by the "
+                                                   "OOM killer); its partial files are left for gc, and a resumed campaign runs it again")
 
 
 def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, ctx: RunContext, *, resume: bool = False,
@@ -118,33 +129,51 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, ctx: RunContext, *, 
         warming = ctx.driver.make(cfg)
         if isinstance(warming, Warmable):  # once here, not once per forked worker (the twin's kernel: 0.4 s)
             warming.warm(plans[todo[0]])
-        with WorkerPool(workers) as pool:
-            futs: dict[Future, int] = {}
-            try:
-                for wait in (False, True):
-                    left: list[int] = []
-                    queue = list(todo)
-                    while (queue and more()) or futs:
-                        # one plan queued beyond those running (no worker waits for work), never more: after an
-                        # error (a full disk) only the plans already handed to the pool run, not every plan left
-                        while queue and more() and len(futs) <= workers:
-                            i = queue.pop(0)
-                            task = PlanTask(plans[i], cfg, str(archive.root), ctx.driver, docs.get(plans[i].controller_name),
-                                            claims, wait)
-                            futs[pool.submit(_work, task)] = i
-                        finished, _ = futures_wait(futs, return_when=FIRST_COMPLETED)
-                        for fut in sorted(finished, key=futs.__getitem__):
-                            arrived(futs.pop(fut), fut.result(), left)
-                    todo = sorted(left)
-            except KeyboardInterrupt:  # also Terminated: the workers archive their runs as aborted and exit
-                for f in futs:
-                    f.cancel()
-                pool.terminate()
-                raise
-            except BaseException:  # a worker's error that is not a run's (a full disk, a file-size limit): nothing more
-                for f in futs:     # is submitted; what the pool holds (running, or the one queued) ends as it will
-                    f.cancel()
-                raise
+        pool = WorkerPool(workers)
+        futs: dict[Future, int] = {}
+        broken = 0
+        try:
+            for wait in (False, True):
+                left: list[int] = []
+                queue = list(todo)
+                while (queue and more()) or futs:
+                    # one plan queued beyond those running (no worker waits for work), never more: after an
+                    # error (a full disk) only the plans already handed to the pool run, not every plan left
+                    while queue and more() and len(futs) <= workers:
+                        i = queue.pop(0)
+                        task = PlanTask(plans[i], cfg, str(archive.root), ctx.driver, docs.get(plans[i].controller_name),
+                                        claims, wait)
+                        futs[pool.submit(_work, task)] = i
+                    finished, _ = futures_wait(futs, return_when=FIRST_COMPLETED)
+                    lost = False
+                    for fut in sorted(finished, key=futs.__getitem__):
+                        i = futs.pop(fut)
+                        try:
+                            res = fut.result()
+                        except BrokenProcessPool:
+                            res, lost = _lost(plans[i]), True
+                        arrived(i, res, left)
+                    if lost:  # a worker died (the OOM killer, a kill -9): the pool is gone with every plan it held
+                        for i in sorted(futs.values()):
+                            arrived(i, _lost(plans[i]), left)
+                        futs.clear()
+                        broken += 1
+                        pool.close()
+                        if broken > MAX_BROKEN_POOLS:
+                            raise DriverError(f"the worker processes died {broken} times; last lost: {plans[i].key}")
+                        pool = WorkerPool(workers)  # the others go on in a new one
+                todo = sorted(left)
+        except KeyboardInterrupt:  # also Terminated: the workers archive their runs as aborted and exit
+            for f in futs:
+                f.cancel()
+            pool.terminate()
+            raise
+        except BaseException:  # a worker's error that is not a run's (a full disk, a file-size limit): nothing more
+            for f in futs:     # is submitted; what the pool holds (running, or the one queued) ends as it will
+                f.cancel()
+            raise
+        finally:
+            pool.close()
     else:
         driver = ctx.driver.make(cfg)
         for wait in (False, True):

@@ -42,7 +42,7 @@ from ... import __version__
 from ...config import Config, load_config
 from ...errors import DriverError, InputError
 from ...experiments.plan import ExperimentPlan, Limits
-from ...processes import stop_process
+from ...processes import child_env, stop_process
 from ...status import RunStatus
 from ..sim import SimSession, Twin, twin_from_config
 from . import protocol as P
@@ -842,7 +842,8 @@ def serve_process(config_paths: Sequence[str | Path] = (), realtime: bool = Fals
             log = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="twomass-emulator-"))) / "emulator.log"
         log = Path(log)
         with open(log, "w", encoding="utf-8") as fh:
-            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, text=True)
+            # ends with this process, also when it is SIGKILLed (the child sets PR_SET_PDEATHSIG: child_env)
+            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, text=True, env=child_env())
         try:
             t_end = time.monotonic() + timeout_s
             hit = None
