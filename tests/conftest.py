@@ -64,8 +64,12 @@ def short_protocol(horizon_s: float = 2.0, disturbance_start_s: float = 0.5, dis
                    repetitions: int | None = None, **protocol) -> dict:
     """Overrides for a short protocol (the tests' runs take seconds, not the paper's 21 s): tracking over
     ``horizon_s`` after its start, the disturbance from ``disturbance_start_s`` over ``disturbance_horizon_s``
-    (default ``horizon_s``); ``protocol`` adds further ``[protocol]`` keys."""
-    p: dict = {"tracking": {"horizon_s": horizon_s},
+    (default ``horizon_s``); ``protocol`` adds further ``[protocol]`` keys.  Below a 2 s horizon the set-point
+    move takes half of it (it must end inside the run)."""
+    tracking: dict = {"horizon_s": horizon_s}
+    if horizon_s < 2.0:  # the default 2 s move must end inside the run (issue 21): half the horizon
+        tracking["transition_s"] = horizon_s / 2
+    p: dict = {"tracking": tracking,
                "disturbance": {"start_s": disturbance_start_s,
                                "horizon_s": horizon_s if disturbance_horizon_s is None else disturbance_horizon_s}, **protocol}
     if repetitions is not None:

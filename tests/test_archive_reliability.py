@@ -152,6 +152,7 @@ delay_factors = [1.0]
 repetitions = 2
 [protocol.tracking]
 horizon_s = 1.0
+transition_s = 0.5
 [protocol.disturbance]
 start_s = 0.5
 horizon_s = 1.0
@@ -212,7 +213,7 @@ def test_a_resuming_pool_leaves_a_claimed_plan_for_last_and_runs_it_once_free(tm
     from twomass.engine import RunSummary, run_plans
     from twomass.experiments import tracking_plan
 
-    cfg = load_config(overrides={"protocol": {"tracking": {"horizon_s": 0.5}}})
+    cfg = load_config(overrides={"protocol": {"tracking": {"horizon_s": 0.5, "transition_s": 0.25}}})
     ctrl = build_controller(cfg, "fo")
     plans = [tracking_plan(cfg, ctrl, 1.0, rep, rep) for rep in (1, 2, 3)]
     a = open_archive(tmp_path / "a", create=True)

@@ -63,6 +63,47 @@ BAD_CONFIGS: list[tuple[str, str]] = [
     ("zero heartbeat", "[link]\nheartbeat_s = 0.0\n"),
     ("ku grid of two entries", "[identify]\nku_grid_mm = [2.0, 18.0]\n"),
     ("fit std above one", "[identify]\nfit_max_rel_std = 2.0\n"),
+    # round 2 (issue 21): values that validated one by one and broke a run later
+    ("huge k_m", "[actuator]\nk_m = 1e308\n"),
+    ("tiny k_m", "[actuator]\nk_m = 1e-6\n"),
+    ("huge twin k_m", "[sim]\nk_m = 1e6\n"),
+    ("zero damping", "[plant]\neta = 0\n"),
+    ("zero twin damping", "[sim.plant]\neta = 0.0\n"),
+    ("huge damping", "[plant]\neta = 1e12\n"),
+    ("zero spring damping", "[plant]\nzeta = 0.0\n"),
+    ("huge EMF constant", "[plant]\nPsi = 1e9\n"),
+    ("tiny resistance", "[plant]\nR = 1e-9\n"),
+    ("huge gravity", "[plant]\ng = 1e5\n"),
+    ("transition longer than the run", "[protocol.tracking]\ntransition_s = 100\n"),
+    ("transition longer than the horizon", "[protocol.tracking]\ntransition_s = 5.0\nhorizon_s = 4.0\n"),
+    ("negative start", "[protocol.tracking]\nstart_s = -1.0\n"),
+    ("band above Nyquist", "[protocol.disturbance]\nband_high_rad_s = 1e5\n"),
+    ("band inverted", "[protocol.disturbance]\nband_low_rad_s = 30.0\n"),
+    ("disturbance larger than the input range", "[protocol.disturbance]\namplitude_V = 50.0\n"),
+    ("initial active mass outside the stroke", "[protocol.disturbance]\nx0 = [0.5, 0.0, 0.01, 0.0]\n"),
+    ("initial state of three entries", "[protocol.disturbance]\nx0 = [0.01, 0.0, 0.01]\n"),
+    ("huge sensor noise", "[sim]\nsensor_noise_std_m = 1.0\n"),
+    ("huge stiction", "[sim]\nstatic_friction_N = 1e6\n"),
+    ("sliding friction above stiction", "[sim]\nstatic_friction_N = 0.2\ncoulomb_friction_N = 0.5\n"),
+    ("huge stick velocity", "[sim]\nstick_velocity_m_s = 100.0\n"),
+    ("u_ss above u_max in the stroke", "[actuator]\nu_ss_coeffs = [4.3, 0.0, 20000.0]\n"),
+    ("twin u_ss above u_max", "[sim]\nu_ss_coeffs = [12.0, 0.0, 0.0]\n"),
+    ("u_max of a power line", "[rig]\nu_max_V = 1e6\n"),
+    ("stroke of a kilometre", "[rig]\nx1_max_m = 1000.0\n"),
+    ("inverted input range", "[rig]\nu_min_V = 10.0\nu_max_V = 0.0\n"),
+    ("jitter as large as the input range", "[rig]\njitter_amplitude_V = 10.0\n"),
+    ("safe output outside the input range", "[rig]\nsafe_output_V = -5.0\n"),
+    ("inverted watchdog", "[rig]\ny_min_m = 0.03\ny_max_m = 0.0\n"),
+    ("crossover out of band", "[design.fo]\ncrossover_rad_s = 1e6\n"),
+    ("crossover a word", '[design.fo]\ncrossover_rad_s = "fast"\n'),
+    ("gain and crossover both", "[design.fo]\nkpil_gain = 213.0\ncrossover_rad_s = 1.49\n"),
+    ("phase margin above 90", "[design]\nmin_phase_margin_deg = 120.0\n"),
+    ("gain margin below 1", "[design]\nmin_gain_margin = 0.5\n"),
+    ("zero W1 gain", "[design.hinf]\nw1_gain = 0.0\n"),
+    ("zero noise weight", "[design.hinf]\nmeasurement_noise_weight = 0.0\n"),
+    ("Oustaloup band inverted", "[design.fo]\noustaloup_low_rad_s = 100.0\n"),
+    ("negative loop delay", "[identify]\nloop_delay_factor = -1.0\n"),
+    ("zero reply timeout", "[link]\nreply_timeout_s = 0.0\n"),
     ("malformed TOML", "[plant\nk = 1\n"),
     ("duplicate key", "[plant]\nk = 1.0\nk = 2.0\n"),
     ("bare text", "this is not toml\n"),
@@ -208,17 +249,113 @@ def _bad_args(tmp: Path, arch: Path) -> list[list[object]]:
     ]
 
 
-def test_bad_command_lines(tmp_path, capsys, archive_dir):
-    before = tree_digest(archive_dir)
-    cases = _bad_args(tmp_path, archive_dir)
-    refused = [_refused(capsys, args) for args in cases]
-    assert len(refused) == len(cases)
-    assert tree_digest(archive_dir) == before
+def _bad_args_round_2(tmp: Path, arch: Path) -> list[list[object]]:
+    """Issue 21: numbers parsed strictly, empty list items and paths refused, every option checked before any write."""
+    spec = tmp / "sweep.toml"
+    if tmp.is_dir():
+        spec.write_text('[sweep]\nname = "s1"\ncontrollers = ["fo"]\nprotocols = ["tracking"]\ndelay_factors = [1.0]\ndraws = 1\n')
+    afile = tmp / "a-file"
+    return [
+        ["run", "tracking", "--delay", "1_0"],
+        ["run", "tracking", "--delay", "1,,2"],
+        ["run", "tracking", "--delay", "1,"],
+        ["run", "tracking", "--delay", " "],
+        ["run", "tracking", "--delay", "0x10"],
+        ["run", "tracking", "--delay", "1e400"],
+        ["run", "tracking", "--reps", "1_0"],
+        ["run", "tracking", "--reps", "0x3"],
+        ["run", "tracking", "--reps", "3.0"],
+        ["run", "tracking", "--seed", "1_000"],
+        ["run", "tracking", "--workers", "2_0"],
+        ["run", "disturbance", "--amplitude", "0_5"],
+        ["run", "disturbance", "--amplitude", "infinity"],
+        ["run", "tracking", "--controller", "fo,,hinf"],
+        ["run", "tracking", "--archive", ""],
+        ["campaign", "--archive", ""],
+        ["campaign", "--out", ""],
+        ["campaign", "--out", "/dev/full", "--archive", tmp / "new-archive"],
+        ["campaign", "--out", afile / "sub", "--archive", tmp / "new-archive"],
+        ["report", "--archive", ""],
+        ["report", "--driver", "bad", "--archive", arch],
+        ["report", "--driver", "bad", "--run-missing", "--archive", tmp / "new-archive"],
+        ["report", "--out", afile, "--archive", arch],
+        ["report", "--compare-archive", tmp / "nothing-here", "--run-missing", "--archive", tmp / "new-archive"],
+        ["archive", "list", "--archive", ""],
+        ["archive", "list", "--delay", "1_0", "--archive", arch],
+        ["archive", "list", "--delay", "nan", "--archive", arch],
+        ["archive", "export", "x", "--out", "", "--archive", arch],
+        ["archive", "import", afile, "--protocol", "tracking", "--controller", "fo", "--delay", "1_0", "--archive", arch],
+        ["archive", "import", afile, "--protocol", "tracking", "--controller", "fo", "--delay", "1", "--rep", "1.5",
+         "--archive", arch],
+        ["design", "--out", ""],
+        ["design", "--out", afile],
+        ["design", "--controller", "pid", "--out", tmp / "new-design"],
+        ["identify", "ku", "--grid", "2:1_8:2", "--archive", arch],
+        ["identify", "ku", "--grid", "2:18:", "--archive", arch],
+        ["identify", "ku", "--controller", "pid", "--archive", tmp / "new-archive"],
+        ["identify", "gain", "--controller", "pid", "--archive", tmp / "new-archive"],
+        ["identify", "all", "--controller", "pid", "--archive", tmp / "new-archive"],
+        ["identify", "all", "--workers", "1_0", "--archive", arch],
+        ["identify", "all", "--out", afile / "x.toml", "--archive", tmp / "new-archive"],
+        ["identify", "eigen", "--plots", afile, "--archive", tmp / "new-archive"],
+        ["sweep", spec, "--scheduler", "http://x", "--archive", tmp / "new-archive"],
+        ["sweep", spec, "--scheduler", "tcp://127.0.0.1:1", "--archive", tmp / "new-archive"],
+        ["sweep", spec, "--scheduler", "tcp://127.0.0.1:1", "--workers", "2", "--archive", arch],
+        ["sweep", spec, "--workers", "1_0", "--archive", arch],
+        ["sweep", spec, "--keep-samples", "-1", "--archive", arch],
+        ["rig", "serve", "--port", "0x10"],
+        ["rig", "serve", "--block-ms", "1_0"],
+        ["rig", "ping", "--target", "127.0.0.1:1", "--count", "1_0"],
+        ["--config", "", "design"],
+    ]
+
+
+def _tree(root: Path) -> dict[str, str]:
+    """Every file (sha256) and directory under ``root``: a refused command must change none and add none."""
+    files = tree_digest(root)
+    return files | {str(p.relative_to(root)) + "/": "dir" for p in root.rglob("*") if p.is_dir()}
+
+
+def test_bad_command_lines(tmp_path, capsys, archive_dir, monkeypatch):
+    """Each refused command leaves the whole tree as it was: the archive it names byte-identical, no new archive,
+    report or design directory anywhere (the working directory and $TWOMASS_ARCHIVE's default included)."""
+    cases = _bad_args(tmp_path, archive_dir) + _bad_args_round_2(tmp_path, archive_dir)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("TWOMASS_ARCHIVE", raising=False)
+    before = _tree(tmp_path)
+    for args in cases:
+        _refused(capsys, args)
+        after = _tree(tmp_path)
+        assert after == before, (args, set(after) ^ set(before))
 
 
 def test_the_corpus_is_large():
-    """The issue asks for at least 100 bad inputs."""
-    assert len(BAD_CONFIGS) + 8 + len(_bad_args(Path("/tmp"), Path("/tmp/a"))) >= 100
+    """The issues ask for at least 100 bad inputs, and 50 more in round 2 (issue 21)."""
+    n = len(BAD_CONFIGS) + 8 + len(_bad_args(Path("/tmp"), Path("/tmp/a"))) + len(_bad_args_round_2(Path("/tmp/c"), Path("/tmp/a")))
+    assert n >= 100 + 50 + 6
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+def test_an_out_that_is_a_fifo_or_a_device_is_refused_untouched(tmp_path, capsys, archive_dir, kind):
+    """``archive export --out`` and every ``--out`` file: a FIFO or a device node is refused, never replaced (as root,
+    ``--out /dev/full`` replaced the device node with a regular file)."""
+    import stat
+
+    from twomass.archive import open_archive
+
+    arch = archive_dir
+    run_id = open_archive(arch).index_table().column("run_id")[0].as_py()
+    if kind == "fifo":
+        target = tmp_path / "out.parquet"
+        os.mkfifo(target)
+    else:
+        target = Path("/dev/full")
+    mode = target.stat().st_mode
+    for args in (["archive", "export", run_id, "--format", "parquet", "--out", target, "--archive", arch],
+                 ["identify", "eigen", "--out", target, "--archive", arch]):
+        line = _refused(capsys, args)
+        assert "not a regular file" in line, line
+        assert target.stat().st_mode == mode and not stat.S_ISREG(target.stat().st_mode)
 
 
 @pytest.mark.parametrize("args", [["--config", "/dev/zero", "design"], ["run", "tracking", "--reps", "0"], ["archive", "list", "--archive", "/nonexistent"]])

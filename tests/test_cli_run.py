@@ -62,8 +62,10 @@ def test_run_seed_option(cli, small, tmp_path):
     (["run", "tracking", "--seed", "-5"], "seed must be in 0.."),
     (["run", "tracking", "--seed", "99999999999999999999999"], "seed must be in 0.."),
     (["run", "tracking", "--reps", "1000000000"], "--reps must be in 1..1000"),
-    (["run", "tracking", "--delay", ","], "no delay factors"),
-    (["run", "tracking", "--controller", ","], "no controller"),
+    (["run", "tracking", "--delay", ","], "--delay has an empty item"),
+    (["run", "tracking", "--delay", "1_0"], "--delay takes a number"),
+    (["run", "tracking", "--delay", "1,,2"], "--delay has an empty item in '1,,2'"),
+    (["run", "tracking", "--controller", ","], "--controller has an empty item"),
     (["campaign", "--out", "small.toml"], "not a directory"),
 ])
 def test_run_bad_input_one_line_exit_2(cli, small, tmp_path, args, words):

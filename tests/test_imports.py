@@ -25,7 +25,7 @@ ROOT = Path(twomass.__file__).parent
 LAYERS = (
     ("twomass", "status"),
     ("errors",),
-    ("names", "files", "timestamps", "processes", "record", "paper"),  # vocabulary and helpers
+    ("names", "parse", "files", "timestamps", "processes", "record", "paper"),  # vocabulary and helpers
     ("config",),                                  # parameters
     ("model",),
     ("design",),

@@ -245,7 +245,8 @@ def test_plan_integers_out_of_their_wire_range_are_refused_on_the_host(plans):
 # f9d0f37.  Rewrite the file (only on purpose: a format change) with ``python -m tests.test_plan_fields``.
 
 GOLDEN_FILE = Path(__file__).parent / "data" / "golden-plans.jsonl.xz"
-GOLDEN_OVERRIDES = {"protocol": {"tracking": {"start_s": 0.4, "horizon_s": 0.25}, "disturbance": {"start_s": 0.4, "horizon_s": 0.4}}}
+GOLDEN_OVERRIDES = {"protocol": {"tracking": {"start_s": 0.4, "horizon_s": 0.25, "transition_s": 0.2},  # stored with transition 2 s
+                                 "disturbance": {"start_s": 0.4, "horizon_s": 0.4}}}
 # the target that rebuilds the plans: only its Ts and limits matter (fixed here, not the defaults')
 GOLDEN_TARGET = {"rig": {"Ts_s": 2e-4, "u_min_V": 0.0, "u_max_V": 10.0, "y_min_m": -0.05, "y_max_m": 0.05}}
 GOLDEN = {

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +18,10 @@ import pytest
 
 from twomass.archive import open_archive
 from twomass.config import load_config
+from twomass.errors import TwomassWarning
 from twomass.evaluate.evaluation import evaluate_archive, metrics_table, stale_runs
 from twomass.evaluate.metrics import METRICS_VERSION
+from twomass.files import untrusted_reason
 from twomass.report import figcache
 from twomass.report.build import build_report
 from twomass.report.figcache import MANIFEST, FigureJob, figure_key, produce
@@ -161,6 +165,51 @@ def test_the_store_is_used_only_where_every_file_is_as_recorded(tmp_path, empty_
     assert produce([b.job()], tmp_path / "b", workers=1).rendered == ["b"]
     figcache.forget()
     assert produce([b.job()], tmp_path / "b2", workers=1).rendered == ["b"] and b.calls == 2
+
+
+def _forge(entry: Path, name: str, forged: bytes) -> None:
+    """Replace a stored file and its sha256 in ``entry.json``: what whoever can write the store can do."""
+    doc = json.loads((entry / "entry.json").read_text())
+    (entry / name).write_bytes(forged)
+    doc["files"] = [[n, hashlib.sha256(forged).hexdigest() if n == name else sha] for n, sha in doc["files"]]
+    (entry / "entry.json").write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("who", ["others", "group", "entry", "file", "owner"])
+def test_a_store_that_others_can_write_is_not_trusted(tmp_path, empty_store, who):
+    """A forged entry (file and checksum replaced) is shown from the user's own store -- their business -- but
+    never from one that others can write or that another user owns: the figure is drawn anew, said once."""
+    a = _Fig("a", "trusted")
+    figcache.forget()
+    produce([a.job()], tmp_path / "one", workers=1)
+    entry = empty_store / a.job().key
+    _forge(entry, "a.png", b"forged")
+    figcache.forget()
+    assert produce([a.job()], tmp_path / "own", workers=1).restored == ["a"]  # the user's own 0755 store
+    assert (tmp_path / "own" / "a.png").read_bytes() == b"forged"
+    if who == "owner":
+        if os.geteuid() != 0:
+            pytest.skip("chown to another user needs root")
+        os.chown(empty_store, 65534, 65534)
+    else:
+        target = {"others": empty_store, "group": empty_store, "entry": entry, "file": entry / "a.png"}[who]
+        target.chmod(target.stat().st_mode | (0o020 if who == "group" else 0o002))
+    figcache._DISTRUSTED.clear()
+    whole_store = who in ("others", "group", "owner")
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        for i in range(2 if whole_store else 1):
+            figcache.forget()
+            done = produce([a.job()], tmp_path / f"shared{i}", workers=1)
+            assert done.restored == [] and done.rendered == ["a"], who
+            assert (tmp_path / f"shared{i}" / "a.png").read_bytes() == f"trusted {i + 2}".encode()
+    said = [str(w.message) for w in seen if issubclass(w.category, TwomassWarning)]
+    assert len(said) == 1 and said[0].startswith("figure store not used: ") and "drawn anew" in said[0], said
+    assert ("another user" in said[0]) if who == "owner" else ("writable by" in said[0])
+    if whole_store:  # nothing is written into an untrusted store either
+        assert (entry / "a.png").read_bytes() == b"forged"
+    else:  # the loose entry was replaced by what was drawn, with this user's modes
+        assert (entry / "a.png").read_bytes() == b"trusted 2" and untrusted_reason(entry / "a.png") is None
 
 
 def test_the_store_keeps_the_most_recently_used_entries_within_its_size(tmp_path, empty_store):

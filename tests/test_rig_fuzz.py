@@ -162,7 +162,7 @@ def test_load_round_trip(n, nc, seed, rng_seed, label):
 
 @pytest.fixture(scope="module")
 def live():
-    cfg = load_config(overrides={"protocol": {"tracking": {"horizon_s": 1.0}}, "link": {"silence_timeout_s": 1.0}})
+    cfg = load_config(overrides={"protocol": {"tracking": {"horizon_s": 1.0, "transition_s": 0.5}}, "link": {"silence_timeout_s": 1.0}})
     with start_emulator(cfg) as emu:
         yield cfg, emu
 

@@ -225,7 +225,7 @@ def test_kernel_runs_from_a_read_only_install(tmp_path):
     pkg = Path(twomass.__file__).parent
     script = ("from twomass.config import load_config; from twomass.design import build_controller; "
               "from twomass.experiments import tracking_plan; from twomass.drivers.sim import SimDriver; "
-              "c = load_config(overrides={'protocol': {'tracking': {'horizon_s': 1.0}}}); d = SimDriver(c); "
+              "c = load_config(overrides={'protocol': {'tracking': {'horizon_s': 1.0, 'transition_s': 0.5}}}); d = SimDriver(c); "
               "d.load(tracking_plan(c, build_controller(c, 'hinf'), 1.0, 1, 1)); n = sum(len(b) for b in d.run()); "
               "print(n, d.end.status)")
     # only through a private read-only mount: never change the permissions of the installed package

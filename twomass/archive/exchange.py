@@ -12,6 +12,7 @@ import pandas as pd
 
 from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED
 from ..errors import InputError
+from ..files import check_replaceable
 from ..status import RunStatus
 from .ids import check_name
 from .schemas import SAMPLE_COLUMNS
@@ -89,6 +90,8 @@ def metadata_sidecar(out: Path) -> Path:
 def _check_export_path(archive: Archive, out: Path) -> None:
     """Refuse an export path inside the archive's managed areas, under a missing directory or on a directory."""
     archive.check_output_path(out)
+    check_replaceable(out)
+    check_replaceable(metadata_sidecar(out))
     if not out.parent.exists():
         raise InputError(f"output directory {out.parent} does not exist")
     if not out.parent.is_dir():

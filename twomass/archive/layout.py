@@ -41,12 +41,14 @@ writing in :mod:`.parquetio`, the index in :mod:`.index`, the locks in :mod:`.lo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Collection
 from pathlib import Path
 
 from .. import __version__
+from ..errors import InputError
 from ..files import atomic_write_bytes
 from ..timestamps import utc_now
 from .ids import check_name
@@ -205,6 +207,50 @@ class Layout:
     def samples_file(self, protocol: str, controller: str, run_id: str) -> Path:
         """A run's samples parquet file."""
         return self.root / samples_rel(protocol, controller, run_id)
+
+    def check_output_path(self, path: str | Path, allow: Collection[str] = ()) -> Path:
+        """Refuse an output path that lies in the archive's managed files or directories.
+
+        Commands that write files a user names (export, report, ...) call this
+        first, so that no output can overwrite a run, the samples, an index
+        table, the marker or the lock file.  Symbolic links and ``..`` are
+        resolved before the comparison, and an existing file that is the same
+        file (a hard link) as a managed one is refused as well.
+
+        Parameters
+        ----------
+        path : str or Path
+            The output file or directory.
+        allow : collection of str
+            Owners of managed parts that may take it (``{"report"}``: the report's own ``report/``).
+
+        Returns
+        -------
+        Path
+            ``path`` unchanged, as a Path.
+
+        Raises
+        ------
+        InputError
+            If ``path`` is, or is inside, ``runs/``, ``samples/``, ``index/``, ``sweeps/``, ``report/``
+            (unless allowed), ``.claims/``, the marker file or the lock file.
+        """
+        out = Path(path).expanduser()
+        target = resolved(out)
+        what = self.managed_part(target, allow)
+        if what is not None:
+            raise InputError(f"refusing to write {out}: it is inside the archive's {what} at {self.root}")
+        if target.is_file():
+            st = target.stat()
+            if st.st_nlink > 1:
+                for managed, _what, _owner in self.managed():
+                    files = [managed] if managed.is_file() else (managed.rglob("*") if managed.is_dir() else [])
+                    for f in files:
+                        with contextlib.suppress(OSError):
+                            fs = f.stat()
+                            if (fs.st_ino, fs.st_dev) == (st.st_ino, st.st_dev):
+                                raise InputError(f"refusing to write {out}: it is the same file as the archive's {f.relative_to(self.root)}")
+        return out
 
     def managed(self) -> list[tuple[Path, str, str]]:
         """The paths the archive owns, each with what it is and who alone writes there (``archive``,

@@ -11,19 +11,19 @@ import contextlib
 import errno
 import json
 import os
-from collections.abc import Collection, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
 
-from ..errors import ArchiveError, InputError, reason
+from ..errors import ArchiveError, reason
 from . import integrity
 from .ids import check_run_id
 from .index import RunIndex, read_archive_table
 from .integrity import VerifyReport
-from .layout import MARKER, VERIFY_HINT, Layout, enclosing_archive, partial_path, resolved, write_marker
+from .layout import MARKER, VERIFY_HINT, Layout, enclosing_archive, partial_path, write_marker
 from .lock import archive_lock
 from .parquetio import PARQUET_ERRORS, read_parquet, write_parquet
 from .repair import Repair
@@ -96,50 +96,6 @@ class Archive(Layout):
         """The archive's format (the marker's); the first run written raises it to :data:`FORMAT_VERSION`."""
 
     # ------------------------------------------------------------------ layout
-    def check_output_path(self, path: str | Path, allow: Collection[str] = ()) -> Path:
-        """Refuse an output path that lies in the archive's managed files or directories.
-
-        Commands that write files a user names (export, report, ...) call this
-        first, so that no output can overwrite a run, the samples, an index
-        table, the marker or the lock file.  Symbolic links and ``..`` are
-        resolved before the comparison, and an existing file that is the same
-        file (a hard link) as a managed one is refused as well.
-
-        Parameters
-        ----------
-        path : str or Path
-            The output file or directory.
-        allow : collection of str
-            Owners of managed parts that may take it (``{"report"}``: the report's own ``report/``).
-
-        Returns
-        -------
-        Path
-            ``path`` unchanged, as a Path.
-
-        Raises
-        ------
-        InputError
-            If ``path`` is, or is inside, ``runs/``, ``samples/``, ``index/``, ``sweeps/``, ``report/``
-            (unless allowed), ``.claims/``, the marker file or the lock file.
-        """
-        out = Path(path).expanduser()
-        target = resolved(out)
-        what = self.managed_part(target, allow)
-        if what is not None:
-            raise InputError(f"refusing to write {out}: it is inside the archive's {what} at {self.root}")
-        if target.is_file():
-            st = target.stat()
-            if st.st_nlink > 1:
-                for managed, _what, _owner in self.managed():
-                    files = [managed] if managed.is_file() else (managed.rglob("*") if managed.is_dir() else [])
-                    for f in files:
-                        with contextlib.suppress(OSError):
-                            fs = f.stat()
-                            if (fs.st_ino, fs.st_dev) == (st.st_ino, st.st_dev):
-                                raise InputError(f"refusing to write {out}: it is the same file as the archive's {f.relative_to(self.root)}")
-        return out
-
     def _create(self) -> None:
         """Create the directories, the empty run index and, last, the marker (what is missing of them)."""
         try:

@@ -47,7 +47,8 @@ def measure_stream(cfg: Config | None = None, target: str | None = None, realtim
         ``max_lateness_s`` and ``blocks``, the host's ``host_busy_fraction`` and ``host_max_gap_s``.
     """
     base = cfg or load_config()
-    tp = dataclasses.replace(base.protocol.tracking, horizon_s=float(horizon_s))
+    tp = dataclasses.replace(base.protocol.tracking, horizon_s=float(horizon_s),  # the move fits inside a short run
+                             transition_s=min(base.protocol.tracking.transition_s, float(horizon_s)))
     run_cfg = dataclasses.replace(base, protocol=dataclasses.replace(base.protocol, tracking=tp))
     plan = tracking_plan(run_cfg, build_controller(run_cfg, controller), 1.0, 1, 1)
     handle = None if target else start_emulator(run_cfg, realtime=realtime)

@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import typer
-from typer.core import TyperCommand
+from typer._click.types import ParamType
+from typer.core import TyperCommand, TyperGroup
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -61,6 +62,10 @@ class Command(TyperCommand):
     metavars every option declares (``FILE``, ``DIR``, ``HOST:PORT`` ...).
     """
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        strict_types(self.params)
+
     def collect_usage_pieces(self, ctx: click.Context) -> list[str]:
         """``[OPTIONS]``, then each argument as ``NAME`` (required) or ``[NAME]``."""
         pieces = [self.options_metavar] if self.options_metavar else []
@@ -86,6 +91,14 @@ class Command(TyperCommand):
             if records:
                 with formatter.section(title):
                     formatter.write_dl(records)
+
+
+class RootGroup(TyperGroup):
+    """The ``twomass`` group: its own options (``--config``) are parsed as strictly as a command's."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        strict_types(self.params)
 
 
 class _State:
@@ -263,12 +276,66 @@ def fmt(v: Any, digits: int = 4) -> str:
     return str(v)
 
 
-def split_list(values: Iterable[str] | None) -> list[str]:
-    """Accept ``--x a --x b`` and ``--x a,b``."""
-    out: list[str] = []
-    for v in values or []:
-        out.extend(p.strip() for p in str(v).split(",") if p.strip())
-    return out
+def split_list(values: Iterable[str] | None, what: str = "the option") -> list[str]:
+    """Accept ``--x a --x b`` and ``--x a,b``; an empty item is refused (:func:`twomass.parse.split_items`)."""
+    from ..parse import split_items
+
+    return split_items(values, what)
+
+
+class _StrictNumber(ParamType):
+    """A number option parsed strictly (:mod:`twomass.parse`): no ``1_0``, no ``inf``."""
+
+    def __init__(self, integer: bool) -> None:
+        self.integer = integer
+        self.name = "integer" if integer else "number"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, int if self.integer else (int, float)) and not isinstance(value, bool):
+            return value  # a default
+        from ..errors import InputError
+        from ..parse import parse_float, parse_int
+
+        what = _name(param)
+        try:
+            return parse_int(value, what) if self.integer else parse_float(value, what)
+        except InputError as exc:  # click names the option: "Invalid value for '--reps': takes a whole number, got '1_0'"
+            self.fail(str(exc).removeprefix(f"{what} "), param, ctx)
+
+
+class _NonEmptyPath(ParamType):
+    """A path option that refuses ``''`` (``Path('')`` is ``.``: ``--archive ''`` made the working directory an archive)."""
+
+    def __init__(self, inner: ParamType) -> None:
+        self.inner = inner
+        self.name = inner.name
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, str) and not value.strip():
+            self.fail("an empty path names no file or directory", param, ctx)
+        return self.inner.convert(value, param, ctx)
+
+    def shell_complete(self, ctx: click.Context, param: click.Parameter, incomplete: str) -> Any:
+        return self.inner.shell_complete(ctx, param, incomplete)
+
+
+def _name(param: click.Parameter | None) -> str:
+    return param.opts[0] if param is not None and param.opts else "the option"
+
+
+def strict_types(params: Iterable[click.Parameter]) -> None:
+    """Parse every number and path parameter strictly: the one place that makes ``--delay 1_0``, ``--reps 1_0``
+    and ``--archive ''`` one-line errors, for every command (:class:`Command`) and the root options."""
+    from typer._click.types import FloatParamType, IntParamType
+    from typer.models import TyperPath
+
+    for p in params:
+        if type(p.type) is IntParamType:
+            p.type = _StrictNumber(integer=True)
+        elif type(p.type) is FloatParamType:
+            p.type = _StrictNumber(integer=False)
+        elif isinstance(p.type, TyperPath):
+            p.type = _NonEmptyPath(p.type)
 
 
 def exit_with(code: int) -> None:

@@ -33,17 +33,15 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Design C_FO and C_inf, analyse them with the exact delay, save them."""
         from ..design import CONTROLLERS, build_controller, design_stage
-        from ..errors import InputError
+        from ..names import check_controller
+        from ..outputs import check_out_dir
 
         cfg = config()
+        check_controller(controller, also=("all",))
         names = list(CONTROLLERS) if controller == "all" else [controller]
-        if any(n not in CONTROLLERS for n in names):
-            raise InputError(f"unknown controller '{controller}' (choose from fo, hinf, all)")
-        from ..outputs import ensure_out_dir
-
-        ensure_out_dir(out, "--out")
+        check_out_dir(out, "--out")  # checked, not created: a design that fails writes nothing
         if plots is not None:
-            ensure_out_dir(plots, "--plots")
+            check_out_dir(plots, "--plots")
         result = design_stage(cfg, names, out_dir=out)
         if plots is not None:
             from ..paper import printed_c_fo, printed_c_inf

@@ -36,16 +36,21 @@ def _spec(driver: str, target: str | None, realtime: bool) -> DriverSpec:
 
 
 def _context(spec: DriverSpec, archive: Path | None, observers: Sequence[RunObserver], out: Path | None,
-             plots: Path | None, workers: int = 1, allow_unstable: bool = False) -> RunContext:
-    """Where and how the runs go; the output paths are checked before the archive is created."""
+             plots: Path | None, workers: int = 1, allow_unstable: bool = False, controller: str | None = None) -> RunContext:
+    """Where and how the runs go; the controller and the output paths are checked before the archive is created."""
     from ..archive import open_archive
     from ..engine import RunContext
-    from ..outputs import ensure_out_dir, ensure_out_file
+    from ..names import check_controller
+    from ..outputs import check_out_dir, check_out_file
+
+    if controller is not None:
+        check_controller(controller)
 
     if plots is not None:
-        ensure_out_dir(plots, "--plots")
+        check_out_dir(plots, "--plots")
     if out is not None:
-        ensure_out_file(out, "--out")
+        check_out_file(out, "--out")
+    spec.preflight(config())  # an unreachable target ends here too
     return RunContext(open_archive(archive, create=True), spec, workers, observers, allow_unstable)
 
 
@@ -81,7 +86,7 @@ def ku(
     pts = grid_points(cfg, grid_mm)
     spec = _spec(driver, target, realtime)
     with _live(live) as observers, _progress(not as_json) as bar:
-        ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable)
+        ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable, controller)
         task = bar.add_task("identify ku runs", total=2 * len(pts))
         res = identify_ku(cfg, ctx, grid_mm=grid_mm, out=out, plots=plots, controller=controller,
                           on_run=lambda rec: bar.advance(task))
@@ -195,7 +200,7 @@ def gain(
     cfg = config()
     spec = _spec(driver, target, realtime)
     with _live(live) as observers:
-        ctx = _context(spec, archive, observers, out, plots, allow_unstable=allow_unstable)
+        ctx = _context(spec, archive, observers, out, plots, allow_unstable=allow_unstable, controller=controller)
         d = identify_gain(cfg, ctx, out=out, plots=plots, controller=controller).to_dict()
     if as_json:
         emit_json(d)
@@ -234,7 +239,7 @@ def all_(
     n_ku = 2 * len(grid_points(cfg, grid_mm))
     spec = _spec(driver, target, realtime)
     with _live(live) as observers, _progress(not as_json) as bar:
-        ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable)
+        ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable, controller)
         task = bar.add_task("identify all: ku", total=n_ku + 3)
         res = identify_all(cfg, ctx, out=out, plots=plots, controller=controller, grid_mm=grid_mm,
                            on_run=lambda rec: bar.advance(task),

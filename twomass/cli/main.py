@@ -95,6 +95,7 @@ def build_app(names: list[str] | None = None) -> typer.Typer:
     import importlib
 
     app = typer.Typer(
+        cls=common.RootGroup,
         add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
         no_args_is_help=True,
         pretty_exceptions_enable=False,

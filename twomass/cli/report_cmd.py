@@ -89,17 +89,19 @@ def register(app: typer.Typer) -> None:
         A figure is drawn again only when what it shows changed since the last report into the same directory (its runs,
         the configuration, the drawing code; recorded in .figures.json there).
         """
-        from ..archive import open_archive
-        from ..archive.layout import REPORT
-        from ..outputs import ensure_out_dir
-        from ..report.build import build_report, open_compare_archive
+        from ..archive import open_archive, resolve_path
+        from ..archive.layout import REPORT, Layout
+        from ..outputs import check_out_dir
+        from ..report.build import build_report, check_driver_choice, open_compare_archive
 
         cfg = config()
-        arch = open_archive(archive, create=run_missing)
-        other = open_compare_archive(arch, compare_archive, out) if compare_archive is not None else None  # checked before any work
+        check_driver_choice(driver)  # every option is checked before anything is written
+        layout = Layout(resolve_path(archive))
         if out is not None:
-            arch.check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
-            ensure_out_dir(out, "--out", allow={REPORT})
+            layout.check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
+            check_out_dir(out, "--out", allow={REPORT})
+        other = open_compare_archive(layout, compare_archive, out) if compare_archive is not None else None
+        arch = open_archive(archive, create=run_missing)
         if run_missing:
             from ..campaign import run_campaign  # the campaign designs controllers: only load it to run
             from ..engine import RunContext

@@ -124,18 +124,17 @@ def register(app: typer.Typer) -> None:
         from ..engine import RunContext
         from ..errors import InputError
         from ..live import live_observers
+        from ..parse import parse_float
 
         cfg = config()
-        try:
-            factors = [float(x) for x in split_list(delay)] if delay else None
-        except ValueError:
-            raise InputError(f"--delay takes numbers, got {delay}") from None
+        factors = [parse_float(x, "--delay") for x in split_list(delay, "--delay")] if delay else None
         if workers < 1:
             raise InputError("--workers must be >= 1")
         spec = DriverSpec(driver, target, realtime)
         with live_observers(live, _announce) as observers:  # a bad or busy address ends here, before any work
-            plans, docs = prepare_protocol(cfg, protocol, split_list(controller), delay_factors=factors, repetitions=reps,
+            plans, docs = prepare_protocol(cfg, protocol, split_list(controller, "--controller"), delay_factors=factors, repetitions=reps,
                                            seed=seed, amplitude_V=amplitude, driver=spec, allow_unstable=allow_unstable)
+            spec.preflight(cfg)  # an unreachable target ends here, before the archive is created
             ctx = RunContext(_archive(archive), spec, workers, observers, allow_unstable)
             results = _execute(cfg, plans, docs, ctx, False, as_json, f"{protocol} runs")
         if as_json:
@@ -169,14 +168,16 @@ def register(app: typer.Typer) -> None:
         spec = DriverSpec(driver, target, realtime)
         if live is not None:
             parse_live_address(live)  # a bad address ends here, before the archive is created
-        plans, docs = prepare_campaign(cfg, driver=spec, allow_unstable=allow_unstable)  # a refused plan ends here, before the archive is created
-        arch = _archive(archive)
         if out is not None:
-            from ..archive.layout import REPORT
-            from ..outputs import ensure_out_dir
+            from ..archive import resolve_path
+            from ..archive.layout import REPORT, Layout
+            from ..outputs import check_out_dir
 
-            arch.check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
-            ensure_out_dir(out, "--out", allow={REPORT})
+            Layout(resolve_path(archive)).check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
+            check_out_dir(out, "--out", allow={REPORT})
+        plans, docs = prepare_campaign(cfg, driver=spec, allow_unstable=allow_unstable)  # a refused plan ends here, before the archive is created
+        spec.preflight(cfg)  # and an unreachable target
+        arch = _archive(archive)
         with live_observers(live, _announce) as observers:
             ctx = RunContext(arch, spec, workers, observers, allow_unstable)
             results = _execute(cfg, plans, docs, ctx, True, as_json, "campaign runs")

@@ -402,6 +402,17 @@ def _check_protocol_against_rig(cfg: Config) -> None:
         if not 1 <= n <= MAX_RUN_SAMPLES:
             raise ConfigError(f"config: (protocol.{name}.start_s + protocol.{name}.horizon_s) / rig.Ts_s must be in "
                               f"1..{MAX_RUN_SAMPLES} samples, got {start + horizon:g} s / {rig.Ts_s:g} s = {n}")
+    tr = proto.tracking
+    if not tr.transition_s <= tr.horizon_s:
+        raise ConfigError(f"config: 'protocol.tracking.transition_s' = {tr.transition_s:g} s must be <= protocol.tracking.horizon_s "
+                          f"= {tr.horizon_s:g} s: the move must end inside the evaluated run")
+    dist, nyquist = proto.disturbance, math.pi / rig.Ts_s
+    if not dist.band_high_rad_s < nyquist:
+        raise ConfigError(f"config: 'protocol.disturbance.band_high_rad_s' = {dist.band_high_rad_s:g} rad/s must be below the "
+                          f"Nyquist frequency pi/rig.Ts_s = {nyquist:.4g} rad/s")
+    if not dist.amplitude_V <= rig.u_max_V - rig.u_min_V:
+        raise ConfigError(f"config: 'protocol.disturbance.amplitude_V' = {dist.amplitude_V:g} V must be <= the input range "
+                          f"rig.u_max_V - rig.u_min_V = {rig.u_max_V - rig.u_min_V:g} V")
     lo, hi = rig.y_min_m, rig.y_max_m
     refs = {
         "protocol.tracking.r0_m": proto.tracking.r0_m,
@@ -411,16 +422,33 @@ def _check_protocol_against_rig(cfg: Config) -> None:
     for key, v in refs.items():
         if not lo <= v <= hi:
             raise ConfigError(f"config: '{key}' must lie inside the stroke rig.y_min_m..rig.y_max_m = {lo:g}..{hi:g} m, got {v:g}")
+    x1 = proto.disturbance.x0[0]
+    if not rig.x1_min_m <= x1 <= rig.x1_max_m:
+        raise ConfigError(f"config: 'protocol.disturbance.x0[0]' must lie inside the active mass' stroke rig.x1_min_m..rig.x1_max_m "
+                          f"= {rig.x1_min_m:g}..{rig.x1_max_m:g} m, got {x1:g}")
 
 
 # Physical plausibility: bounds of a lab-scale two-mass oscillator, generous by orders of magnitude.
 # A value outside them validates as a number but is no rig (a typo, a unit slip) and makes the numerics
 # blow up later (a NaN run archived as complete); it is refused before anything runs.
 PLANT_RANGES: dict[str, tuple[float, float]] = {
-    "k": (1e-2, 1e7), "m": (1e-3, 1e3), "M": (1e-3, 1e3), "eta": (0.0, 1e6), "zeta": (1e-6, 1e6),
+    "k": (1e-2, 1e7), "m": (1e-3, 1e3), "M": (1e-3, 1e3), "eta": (1e-2, 1e6), "zeta": (1e-6, 1e6),
     "Psi": (1e-3, 1e4), "R": (1e-3, 1e4), "g": (0.1, 100.0),
 }
-"""Plausible ranges of the ``[plant]`` (and ``[sim.plant]``) fields, in their SI units."""
+"""Plausible ranges of the ``[plant]`` (and ``[sim.plant]``) fields, in their SI units.  ``eta`` has a
+floor: a voice-coil actuator without damping is no rig (``eta = 0`` drives the load into the watchdog)."""
+GAIN_RATIO_RANGE = (0.1, 10.0)
+"""Plausible ``k_m`` ([actuator] and [sim]): the incremental/secant gain ratio is about 1 (1.3 on Table 1's rig)."""
+SIM_RANGES: dict[str, tuple[float, float]] = {
+    "sensor_noise_std_m": (0.0, 1e-3), "static_friction_N": (0.0, 1e3), "coulomb_friction_N": (0.0, 1e3),
+    "stick_velocity_m_s": (1e-9, 1.0),
+}
+"""Plausible ranges of the twin's ``[sim]`` noise and friction, in their SI units."""
+RIG_RANGES: dict[str, tuple[float, float]] = {
+    "u_min_V": (-1e3, 1e3), "u_max_V": (-1e3, 1e3), "safe_output_V": (-1e3, 1e3),
+    "x1_min_m": (-10.0, 10.0), "x1_max_m": (-10.0, 10.0), "y_min_m": (-10.0, 10.0), "y_max_m": (-10.0, 10.0),
+}
+"""Plausible ranges of the ``[rig]`` limits: a lab amplifier's volts, a lab stroke's metres."""
 MAX_RATE_TS = 0.5
 """The mechanics' spring frequencies (``sqrt(k/m)``, ``sqrt(k/M)``) times ``Ts`` must stay below this
 (12 or more samples per period): an oscillation the sample time does not resolve is no model of the rig the
@@ -434,7 +462,9 @@ def _plant_rates(p: PlantParams) -> dict[str, float]:
 
 def _check_plausible(cfg: Config) -> None:
     """Both plants (the model's and the twin's) lie in :data:`PLANT_RANGES` and are resolved by
-    ``rig.Ts_s`` (:data:`MAX_RATE_TS`); both ``u_ss`` polynomials hold a positive voltage over the stroke."""
+    ``rig.Ts_s`` (:data:`MAX_RATE_TS`); the rig, the twin and both ``k_m`` lie in :data:`RIG_RANGES`,
+    :data:`SIM_RANGES`, :data:`GAIN_RATIO_RANGE`; both ``u_ss`` polynomials hold the load with a voltage in
+    ``(0, u_max_V]`` over the stroke."""
     for table, plant in (("plant", cfg.plant), ("sim.plant", cfg.sim_plant)):
         for key, (lo, hi) in PLANT_RANGES.items():
             v = getattr(plant, key)
@@ -444,13 +474,32 @@ def _check_plausible(cfg: Config) -> None:
             if not rate * cfg.rig.Ts_s <= MAX_RATE_TS:
                 raise ConfigError(f"config: [{table}] gives {name} = {rate:.4g} rad/s, too fast for rig.Ts_s = {cfg.rig.Ts_s:g} s "
                                   f"(rate * Ts must be <= {MAX_RATE_TS:g}): not a plausible rig")
-    lo, hi = cfg.rig.x1_min_m, cfg.rig.x1_max_m
+    rig = cfg.rig
+    checks = [(f"rig.{key}", getattr(rig, key), rng) for key, rng in RIG_RANGES.items()]
+    checks += [(f"sim.{key}", getattr(cfg.sim, key), rng) for key, rng in SIM_RANGES.items()]
+    checks += [("actuator.k_m", cfg.actuator.k_m, GAIN_RATIO_RANGE), ("sim.k_m", cfg.sim.k_m, GAIN_RATIO_RANGE)]
+    for key, v, (lo, hi) in checks:
+        if not lo <= v <= hi:
+            raise ConfigError(f"config: '{key}' = {v:g} is not a plausible rig (expected {lo:g}..{hi:g})")
+    if cfg.sim.static_friction_N and cfg.sim.coulomb_friction_N > cfg.sim.static_friction_N:
+        raise ConfigError(f"config: 'sim.coulomb_friction_N' = {cfg.sim.coulomb_friction_N:g} N must be <= "
+                          f"sim.static_friction_N = {cfg.sim.static_friction_N:g} N (Karnopp: sliding friction does not exceed "
+                          f"stiction; static_friction_N = 0 gives Coulomb friction alone)")
+    span_V = rig.u_max_V - rig.u_min_V
+    if not rig.jitter_amplitude_V < span_V:
+        raise ConfigError(f"config: 'rig.jitter_amplitude_V' = {rig.jitter_amplitude_V:g} V must be smaller than the input range "
+                          f"rig.u_max_V - rig.u_min_V = {span_V:g} V")
+    lo, hi = rig.x1_min_m, rig.x1_max_m
     for table, (c0, c1, c2) in (("actuator", cfg.actuator.u_ss_coeffs), ("sim", cfg.sim.u_ss_coeffs)):
         xs = [lo, hi] + ([-c1 / (2 * c2)] if c2 and lo < -c1 / (2 * c2) < hi else [])
-        low = min(c0 + c1 * x + c2 * x * x for x in xs)
-        if not low > 0:
-            raise ConfigError(f"config: '{table}.u_ss_coeffs' gives u_ss(x1) = {low:.4g} V inside the stroke "
+        u_ss = [c0 + c1 * x + c2 * x * x for x in xs]
+        if not min(u_ss) > 0:
+            raise ConfigError(f"config: '{table}.u_ss_coeffs' gives u_ss(x1) = {min(u_ss):.4g} V inside the stroke "
                               f"rig.x1_min_m..rig.x1_max_m = {lo:g}..{hi:g} m; the holding voltage must stay > 0")
+        if not max(u_ss) <= rig.u_max_V:
+            raise ConfigError(f"config: '{table}.u_ss_coeffs' gives u_ss(x1) = {max(u_ss):.4g} V inside the stroke "
+                              f"rig.x1_min_m..rig.x1_max_m = {lo:g}..{hi:g} m, above rig.u_max_V = {rig.u_max_V:g} V: "
+                              f"the amplifier cannot hold the load there")
 
 
 def run_lengths_s(proto: ProtocolParams) -> dict[str, tuple[float, float]]:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from ..config import Config
@@ -38,6 +38,7 @@ class DriverSpec:
     name: str = "sim"
     target: str | None = None
     realtime: bool = False
+    _reached: dict[str, Any] | None = field(default=None, init=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.name not in DRIVERS:
@@ -56,7 +57,8 @@ class DriverSpec:
         return self.name == "sim"
 
     def preflight(self, cfg: Config) -> dict[str, Any] | None:
-        """Check that the driver can run before any run is archived: for ``rig``, reach the target.
+        """Check that the driver can run before any run is archived: for ``rig``, reach the target (once: a
+        second call returns the first answer).
 
         Raises
         ------
@@ -64,9 +66,11 @@ class DriverSpec:
             A target that does not answer protocol v1, or a driver missing from this installation.
         """
         if self.name == "rig" and self.target:
-            from .rig.client import ping
+            if self._reached is None:  # once per command: the CLI reaches it before creating the archive, the engine again
+                from .rig.client import ping
 
-            return ping(self.target, cfg, count=1)
+                object.__setattr__(self, "_reached", ping(self.target, cfg, count=1))
+            return self._reached
         return None
 
     def make(self, cfg: Config) -> Driver:

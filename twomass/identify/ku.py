@@ -64,6 +64,7 @@ from ..engine import RunContext
 from ..errors import InputError
 from ..experiments.plan import ExperimentPlan
 from ..outputs import ensure_out_dir, ensure_out_file
+from ..parse import parse_float
 from .common import (
     IdentificationError,
     Record,
@@ -99,11 +100,8 @@ def parse_grid(text: str) -> tuple[float, float, float]:
     parts = str(text).split(":")
     if len(parts) != 3:
         raise InputError(f"--grid takes START:STOP:STEP in mm, got '{text}'")
-    try:
-        vals = tuple(float(p) for p in parts)
-    except ValueError:
-        raise InputError(f"--grid takes numbers START:STOP:STEP in mm, got '{text}'") from None
-    return vals  # type: ignore[return-value]
+    start, stop, step = (parse_float(p, "--grid (START:STOP:STEP in mm)") for p in parts)
+    return start, stop, step
 
 
 MAX_KU_POINTS = 200  # grid points of one ku identification (each is two closed-loop runs)

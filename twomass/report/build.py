@@ -34,7 +34,7 @@ import pandas as pd
 
 from .. import __version__
 from ..archive import Archive, open_archive
-from ..archive.layout import LOCK
+from ..archive.layout import LOCK, Layout
 from ..archive.lock import hold_file, release_file
 from ..config import Config
 from ..errors import ArchiveError, InputError
@@ -59,6 +59,7 @@ __all__ = [
     "MEASURED_DRIVERS",
     "Report",
     "build_report",
+    "check_driver_choice",
     "open_compare_archive",
     "select_runs",
 ]
@@ -128,9 +129,21 @@ class Report:
         }
 
 
-def _drivers_for(choice: str, metrics: pd.DataFrame) -> tuple[str, tuple[str, ...] | None]:
+def check_driver_choice(choice: str) -> str:
+    """``choice`` if it is one of :data:`DRIVER_CHOICES`.
+
+    Raises
+    ------
+    InputError
+        ``unknown --driver 'bad' (choose from auto, sim, ...)``.
+    """
     if choice not in DRIVER_CHOICES:
         raise InputError(f"unknown --driver '{choice}' (choose from {', '.join(DRIVER_CHOICES)})")
+    return choice
+
+
+def _drivers_for(choice: str, metrics: pd.DataFrame) -> tuple[str, tuple[str, ...] | None]:
+    check_driver_choice(choice)
     if choice == "any":
         return "any", None
     if choice == "measured":
@@ -153,7 +166,7 @@ def select_runs(metrics: pd.DataFrame, cfg: Config, drivers: tuple[str, ...] | N
     return m.reset_index(drop=True)
 
 
-def open_compare_archive(archive: Archive, compare: Archive | str | Path, out_dir: str | Path | None = None) -> Archive:
+def open_compare_archive(archive: Layout, compare: Archive | str | Path, out_dir: str | Path | None = None) -> Archive:
     """Open the archive given with ``--compare-archive`` and check it before any work is done.
 
     Raises
@@ -433,6 +446,7 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
     compare archive, a directory that is not an archive, the same directory as ``archive`` or a report
     directory inside it raise :class:`ArchiveError` / :class:`InputError` before anything is done.
     """
+    check_driver_choice(driver)  # every argument is checked before anything is written
     cmp_arch = open_compare_archive(archive, compare_archive, out_dir) if compare_archive is not None else None
     out = Path(out_dir) if out_dir is not None else archive.report_dir
     try:

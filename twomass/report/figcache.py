@@ -49,6 +49,7 @@ import re
 import shutil
 import tempfile
 import time
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures.process import BrokenProcessPool
@@ -58,11 +59,12 @@ from pathlib import Path
 from typing import Any
 
 from .. import __version__
-from ..files import atomic_write_bytes
+from ..errors import TwomassWarning
+from ..files import atomic_write_bytes, untrusted_reason
 from ..processes import WorkerPool, can_fork
 
 __all__ = ["MANIFEST", "MEMORY_ENTRIES", "STORE_ENV", "STORE_MAX_BYTES", "FigureJob", "Produced", "code_digest", "dist_version",
-           "figure_key", "forget", "produce", "store_dir"]
+           "figure_key", "forget", "produce", "store_dir", "trusted_store"]
 
 MANIFEST = ".figures.json"
 """The file, in the report directory, that records each figure's key and the sha256 of its files."""
@@ -275,9 +277,34 @@ def store_dir() -> Path | None:
         return None
 
 
+_DISTRUSTED: set[Path] = set()
+"""The stores this process found untrusted and said so (once each)."""
+
+
+def trusted_store() -> Path | None:
+    """:func:`store_dir`, unless others could write it (:func:`~twomass.files.untrusted_reason`): then None, and
+    a :class:`~twomass.errors.TwomassWarning` says once that the figures are drawn anew."""
+    store = store_dir()
+    if store is None:
+        return None
+    reason = untrusted_reason(store)
+    if reason is None:
+        return store
+    _distrust(store, reason)
+    return None
+
+
+def _distrust(store: Path, reason: str) -> None:
+    """Say once per store and process why it is not read."""
+    if store not in _DISTRUSTED:
+        _DISTRUSTED.add(store)
+        warnings.warn(TwomassWarning(f"figure store not used: {reason}; figures are drawn anew "
+                                     f"(chmod go-w it, or set {STORE_ENV} to a directory of your own)"), stacklevel=3)
+
+
 def _stored(key: str) -> dict[str, bytes] | None:
     """The files of ``key`` from the store, if its entry is there, of this format and every file as recorded."""
-    store = store_dir()
+    store = trusted_store()
     if store is None or not _KEY.fullmatch(key):
         return None
     entry = store / key
@@ -289,6 +316,10 @@ def _stored(key: str) -> dict[str, bytes] | None:
         for name, sha in doc["files"]:
             if not isinstance(name, str) or os.path.basename(name) != name or name in ("", ".", "..", _ENTRY):
                 return None
+            for f in (entry / _ENTRY, entry / name):  # the entry's files and directory, as the store itself
+                if (reason := untrusted_reason(f)) is not None:
+                    _distrust(store, reason)
+                    return None
             b = (entry / name).read_bytes()
             if hashlib.sha256(b).hexdigest() != sha:
                 return None
@@ -303,7 +334,7 @@ def _stored(key: str) -> dict[str, bytes] | None:
 def _store(key: str, data: Mapping[str, bytes]) -> None:
     """Put the files of ``key`` into the store (whole or not at all), then prune it; a store that cannot be
     written is left as it is."""
-    store = store_dir()
+    store = trusted_store()
     if store is None or not _KEY.fullmatch(key) or not data:
         return
     tmp: Path | None = None

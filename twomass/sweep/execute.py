@@ -192,7 +192,14 @@ def _quiet_distributed() -> None:
         logging.getLogger(name).setLevel(logging.ERROR)
 
 
-def _check_address(address: str) -> str:
+def check_address(address: str) -> str:
+    """``address`` as ``SCHEME://HOST:PORT`` (``tcp://`` if none is given).
+
+    Raises
+    ------
+    InputError
+        Not ``tcp|tls|ws|wss://HOST:PORT`` with a port in 1..65535.
+    """
     addr = address.strip()
     if "://" not in addr:
         addr = "tcp://" + addr
@@ -252,7 +259,7 @@ def connect(scheduler: str | None = None, workers: int | None = None) -> Cluster
     if scheduler is not None:
         if workers is not None:
             raise InputError("--workers sizes the embedded cluster; with --scheduler the cluster's own workers run the sweep")
-        addr = _check_address(scheduler)
+        addr = check_address(scheduler)
         try:
             client = Client(addr, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
         except (OSError, TimeoutError) as exc:

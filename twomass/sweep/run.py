@@ -17,6 +17,7 @@ from ..status import RunStatus
 from .execute import (
     Cluster,
     SweepRun,
+    check_address,
     connect,
     design_controllers,
     plan_for_point,
@@ -151,19 +152,29 @@ def run_sweep(spec: SweepSpec, cfg: Config, archive: str | Path | None = None, s
         raise InputError(f"--batch-points must be >= 1, got {batch_points}")
     if workers is not None and workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if scheduler is not None:
+        check_address(scheduler)
+        if workers is not None:
+            raise InputError("--workers sizes the embedded cluster; with --scheduler the cluster's own workers run the sweep")
     validate_spec(spec, cfg)
-    arch = open_archive(archive, create=True)
     factory = cluster_factory or (lambda: connect(scheduler, workers))
-    with SweepStore(arch.sweep_dir(spec.name), spec, cfg) as store:
+    # reach the cluster before anything is written (an unreachable scheduler fails in seconds, leaves no sweeps/NAME/)
+    probe = factory() if scheduler is not None else None
+    try:
+        arch = open_archive(archive, create=True)
+        store = SweepStore(arch.sweep_dir(spec.name), spec, cfg)
+    except BaseException:
+        if probe is not None:
+            probe.close()
+        raise
+    with store:
         ctrls = dict(controllers) if controllers is not None else None
-        if ctrls is None:
-            # reach the cluster first (an unreachable scheduler fails in seconds, not after the design)
-            probe = factory() if scheduler is not None else None
-            try:
+        try:
+            if ctrls is None:
                 ctrls = design_controllers(cfg, spec.controllers)
-            finally:
-                if probe is not None:
-                    probe.close()
+        finally:
+            if probe is not None:
+                probe.close()
         run = run_points(spec, cfg, store, factory, ctrls, batch_points=batch_points, on_progress=on_progress)
         table = store.compact()
         pts = table.to_pandas()
