@@ -14,7 +14,7 @@ from .design import CONTROLLERS, build_controller, check_controller, design_verd
 from .design.export import controller_documents
 from .drivers import DriverSpec
 from .engine import RunContext, RunResult, check_loops, run_plans
-from .experiments import campaign_plans
+from .experiments import ExperimentPlan, PlanSet, campaign_plans
 from .experiments.protocols import check_repetitions, check_request
 from .names import check_protocol
 
@@ -47,7 +47,7 @@ def _designs(cfg: Config, names: Iterable[str]) -> dict:
 
 def prepare_protocol(cfg: Config, protocol: str, controllers: Sequence[str], *, delay_factors: Sequence[float] | None = None,
                      repetitions: int | None = None, seed: int | None = None, amplitude_V: float | None = None,
-                     driver: DriverSpec | None = None, allow_unstable: bool = False) -> tuple[list, dict[str, bytes]]:
+                     driver: DriverSpec | None = None, allow_unstable: bool = False) -> tuple[PlanSet, dict[str, bytes]]:
     """Validate a ``twomass run`` request and build its plans (nothing runs yet, nothing is written).
 
     A plan whose loop the model predicts unstable is refused for a hardware ``driver`` unless
@@ -59,20 +59,20 @@ def prepare_protocol(cfg: Config, protocol: str, controllers: Sequence[str], *, 
     check_request(cfg, [protocol], delay_factors, repetitions, seed)  # before the designs, which take seconds
     ctrls = _designs(cfg, names)
     plans = campaign_plans(cfg, ctrls, [protocol], delay_factors, repetitions, seed, amplitude_V)
-    check_loops(plans, driver or DriverSpec(), allow_unstable)
+    check_loops(plans.headers(), driver or DriverSpec(), allow_unstable)
     return plans, controller_documents(cfg, ctrls)
 
 
-def prepare_campaign(cfg: Config, *, driver: DriverSpec | None = None, allow_unstable: bool = False) -> tuple[list, dict[str, bytes]]:
+def prepare_campaign(cfg: Config, *, driver: DriverSpec | None = None, allow_unstable: bool = False) -> tuple[PlanSet, dict[str, bytes]]:
     """The campaign's plans: both controllers x both protocols x the delays x the repetitions (checked as
     :func:`prepare_protocol` checks them)."""
     ctrls = _designs(cfg, CONTROLLERS)
     plans = campaign_plans(cfg, ctrls)
-    check_loops(plans, driver or DriverSpec(), allow_unstable)
+    check_loops(plans.headers(), driver or DriverSpec(), allow_unstable)
     return plans, controller_documents(cfg, ctrls)
 
 
-def execute_plans(cfg: Config, plans: list, docs: dict[str, bytes], ctx: RunContext, *, resume: bool = False,
+def execute_plans(cfg: Config, plans: Sequence[ExperimentPlan], docs: dict[str, bytes], ctx: RunContext, *, resume: bool = False,
                   on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
     """Run prepared plans as ``ctx`` says (:func:`~twomass.engine.run_plans`)."""
     return run_plans(plans, cfg, ctx, resume=resume, controller_docs=docs, on_result=on_result)

@@ -44,6 +44,7 @@ __all__ = [
     "limit_blas_threads",
     "stop_process",
     "terminated",
+    "usable_cores",
 ]
 
 T = TypeVar("T")
@@ -297,3 +298,13 @@ def _is_child(pid: int) -> bool:
         return not os.path.isdir("/proc/self")  # no /proc at all: assume; a pid gone from /proc: not a child
     except (OSError, ValueError, IndexError):
         return False
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity; ``os.cpu_count()`` where there is none), at least 1:
+    what every "one per core" default (``--workers``, the figure workers, the evaluation threads) counts."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+

@@ -149,5 +149,7 @@ class RunIndex:
                 else:
                     new = pa.concat_tables([old, new])
             write_parquet(new, self.path)
+            st = self.path.stat()  # what this process wrote is what the next reader here would read back
+            self._cache = ((st.st_ino, st.st_size, st.st_mtime_ns), new.combine_chunks())
             if then is not None:
                 then()

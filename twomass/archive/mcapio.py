@@ -37,10 +37,14 @@ see ``docs/design.md`` ("Run files").
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import struct
 import zlib
+from collections import deque
 from collections.abc import Iterator, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, BinaryIO
@@ -121,8 +125,29 @@ _STATUS_HEADER = struct.Struct("<BQHIQQ")
 _OLD_SCHEMA_NAME = "twomass.Sample"  # format 1: jsonschema, message encoding json
 
 
+def _compress_chunk(zstd: zstandard.ZstdCompressor, data: memoryview) -> tuple[bytes, int]:
+    """A chunk's zstd payload and the CRC-32 of its uncompressed records (both release the GIL)."""
+    return zstd.compress(data), zlib.crc32(data)
+
+
+_COMPRESSOR: list[ThreadPoolExecutor] = []
+os.register_at_fork(after_in_child=_COMPRESSOR.clear)  # a forked worker has not the parent's thread: it starts its own
+
+
+def _compressor() -> ThreadPoolExecutor:
+    """The thread that compresses the chunks of this process' run files (one, shared: zstd and the CRC
+    release the GIL, so a chunk is compressed while the next block of samples is made and encoded)."""
+    if not _COMPRESSOR:
+        _COMPRESSOR.append(ThreadPoolExecutor(1, thread_name_prefix="twomass-zstd"))
+    return _COMPRESSOR[0]
+
+
 class McapRunWriter:
     """Streams one run into an MCAP file (the caller owns the file object).
+
+    Chunks are compressed on a background thread (:func:`_compressor`), at most :attr:`IN_FLIGHT` at a
+    time, and written in order; every other record waits for the chunks before it.  The SHA-256 of
+    everything written is kept on the way (:attr:`sha256`), so the file need not be read back for it.
 
     Parameters
     ----------
@@ -134,14 +159,19 @@ class McapRunWriter:
         zstd level of the chunks.
     """
 
+    IN_FLIGHT = 2
+    """Chunks compressed at once, at most (their records are held until written: 2 x :data:`CHUNK_BYTES`)."""
+
     def __init__(self, stream: IO[bytes], chunk_bytes: int = CHUNK_BYTES, level: int = ZSTD_LEVEL) -> None:
         self._out = stream
+        self._sha = hashlib.sha256()
         self._rb = RecordBuilder()
         self._zstd = zstandard.ZstdCompressor(level=level)
         self._chunk_bytes = chunk_bytes
-        self._pending: list[bytes] = []
+        self._pending: list[np.ndarray | bytes] = []
         self._pending_size = 0
         self._pending_times: list[tuple[int, int]] = []
+        self._inflight: deque[tuple[Future[tuple[bytes, int]], int, int, int]] = deque()
         self._schemas = [
             Schema(id=_SAMPLE_SCHEMA_ID, name=SAMPLE_SCHEMA_NAME, encoding=SAMPLE_SCHEMA_ENCODING, data=sample_schema()),
             Schema(id=_STATUS_SCHEMA_ID, name=STATUS_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(STATUS_SCHEMA).encode()),
@@ -156,7 +186,7 @@ class McapRunWriter:
         self._chunks = 0
         self._attachments: list[AttachmentIndex] = []
         self._metadata: list[MetadataIndex] = []
-        stream.write(MAGIC)
+        self._write(MAGIC)
         Header(profile="", library=f"twomass {__version__}").write(self._rb)
         for rec in (*self._schemas, *self._channels):
             rec.write(self._rb)
@@ -167,12 +197,21 @@ class McapRunWriter:
         """Samples written so far."""
         return self._counts[SAMPLE_CHANNEL]
 
-    def _flush(self) -> None:
-        self._out.write(self._rb.end())
+    @property
+    def sha256(self) -> str:
+        """SHA-256 (hex) of the bytes written so far: of the whole file once :meth:`finish` returned."""
+        return self._sha.hexdigest()
 
-    def _queue(self, data: bytes, lo: int, hi: int, channel: int, n: int) -> None:
+    def _write(self, data: bytes | memoryview) -> None:
+        self._out.write(data)
+        self._sha.update(data)
+
+    def _flush(self) -> None:
+        self._write(self._rb.end())
+
+    def _queue(self, data: np.ndarray | bytes, lo: int, hi: int, channel: int, n: int) -> None:
         self._pending.append(data)
-        self._pending_size += len(data)
+        self._pending_size += len(data) if isinstance(data, bytes) else data.nbytes
         self._pending_times.append((lo, hi))
         self._counts[channel] += n
         if self._pending_size >= self._chunk_bytes:
@@ -204,7 +243,7 @@ class McapRunWriter:
             rec[f"tag_{name}"] = (i << 3) | 1
             rec[name] = cols[name]
         log = np.asarray(log_ns, dtype=np.int64)
-        self._queue(rec.tobytes(), int(log.min()), int(log.max()), SAMPLE_CHANNEL, n)
+        self._queue(rec.view(np.uint8), int(log.min()), int(log.max()), SAMPLE_CHANNEL, n)
 
     def write_status(self, log_ns: int, data: bytes) -> None:
         """Append one ``/run`` status message (JSON) logged at ``log_ns``."""
@@ -212,21 +251,36 @@ class McapRunWriter:
         self._queue(head + data, log_ns, log_ns, STATUS_CHANNEL, 1)
 
     def _write_chunk(self) -> None:
+        """Hand the pending records to the compressor as one chunk (written in order by :meth:`_drain`)."""
         if not self._pending:
             return
-        data = b"".join(self._pending)
+        parts = [np.frombuffer(p, dtype=np.uint8) if isinstance(p, bytes) else p for p in self._pending]
+        data = (parts[0] if len(parts) == 1 else np.concatenate(parts)).data  # one copy at most
         lo = min(t[0] for t in self._pending_times)
         hi = max(t[1] for t in self._pending_times)
-        Chunk(compression="zstd", data=self._zstd.compress(data), message_start_time=lo, message_end_time=hi,
-              uncompressed_crc=zlib.crc32(data), uncompressed_size=len(data)).write(self._rb)
-        self._flush()
-        self._chunks += 1
-        self._time_range = (lo, hi) if self._time_range is None else (min(lo, self._time_range[0]), max(hi, self._time_range[1]))
         self._pending, self._pending_size, self._pending_times = [], 0, []
+        self._drain(keep=self.IN_FLIGHT - 1)
+        self._inflight.append((_compressor().submit(_compress_chunk, self._zstd, data), lo, hi, len(data)))
+
+    def _drain(self, keep: int = 0) -> None:
+        """Write the compressed chunks in order until at most ``keep`` are left in flight."""
+        while len(self._inflight) > keep:
+            fut, lo, hi, size = self._inflight.popleft()
+            compressed, crc = fut.result()
+            Chunk(compression="zstd", data=compressed, message_start_time=lo, message_end_time=hi,
+                  uncompressed_crc=crc, uncompressed_size=size).write(self._rb)
+            self._flush()
+            self._chunks += 1
+            self._time_range = (lo, hi) if self._time_range is None else (min(lo, self._time_range[0]), max(hi, self._time_range[1]))
+
+    def _close_chunks(self) -> None:
+        """Every record queued so far, in the file: before any record that is not a message."""
+        self._write_chunk()
+        self._drain()
 
     def add_attachment(self, name: str, media_type: str, data: bytes, time_ns: int = 0) -> None:
         """Store a file (the controller, the configuration, the plan) in the run file."""
-        self._write_chunk()
+        self._close_chunks()
         offset = self._out.tell()
         Attachment(create_time=time_ns, log_time=time_ns, name=name, media_type=media_type, data=data).write(self._rb)
         length = self._rb.count
@@ -236,7 +290,7 @@ class McapRunWriter:
 
     def finish(self, metadata: Mapping[str, Any]) -> None:
         """Write the last chunk, the ``run`` metadata record (plain strings), the summary and the footer."""
-        self._write_chunk()
+        self._close_chunks()
         offset = self._out.tell()
         Metadata(name="run", metadata=metadata_strings(metadata)).write(self._rb)
         self._metadata.append(MetadataIndex(offset=offset, length=self._rb.count, name="run"))
@@ -261,10 +315,10 @@ class McapRunWriter:
             g.write(sb)
         summary = sb.end()
         crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offsets_start), zlib.crc32(summary))
-        self._out.write(summary)
+        self._write(summary)
         Footer(summary_start=summary_start, summary_offset_start=offsets_start, summary_crc=crc).write(self._rb)
         self._flush()
-        self._out.write(MAGIC)
+        self._write(MAGIC)
 
 
 # ---------------------------------------------------------------------------- reading

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 from ..files import atomic_write
 from .layout import partial_path
 
-__all__ = ["PARQUET_ERRORS", "encoding_problem", "read_parquet", "write_parquet"]
+__all__ = ["PARQUET_ERRORS", "encode_parquet", "encoding_problem", "read_parquet", "write_encoded", "write_parquet"]
 
 PARQUET_ERRORS = (OSError, pa.ArrowException, ValueError, TypeError, KeyError)
 """What reading a missing, truncated or corrupt parquet file raises."""
@@ -66,6 +66,22 @@ def write_parquet(table: pa.Table, path: Path, column_encoding: Mapping[str, str
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
             _encode(table, f, column_encoding)
+
+    atomic_write(path, write, tmp=partial_path(path))
+
+
+def encode_parquet(table: pa.Table, column_encoding: Mapping[str, str] | None = None) -> bytes:
+    """``table`` as the bytes :func:`write_parquet` writes (pyarrow encodes without the GIL: a thread can do it)."""
+    sink = io.BytesIO()
+    _encode(table, sink, column_encoding)
+    return sink.getvalue()
+
+
+def write_encoded(data: bytes, path: Path) -> None:
+    """Write a table encoded by :func:`encode_parquet` to ``path``, whole or not at all (as :func:`write_parquet`)."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            f.write(data)
 
     atomic_write(path, write, tmp=partial_path(path))
 

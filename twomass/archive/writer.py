@@ -15,6 +15,7 @@ import os
 import socket
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from types import TracebackType
 from typing import Any, Self
 
@@ -22,7 +23,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ArchiveError, InputError
-from ..files import fsync_dir, sha256_file
+from ..files import fsync_dir
 from ..processes import deferred_interrupts
 from ..record import log_times_ns, metadata_strings, status_message
 from ..status import RunStatus
@@ -31,7 +32,7 @@ from .ids import check_name, check_run_id, new_run_id
 from .index import RunIndex
 from .layout import Layout, mcap_rel, partial_path, samples_rel
 from .lock import archive_lock, create_held
-from .parquetio import write_parquet
+from .parquetio import encode_parquet, write_encoded
 from .schemas import SAMPLE_COLUMNS, SAMPLES_ENCODING, samples_table
 
 __all__ = ["FAULT_POINTS", "RunWriter"]
@@ -40,6 +41,17 @@ FAULT_POINTS = ("batch_in_mcap", "samples_written", "index_written")
 """The instants a crash test can stop a writer at (:attr:`RunWriter.fault`): a batch in the MCAP, not yet in
 the columns; in the commit, after the samples file and before the index row; after the index row and before
 the MCAP's rename."""
+
+
+_ENCODER: list[ThreadPoolExecutor] = []
+os.register_at_fork(after_in_child=_ENCODER.clear)  # a forked worker starts its own thread
+
+
+def _encoder() -> ThreadPoolExecutor:
+    """The thread that encodes the runs' samples parquet (pyarrow releases the GIL), one per process."""
+    if not _ENCODER:
+        _ENCODER.append(ThreadPoolExecutor(1, thread_name_prefix="twomass-parquet"))
+    return _ENCODER[0]
 
 
 class RunWriter:
@@ -189,18 +201,20 @@ class RunWriter:
         meta = {**self.meta, **(extra or {}), "status": status, "reason": reason, "samples": self.count,
                 "finished_utc": utc_from_ns(finished_ns)}
         end_ns = self._last_log_ns + (round(self._Ts_s * 1e9) if self._Ts_s and self.count else 0)
+        cols = {c: (np.concatenate(v) if v else np.zeros(0, dtype=np.int64 if c == "k" else np.float64)) for c, v in self._cols.items()}
+        n = cols["k"].size
+        # the samples parquet is encoded on a thread while the MCAP's last chunk is compressed, finished and synced
+        encoded = _encoder().submit(encode_parquet, samples_table(self.run_id, cols), SAMPLES_ENCODING)
         self._mcap.write_status(end_ns, status_message(meta, status, reason, self.count))
         self._mcap.finish(meta)
         self._file.flush()
         os.fsync(self._file.fileno())
-        sha = sha256_file(self._partial)
+        sha = self._mcap.sha256  # of every byte written (the file is not read back for it)
         # samples as parquet, partitioned by protocol and controller
         samples_file = samples_rel(meta["protocol"], meta["controller"], self.run_id)
         spath = a.root / samples_file
         spath.parent.mkdir(parents=True, exist_ok=True)
-        cols = {c: (np.concatenate(v) if v else np.zeros(0, dtype=np.int64 if c == "k" else np.float64)) for c, v in self._cols.items()}
-        n = cols["k"].size
-        write_parquet(samples_table(self.run_id, cols), spath, SAMPLES_ENCODING)
+        write_encoded(encoded.result(), spath)
         text = metadata_strings({k: meta.get(k, "") for k in ("driver", "config_digest", "plan_key", "software_version", "host")})
         row = {
             "run_id": self.run_id,

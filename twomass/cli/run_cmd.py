@@ -26,10 +26,12 @@ from .common import (
 )
 
 if TYPE_CHECKING:  # the engine imports the control toolbox: only when a command runs
+    from collections.abc import Sequence
 
     from ..archive import Archive
     from ..config import Config
     from ..engine import RunContext, RunResult
+    from ..experiments import ExperimentPlan
 
 
 
@@ -55,7 +57,7 @@ def _row(r: RunResult) -> dict[str, Any]:
                               "e_rms_mm", "e_max_mm", "u_max_V", "status")} | ({"skipped": True} if r.skipped else {})
 
 
-def _execute(cfg: Config, plans: list, docs: dict[str, bytes], ctx: RunContext, resume: bool, as_json: bool,
+def _execute(cfg: Config, plans: Sequence[ExperimentPlan], docs: dict[str, bytes], ctx: RunContext, resume: bool, as_json: bool,
              title: str) -> list[RunResult]:
     """Run the plans with a progress bar (stderr) and one result line per finished run (stdout)."""
     from ..campaign import execute_plans
@@ -112,7 +114,8 @@ def register(app: typer.Typer) -> None:
         seed: int | None = typer.Option(None, "--seed", metavar="SEED", help="Base seed; repetition i uses seed + i."),
         amplitude: float | None = typer.Option(None, "--amplitude", metavar="VOLTS", help="Disturbance peak [V] (disturbance protocol)."),
         archive: Path | None = ARCHIVE_OPT,
-        workers: int = typer.Option(1, "--workers", metavar="N", help="Parallel processes (driver sim); at most one per plan and per core."),
+        workers: int | None = typer.Option(None, "--workers", metavar="N",
+                                           help="Parallel processes (driver sim; default one per core); at most one per plan and per core."),
         live: str | None = LIVE_OPT,
         realtime: bool = REALTIME_OPT,
         allow_unstable: bool = ALLOW_UNSTABLE_OPT,
@@ -125,9 +128,11 @@ def register(app: typer.Typer) -> None:
         from ..errors import InputError
         from ..live import live_observers
         from ..parse import parse_float
+        from ..processes import usable_cores
 
         cfg = config()
         factors = [parse_float(x, "--delay") for x in split_list(delay, "--delay")] if delay else None
+        workers = usable_cores() if workers is None else workers  # the live view and the rig run one at a time anyway
         if workers < 1:
             raise InputError("--workers must be >= 1")
         spec = DriverSpec(driver, target, realtime)
@@ -147,7 +152,8 @@ def register(app: typer.Typer) -> None:
         out: Path | None = typer.Option(None, "--out", metavar="DIR", help="Report directory (default <archive>/report)."),
         driver: str = DRIVER_OPT,
         target: str | None = TARGET_OPT,
-        workers: int = typer.Option(2, "--workers", metavar="N", help="Parallel processes (driver sim); at most one per plan and per core."),
+        workers: int | None = typer.Option(None, "--workers", metavar="N",
+                                           help="Parallel processes (driver sim; default one per core); at most one per plan and per core."),
         live: str | None = LIVE_OPT,
         realtime: bool = REALTIME_OPT,
         allow_unstable: bool = ALLOW_UNSTABLE_OPT,
@@ -161,8 +167,10 @@ def register(app: typer.Typer) -> None:
         from ..engine import RunContext
         from ..errors import InputError
         from ..live import live_observers, parse_live_address
+        from ..processes import usable_cores
 
         cfg = config()
+        workers = usable_cores() if workers is None else workers  # the live view and the rig run one at a time anyway
         if workers < 1:
             raise InputError("--workers must be >= 1")
         spec = DriverSpec(driver, target, realtime)

@@ -367,16 +367,25 @@ class Config:
         judges a design (``[design]``'s specification), and the settings of
         identification and of the host-target link.
         """
+        memo = self.__dict__.get("_digest")  # frozen: computed once per configuration (a plan asks for it often)
+        if memo is not None:
+            return memo
         d = self.to_dict()
         proto = {k: v for k, v in d["protocol"].items() if k not in ("delay_factors", "repetitions", "seed")}
         design = {k: v for k, v in d["design"].items() if k in ("fo", "hinf")}
         shaping = {k: d[k] for k in ("plant", "rig", "actuator", "sim")} | {"design": design, "protocol": proto}
         blob = json.dumps(shaping, sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+        digest = hashlib.sha256(blob.encode()).hexdigest()[:16]
+        object.__setattr__(self, "_digest", digest)
+        return digest
 
     def to_toml(self) -> str:
-        """The full configuration as TOML text (round-trips through :func:`load_config`)."""
-        return dumps_toml(self.to_dict())
+        """The full configuration as TOML text (round-trips through :func:`load_config`; computed once)."""
+        memo = self.__dict__.get("_toml")
+        if memo is None:
+            memo = dumps_toml(self.to_dict())
+            object.__setattr__(self, "_toml", memo)
+        return memo
 
 
 @functools.cache

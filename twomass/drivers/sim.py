@@ -16,6 +16,7 @@ like the rig (a 21 s run takes 21 s), so that a run can be watched live.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -57,9 +58,18 @@ class Twin:
         return model.gravity_feedforward(self.plant)
 
     def discretize(self, Ts_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        sm = model.state_matrices(self.plant)
-        Ad, BE = zoh(sm.A, np.hstack([sm.B, sm.E[:, :1]]), Ts_s)
-        return np.ascontiguousarray(Ad), np.ascontiguousarray(BE[:, 0]), np.ascontiguousarray(BE[:, 1])
+        """The mechanics' exact ZOH ``(A_d, B_d, E_d)`` at ``Ts_s`` [s] (computed once per plant and Ts; read-only)."""
+        return _discretize_plant(self.plant, float(Ts_s))
+
+
+@functools.lru_cache(maxsize=32)
+def _discretize_plant(plant: PlantParams, Ts_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    sm = model.state_matrices(plant)
+    Ad, BE = zoh(sm.A, np.hstack([sm.B, sm.E[:, :1]]), Ts_s)
+    out = (np.ascontiguousarray(Ad), np.ascontiguousarray(BE[:, 0]), np.ascontiguousarray(BE[:, 1]))
+    for a in out:
+        a.flags.writeable = False  # shared by every session
+    return out
 
 
 def twin_from_config(cfg: Config) -> Twin:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from ..archive import Archive
 from ..drivers import DriverSpec
 from ..errors import InputError
+from ..processes import usable_cores
 from ..record import RunObserver
 
 __all__ = ["RunContext", "pool_size"]
@@ -27,9 +27,9 @@ def pool_size(workers: int, n_plans: int) -> int:
     Returns
     -------
     int
-        ``min(workers, n_plans, os.cpu_count())``, at least 1.
+        ``min(workers, n_plans, usable_cores())``, at least 1.
     """
-    return max(1, min(workers, n_plans, os.cpu_count() or 1))
+    return max(1, min(workers, n_plans, usable_cores()))
 
 
 @dataclass(frozen=True)

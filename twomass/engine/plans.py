@@ -20,6 +20,7 @@ from ..config import Config
 from ..drivers import DriverSpec, Warmable
 from ..errors import DriverError, RunAborted, TwomassError
 from ..experiments.plan import ExperimentPlan
+from ..experiments.planset import PlanSet
 from ..processes import WorkerPool
 from ..status import RunStatus
 from .context import RunContext
@@ -63,16 +64,19 @@ MAX_BROKEN_POOLS = 3
 """How often worker processes may die under a command before it gives up (each time the plans they held are lost)."""
 
 
-def _lost(plan: ExperimentPlan) -> RunFailure:
-    """The result of a plan whose worker process died (killed): failed, and a resumed campaign runs it again."""
-    return RunFailure(plan.key, RunStatus.FAILED, f"lost: the worker process running plan {plan.key} died (killed, e.g. by the "
-                                                   "OOM killer); its partial files are left for gc, and a resumed campaign runs it again")
+def _lost(key: str) -> RunFailure:
+    """The result of the plan ``key`` whose worker process died (killed): failed, and a resumed campaign runs it again."""
+    return RunFailure(key, RunStatus.FAILED, f"lost: the worker process running plan {key} died (killed, e.g. by the "
+                                             "OOM killer); its partial files are left for gc, and a resumed campaign runs it again")
 
 
 def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, ctx: RunContext, *, resume: bool = False,
               controller_docs: dict[str, bytes] | None = None, on_result: Callable[[RunResult], None] | None = None,
               keep_going: bool = True) -> list[RunResult]:
     """Run many plans into ``ctx.archive``, skipping those already complete there (``resume``).
+
+    ``plans`` may be a :class:`~twomass.experiments.PlanSet`: each plan is then built when it is handed to a
+    driver (in a pool, when it is submitted), so that memory stays flat however many there are.
 
     Before anything runs or is archived, plans whose loop the model predicts unstable are refused on
     hardware unless ``ctx.allow_unstable`` (:func:`~twomass.engine.check_loops`), and the driver is
@@ -94,7 +98,8 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, ctx: RunContext, *, 
     DriverError
         The driver cannot be reached.
     """
-    check_loops(plans, ctx.driver, ctx.allow_unstable)
+    plans = PlanSet.of(plans)  # a plan is built when it is handed to a driver, never all up front
+    check_loops(plans.headers(), ctx.driver, ctx.allow_unstable)
     ctx.driver.preflight(cfg)  # an unreachable target ends here, before anything is archived
     archive = ctx.archive
     docs = controller_docs or {}
@@ -102,9 +107,9 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, ctx: RunContext, *, 
     claims = PlanClaims(archive.root, cfg.digest(), ctx.driver.name) if resume else None
     results: list[RunResult | None] = [None] * len(plans)
     todo = []
-    for i, plan in enumerate(plans):
-        if plan.key in done:
-            results[i] = summary = summary_from_archive(archive, plan, done[plan.key])
+    for i, key in enumerate(plans.keys()):
+        if key in done:
+            results[i] = summary = summary_from_archive(archive, plans[i], done[key])
             if on_result:
                 on_result(summary)
         else:
@@ -141,8 +146,8 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, ctx: RunContext, *, 
                     # error (a full disk) only the plans already handed to the pool run, not every plan left
                     while queue and more() and len(futs) <= workers:
                         i = queue.pop(0)
-                        task = PlanTask(plans[i], cfg, str(archive.root), ctx.driver, docs.get(plans[i].controller_name),
-                                        claims, wait)
+                        plan = plans[i]  # built now, just in time
+                        task = PlanTask(plan, cfg, str(archive.root), ctx.driver, docs.get(plan.controller_name), claims, wait)
                         futs[pool.submit(_work, task)] = i
                     finished, _ = futures_wait(futs, return_when=FIRST_COMPLETED)
                     lost = False
@@ -151,16 +156,16 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, ctx: RunContext, *, 
                         try:
                             res = fut.result()
                         except BrokenProcessPool:
-                            res, lost = _lost(plans[i]), True
+                            res, lost = _lost(plans.key(i)), True
                         arrived(i, res, left)
                     if lost:  # a worker died (the OOM killer, a kill -9): the pool is gone with every plan it held
                         for i in sorted(futs.values()):
-                            arrived(i, _lost(plans[i]), left)
+                            arrived(i, _lost(plans.key(i)), left)
                         futs.clear()
                         broken += 1
                         pool.close()
                         if broken > MAX_BROKEN_POOLS:
-                            raise DriverError(f"the worker processes died {broken} times; last lost: {plans[i].key}")
+                            raise DriverError(f"the worker processes died {broken} times; last lost: {plans.key(i)}")
                         pool = WorkerPool(workers)  # the others go on in a new one
                 todo = sorted(left)
         except KeyboardInterrupt:  # also Terminated: the workers archive their runs as aborted and exit

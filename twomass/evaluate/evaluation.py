@@ -13,7 +13,6 @@ with the results in index order as before.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -27,6 +26,7 @@ import pandas as pd
 from ..archive import Archive, check_run_id
 from ..errors import ArchiveError, InputError
 from ..files import sha256_file
+from ..processes import usable_cores
 from ..status import RunStatus
 from .metrics import METRICS_VERSION, run_metrics
 
@@ -142,11 +142,7 @@ def _try_run(archive: Archive, r: Any, size: int) -> dict[str, Any] | str:
 
 
 def _threads(n: int) -> int:
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
-    return max(1, min(EVALUATE_THREADS, cpus, n))
+    return max(1, min(EVALUATE_THREADS, usable_cores(), n))
 
 
 def evaluate_archive(archive: Archive, run_ids: Iterable[str] | None = None, force: bool = False) -> Evaluation:

@@ -37,7 +37,7 @@ import numpy as np
 
 from ..design.controller import DiscreteController
 
-__all__ = ["DERIVED_FIELDS", "PLAN_FIELDS", "ExperimentPlan", "Limits", "PlanField", "check_problems"]
+__all__ = ["DERIVED_FIELDS", "PLAN_FIELDS", "ExperimentPlan", "Limits", "PlanField", "check_problems", "plan_key"]
 
 FieldKind = Literal["str", "int", "scalar", "array", "controller", "mapping"]
 
@@ -216,6 +216,11 @@ class Limits:
         return None
 
 
+def plan_key(protocol: str, controller: str, delay_factor: float, repetition: int, seed: int) -> str:
+    """What identifies an experiment: ``tracking/fo/1.1/2/2`` (the archive's ``plan_key``; resume and claims go by it)."""
+    return f"{protocol}/{controller}/{delay_factor:g}/{repetition}/{seed}"
+
+
 @dataclass(frozen=True, eq=False)
 class ExperimentPlan:
     """One run, fully specified: each field with its row of :data:`PLAN_FIELDS` (unit, meaning, check).
@@ -293,8 +298,8 @@ class ExperimentPlan:
 
     @property
     def key(self) -> str:
-        """What identifies the experiment (for resuming campaigns)."""
-        return f"{self.protocol}/{self.controller_name}/{self.delay_factor:g}/{self.repetition}/{self.seed}"
+        """What identifies the experiment (for resuming campaigns): :func:`plan_key`."""
+        return plan_key(self.protocol, self.controller_name, self.delay_factor, self.repetition, self.seed)
 
     def describe(self) -> dict[str, Any]:
         """The plan's description (no per-sample arrays, no controller), JSON-ready, keys in table order.

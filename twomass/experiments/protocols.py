@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
 
@@ -17,6 +18,7 @@ from ..design.stage import design_verdict, fingerprint, loop_prediction
 from ..errors import InputError, LimitError
 from ..names import PROTOCOLS, check_protocol
 from .plan import ExperimentPlan, Limits
+from .planset import PlanRequest, PlanSet
 from .signals import bandlimited_noise, transition
 
 __all__ = [
@@ -25,6 +27,7 @@ __all__ = [
     "at_delay",
     "campaign_plans",
     "check_delay_factor",
+    "check_disturbance_limits",
     "check_repetitions",
     "check_request",
     "check_seeds",
@@ -126,6 +129,15 @@ def _plan(cfg: Config, protocol: str, ctrl: Controller | None, disc: DiscreteCon
     )
 
 
+@functools.lru_cache(maxsize=8)
+def zeros(n: int) -> np.ndarray:
+    """``n`` zeros, read-only and shared: the plans' signals that are zero (a disturbance plan's ``u_ff``, a tracking
+    plan's ``d``) take no memory per plan (900 plans held 760 MB of zeros)."""
+    z = np.zeros(n)
+    z.flags.writeable = False
+    return z
+
+
 def _grid(cfg: Config, duration_s: float) -> np.ndarray:
     n = int(round(duration_s / cfg.rig.Ts_s))
     if not 1 <= n <= MAX_RUN_SAMPLES:
@@ -147,10 +159,13 @@ def _tracking_signals(cfg: Config, feedforward: bool) -> tuple[np.ndarray, np.nd
             ahead = transition(t + tau_n, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=3)
             u_ff = flatness_feedforward(cfg.plant, t + tau_n, ahead)
         else:
-            u_ff = np.zeros_like(t)
+            u_ff = zeros(t.size)
         if len(_SIGNALS) >= 8:
             _SIGNALS.pop(next(iter(_SIGNALS)))
-        _SIGNALS[key] = (t, np.ascontiguousarray(r, dtype=float), np.ascontiguousarray(u_ff, dtype=float))
+        arrays = (t, np.ascontiguousarray(r, dtype=float), np.ascontiguousarray(u_ff, dtype=float))
+        for a in arrays:
+            a.flags.writeable = False  # shared by the plans
+        _SIGNALS[key] = arrays
     return _SIGNALS[key]
 
 
@@ -174,7 +189,7 @@ def tracking_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition
     x0 = (tp.r0_m, 0.0, tp.r0_m, 0.0)
     info = {"r0_m": tp.r0_m, "r1_m": tp.r1_m, "transition_s": tp.transition_s, "start_s": tp.start_s,
             "feedforward_lead_s": tau_n if ctrl.flatness_feedforward else 0.0}
-    return _plan(cfg, "tracking", ctrl, disc, delay_factor, r, u_ff, np.zeros_like(t), x0,
+    return _plan(cfg, "tracking", ctrl, disc, delay_factor, r, u_ff, zeros(t.size), x0,
                  (tp.start_s, tp.start_s + tp.horizon_s), seed, repetition, info)
 
 
@@ -291,6 +306,45 @@ def max_disturbance_amplitude(cfg: Config, ctrl: Controller, d_unit: np.ndarray,
     return min(disturbance_headroom(cfg, ctrl, d_unit, tau_s).values())
 
 
+def _noise_shape(cfg: Config, seed: int) -> np.ndarray:
+    """The disturbance's shape from ``start_s`` on, peak 1, drawn from ``seed`` (every controller and delay of a
+    repetition gets the same): band-limited white noise by inverse FFT with random phases."""
+    dp = cfg.protocol.disturbance
+    n = _grid(cfg, dp.start_s + dp.horizon_s).size
+    k0 = int(round(dp.start_s / cfg.rig.Ts_s))
+    return bandlimited_noise(n - k0, cfg.rig.Ts_s, (dp.band_low_rad_s, dp.band_high_rad_s), 1.0, np.random.default_rng(seed))
+
+
+def check_disturbance_limits(cfg: Config, ctrl: Controller, delay_factor: float, seed: int, amplitude_V: float,
+                             shape: np.ndarray | None = None) -> None:
+    """Refuse a disturbance of peak ``amplitude_V`` [V] that the linear model predicts would reach a limit of
+    :data:`DISTURBANCE_LIMITS` with ``ctrl`` at ``delay_factor`` (``shape``: the seed's :func:`_noise_shape`, if drawn).
+    An unstable loop has no response to predict: the loop check (:func:`~twomass.engine.check_loops`) says so.
+
+    Raises
+    ------
+    LimitError
+        Naming the binding limit and the largest admissible peak.
+    """
+    tau = delay_factor * model.nominal_delay(cfg.plant)
+    if not loop_prediction(cfg, ctrl, tau)["stable"]:
+        return
+    room = disturbance_headroom(cfg, ctrl, _noise_shape(cfg, seed) if shape is None else shape, tau)
+    binding = min(room, key=room.__getitem__)
+    if amplitude_V > room[binding]:
+        raise LimitError(
+            f"disturbance amplitude {amplitude_V:g} V would reach {DISTURBANCE_LIMITS[binding]} with {ctrl.label} at "
+            f"{delay_factor:g} tau_n, seed {seed}, predicted on the linear model (largest admissible: {room[binding]:.3f} V)",
+            DISTURBANCE_LIMITS[binding], room[binding])
+
+
+def _amplitude(cfg: Config, amplitude_V: float | None) -> float:
+    amp = cfg.protocol.disturbance.amplitude_V if amplitude_V is None else float(amplitude_V)
+    if not np.isfinite(amp) or amp <= 0:
+        raise InputError(f"disturbance amplitude must be > 0 V, got {amp:g}")
+    return amp
+
+
 def disturbance_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition: int, seed: int,
                      amplitude_V: float | None = None, disc: DiscreteController | None = None,
                      check_saturation: bool = True) -> ExperimentPlan:
@@ -298,33 +352,22 @@ def disturbance_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetit
 
     The noise (inverse FFT, random phases from ``seed``) is scaled to the peak
     ``amplitude_V``; a peak that the linear model predicts would saturate the
-    input or the stroke is refused with the largest admissible peak.
+    input or the stroke is refused with the largest admissible peak (:func:`check_disturbance_limits`).
     """
     dp = cfg.protocol.disturbance
-    amp = dp.amplitude_V if amplitude_V is None else float(amplitude_V)
-    if not np.isfinite(amp) or amp <= 0:
-        raise InputError(f"disturbance amplitude must be > 0 V, got {amp:g}")
+    amp = _amplitude(cfg, amplitude_V)
     t = _grid(cfg, dp.start_s + dp.horizon_s)
     delay_factor = check_delay_factor(delay_factor, cfg, t.size * cfg.rig.Ts_s)
     k0 = int(round(dp.start_s / cfg.rig.Ts_s))
-    rng = np.random.default_rng(seed)
-    shape = bandlimited_noise(t.size - k0, cfg.rig.Ts_s, (dp.band_low_rad_s, dp.band_high_rad_s), 1.0, rng)
-    tau = delay_factor * model.nominal_delay(cfg.plant)
-    loop = loop_prediction(cfg, ctrl, tau)
-    if check_saturation and loop["stable"]:  # an unstable loop has no response to predict: the loop check says so
-        room = disturbance_headroom(cfg, ctrl, shape, tau)
-        binding = min(room, key=room.__getitem__)
-        if amp > room[binding]:
-            raise LimitError(
-                f"disturbance amplitude {amp:g} V would reach {DISTURBANCE_LIMITS[binding]} with {ctrl.label} at "
-                f"{delay_factor:g} tau_n, seed {seed}, predicted on the linear model (largest admissible: {room[binding]:.3f} V)",
-                DISTURBANCE_LIMITS[binding], room[binding])
+    shape = _noise_shape(cfg, seed)
+    if check_saturation:
+        check_disturbance_limits(cfg, ctrl, delay_factor, seed, amp, shape)
     d = np.zeros_like(t)
     d[k0:] = amp * shape
     r = np.full_like(t, dp.x0[2])
     disc = disc or ctrl.discretize(cfg.rig.Ts_s)
     info = {"amplitude_V": amp, "band_rad_s": [dp.band_low_rad_s, dp.band_high_rad_s], "start_s": dp.start_s}
-    return _plan(cfg, "disturbance", ctrl, disc, delay_factor, r, np.zeros_like(t), d, dp.x0,
+    return _plan(cfg, "disturbance", ctrl, disc, delay_factor, r, zeros(t.size), d, dp.x0,
                  (dp.start_s, dp.start_s + dp.horizon_s), seed, repetition, info)
 
 
@@ -337,7 +380,7 @@ def setpoint_plan(cfg: Config, ctrl: Controller, target_m: float, x0: Sequence[f
     T = cfg.protocol.tracking.transition_s if transition_s is None else transition_s
     r = transition(t, float(x0[2]), float(target_m), start_s, T, n_derivs=0)[0]
     disc = disc or ctrl.discretize(cfg.rig.Ts_s)
-    return _plan(cfg, protocol, ctrl, disc, delay_factor, r, np.zeros_like(t), np.zeros_like(t), x0,
+    return _plan(cfg, protocol, ctrl, disc, delay_factor, r, zeros(t.size), zeros(t.size), x0,
                  (start_s, duration_s), seed, repetition, {"target_m": float(target_m), **(info or {})}, jitter=jitter)
 
 
@@ -346,7 +389,7 @@ def open_loop_plan(cfg: Config, u_V: np.ndarray, x0: Sequence[float], protocol: 
     """Open loop: the command is ``u_V`` itself (no controller, no pre-compensation, no jitter, no delay)."""
     u = np.ascontiguousarray(u_V, dtype=float)
     t = np.arange(u.size) * cfg.rig.Ts_s
-    plan = _plan(cfg, protocol, None, None, 1.0, np.full_like(t, float(x0[2])), u, np.zeros_like(t), x0,
+    plan = _plan(cfg, protocol, None, None, 1.0, np.full_like(t, float(x0[2])), u, zeros(t.size), x0,
                  (eval_start_s, t[-1] + cfg.rig.Ts_s), seed, repetition, info or {}, jitter=False, precompensate=False)
     return replace(plan, tau_s=0.0, delay_factor=0.0, u_hold_V=float(u[0]))
 
@@ -382,34 +425,62 @@ def check_request(cfg: Config, protocols: Iterable[str] = PROTOCOLS, delay_facto
 
 def campaign_plans(cfg: Config, controllers: Mapping[str, Controller], protocols: Iterable[str] = PROTOCOLS,
                    delay_factors: Sequence[float] | None = None, repetitions: int | None = None,
-                   seed: int | None = None, amplitude_V: float | None = None) -> list[ExperimentPlan]:
-    """Every plan of the campaign: protocols x controllers x delays x repetitions.
+                   seed: int | None = None, amplitude_V: float | None = None) -> PlanSet:
+    """Every plan of the campaign: protocols x controllers x delays x repetitions, as a :class:`PlanSet` (each
+    plan built when it is taken; what a plan could be refused for is checked here, for all of them).
 
     Repetition ``i`` uses seed ``seed + i``: the same disturbance for every
     controller and delay, so the cells of the table differ only by what they
     compare.
+
+    Raises
+    ------
+    InputError
+        A bad request (:func:`check_request`), or a plan that cannot be built (one per protocol, controller
+        and delay is built here).
+    LimitError
+        Disturbance plans whose peak the linear model predicts would reach a limit: every plan is checked,
+        and the error gives the amplitude they all admit.
     """
     protocols, factors, reps, base = check_request(cfg, protocols, delay_factors, repetitions, seed)
     if not controllers:
         raise InputError("no controller given")
-    plans = []
-    refused: list[LimitError] = []
-    for protocol in protocols:
-        for ctrl in controllers.values():
-            disc = ctrl.discretize(cfg.rig.Ts_s)
-            for f in factors:
-                for i in range(1, reps + 1):
-                    if protocol == "tracking":
-                        plans.append(tracking_plan(cfg, ctrl, f, i, base + i, disc=disc))
-                        continue
-                    try:
-                        plans.append(disturbance_plan(cfg, ctrl, f, i, base + i, amplitude_V=amplitude_V, disc=disc))
-                    except LimitError as exc:  # every plan checked: the error gives the amplitude they all admit
-                        refused.append(exc)
-    if refused:
-        n = sum(1 for p in protocols if p == "disturbance") * len(controllers) * len(factors) * reps
-        worst = min(refused, key=lambda e: e.admissible_V)
-        others = f"; {len(refused)} of {n} disturbance plans are refused" if len(refused) > 1 else ""
-        raise LimitError(f"{refused[0]}{others}; largest admissible over all of them: {worst.admissible_V:.3f} V "
-                         "(--amplitude, or [protocol.disturbance] amplitude_V)", worst.limit, worst.admissible_V)
+    amp = _amplitude(cfg, amplitude_V) if "disturbance" in protocols else None
+    discs = {name: ctrl.discretize(cfg.rig.Ts_s) for name, ctrl in controllers.items()}
+    requests = [PlanRequest(protocol, name, float(f), i, base + i)
+                for protocol in protocols for name in controllers for f in factors for i in range(1, reps + 1)]
+
+    def build(req: PlanRequest) -> ExperimentPlan:
+        ctrl, disc = controllers[req.controller], discs[req.controller]
+        if req.protocol == "tracking":
+            return tracking_plan(cfg, ctrl, req.delay_factor, req.repetition, req.seed, disc=disc)
+        return disturbance_plan(cfg, ctrl, req.delay_factor, req.repetition, req.seed, amplitude_V=amp, disc=disc,
+                                check_saturation=False)  # checked below, for every plan
+
+    plans = PlanSet(requests, build)
+    plans.headers()  # one plan of each protocol, controller and delay: what cannot be built is refused now
+    if amp is not None:
+        _check_disturbance_plans(cfg, controllers, factors, [base + i for i in range(1, reps + 1)], amp)
     return plans
+
+
+def _check_disturbance_plans(cfg: Config, controllers: Mapping[str, Controller], factors: Sequence[float],
+                             seeds: Sequence[int], amplitude_V: float) -> None:
+    """:func:`check_disturbance_limits` for every seed, controller and delay (each seed's noise drawn once);
+    every refusal is gathered into one :class:`~twomass.errors.LimitError` with the amplitude they all admit."""
+    refused: list[tuple[tuple[int, int, int], LimitError]] = []  # (plan order), error
+    for si, seed in enumerate(seeds):
+        shape = _noise_shape(cfg, seed)
+        for ci, ctrl in enumerate(controllers.values()):
+            for fi, f in enumerate(factors):
+                try:
+                    check_disturbance_limits(cfg, ctrl, float(f), seed, amplitude_V, shape)
+                except LimitError as exc:
+                    refused.append(((ci, fi, si), exc))
+    if refused:
+        n = len(seeds) * len(controllers) * len(factors)
+        first = min(refused, key=lambda r: r[0])[1]  # the first plan refused, in the plans' order
+        worst = min((e for _, e in refused), key=lambda e: e.admissible_V)
+        others = f"; {len(refused)} of {n} disturbance plans are refused" if len(refused) > 1 else ""
+        raise LimitError(f"{first}{others}; largest admissible over all of them: {worst.admissible_V:.3f} V "
+                         "(--amplitude, or [protocol.disturbance] amplitude_V)", worst.limit, worst.admissible_V)

@@ -10,13 +10,14 @@ mean of ``k_u^-1`` over the stroke and by ``k_m^-1``.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.polynomial import polynomial as P
 
-from ..config.schema import Config, PlantParams
+from ..config.schema import ActuatorParams, Config, PlantParams
 from .plant import StateMatrices, gravity_feedforward, state_matrices
 
 __all__ = ["Precompensation", "k_u", "linearized_plant", "mean_inverse_gain", "precompensation", "u_ss"]
@@ -55,12 +56,18 @@ class Precompensation:
 
 def precompensation(cfg: Config) -> Precompensation:
     """The static pre-compensation the controllers use, from ``[actuator]`` (model side)."""
-    mu = mean_inverse_gain(cfg.plant, cfg.actuator.u_ss_coeffs, cfg.rig.x1_min_m, cfg.rig.x1_max_m)
+    return _precompensation(cfg.plant, cfg.actuator, cfg.rig.x1_min_m, cfg.rig.x1_max_m)
+
+
+@functools.lru_cache(maxsize=64)
+def _precompensation(plant: PlantParams, actuator: ActuatorParams, x1_min_m: float, x1_max_m: float) -> Precompensation:
+    """:func:`precompensation`, once per plant, actuator and stroke (every plan asks for it)."""
+    mu = mean_inverse_gain(plant, actuator.u_ss_coeffs, x1_min_m, x1_max_m)
     return Precompensation(
-        bias_V=mu * gravity_feedforward(cfg.plant),
-        gain=mu / cfg.actuator.k_m,
+        bias_V=mu * gravity_feedforward(plant),
+        gain=mu / actuator.k_m,
         ku_inv_mean=mu,
-        k_m=cfg.actuator.k_m,
+        k_m=actuator.k_m,
     )
 
 

@@ -8,6 +8,7 @@ its own.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -87,8 +88,9 @@ def transfer_function(sm: StateMatrices) -> ct.TransferFunction:
     return ct.tf(num, den, inputs=["u"], outputs=["y"], name="G_yu")
 
 
+@functools.lru_cache(maxsize=64)
 def low_damped_pole(p: PlantParams) -> complex:
-    """The low-damped pole of the pair, with positive imaginary part [rad/s]."""
+    """The low-damped pole of the pair, with positive imaginary part [rad/s] (computed once per plant)."""
     poles = np.linalg.eigvals(state_matrices(p).A)
     return complex(poles[np.argmax(poles.imag)])
 

@@ -61,7 +61,7 @@ from typing import Any
 from .. import __version__
 from ..errors import TwomassWarning
 from ..files import atomic_write_bytes, untrusted_reason
-from ..processes import WorkerPool, can_fork
+from ..processes import WorkerPool, can_fork, usable_cores
 
 __all__ = ["MANIFEST", "MEMORY_ENTRIES", "STORE_ENV", "STORE_MAX_BYTES", "FigureJob", "Produced", "code_digest", "dist_version",
            "figure_key", "forget", "produce", "store_dir", "trusted_store"]
@@ -400,10 +400,7 @@ def _render_pending(i: int, out_dir: str) -> list[Path]:
 
 
 def _cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
+    return usable_cores()
 
 
 def _render(jobs: Sequence[FigureJob], out_dir: Path, workers: int) -> list[list[Path]]:

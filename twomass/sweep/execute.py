@@ -38,6 +38,7 @@ from ..errors import DriverError, InputError, TwomassError
 from ..experiments import disturbance_plan, tracking_plan
 from ..experiments.plan import ExperimentPlan
 from ..experiments.protocols import at_delay, check_delay_factor, run_duration_s
+from ..processes import usable_cores
 from .criterion import VerdictCriterion, point_status
 from .points import (
     Batch,
@@ -233,14 +234,6 @@ class Cluster:
                 self.cluster.close(timeout=10)
 
 
-def default_workers() -> int:
-    """Worker processes of the embedded cluster: the cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
-
-
 def connect(scheduler: str | None = None, workers: int | None = None) -> Cluster:
     """Start an embedded ``LocalCluster`` of ``workers`` processes (default: one per core), or connect to ``scheduler``.
 
@@ -273,7 +266,7 @@ def connect(scheduler: str | None = None, workers: int | None = None) -> Cluster
             raise DriverError(f"the Dask scheduler at {addr} has no worker (waited {WORKER_WAIT_S:g} s); start some with "
                               f"`dask worker {addr}`") from None
     else:
-        n = workers or default_workers()
+        n = workers or usable_cores()
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                silence_logs=logging.ERROR, death_timeout=30)
         client = Client(cluster, set_as_default=False)
