@@ -180,7 +180,7 @@ def test_loop_stability_agrees_with_pade_eigenvalues(over, factor):
     for name in ("fo", "hinf"):
         L0 = build_controller(cfg, name).C_fb * G
         pade = ct.tf(*ct.pade(tau, 12)) if tau > 0 else ct.tf([1.0], [1.0])
-        A = ct.feedback(ct.ss(L0) * ct.ss(pade)).A
+        A = ct.feedback(ct.ss(L0.to_tf()) * ct.ss(pade)).A
         assert loop_stability(L0, tau).rhp_roots == int(np.sum(np.linalg.eigvals(A).real > 0)), (name, over, factor)
 
 

@@ -26,6 +26,7 @@ LAYERS = (
     ("twomass", "status"),
     ("errors",),
     ("names", "parse", "files", "timestamps", "processes", "record", "paper"),  # vocabulary and helpers
+    ("cachestore",),                              # the user's caches (figures, designs)
     ("config",),                                  # parameters
     ("model",),
     ("design",),

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from twomass import cachestore
 from twomass.archive import open_archive
 from twomass.config import load_config
 from twomass.errors import TwomassWarning
@@ -194,7 +195,7 @@ def test_a_store_that_others_can_write_is_not_trusted(tmp_path, empty_store, who
     else:
         target = {"others": empty_store, "group": empty_store, "entry": entry, "file": entry / "a.png"}[who]
         target.chmod(target.stat().st_mode | (0o020 if who == "group" else 0o002))
-    figcache._DISTRUSTED.clear()
+    cachestore._DISTRUSTED.clear()
     whole_store = who in ("others", "group", "owner")
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")

@@ -82,7 +82,7 @@ def _bytes_per_sample(archive, run_ids: Sequence[str] | None = None) -> float | 
 def _cli_s(args: Sequence[str], repeat: int = 1, cache_dir: Path | None = None) -> float | None:
     """Best wall time of ``repeat`` ``twomass ARGS`` processes [s] (stdout discarded); None if one failed.
     ``cache_dir``: their ``TWOMASS_CACHE_DIR`` (default: this process's)."""
-    from ..report.figcache import STORE_ENV
+    from ..cachestore import CACHE_ENV as STORE_ENV
 
     env = child_env() if cache_dir is None else child_env({**os.environ, STORE_ENV: str(cache_dir)})  # ends with the bench
     best = None
@@ -100,7 +100,7 @@ def _cli_s(args: Sequence[str], repeat: int = 1, cache_dir: Path | None = None) 
 @contextlib.contextmanager
 def _own_store(root: Path):
     """The bench's figure store under ``root`` for the duration (this process and the processes it starts)."""
-    from ..report.figcache import STORE_ENV
+    from ..cachestore import CACHE_ENV as STORE_ENV
 
     old = os.environ.get(STORE_ENV)
     os.environ[STORE_ENV] = str(root / "cache")
@@ -119,7 +119,7 @@ def _campaign_cold(cfg: Config, root: Path) -> dict:
     cfg_file = root.with_suffix(".toml")
     cfg_file.write_text(cfg.to_toml())
     t0 = time.perf_counter()
-    from ..report.figcache import STORE_ENV
+    from ..cachestore import CACHE_ENV as STORE_ENV
 
     env = child_env({**os.environ, STORE_ENV: str(root.with_name(root.name + "-cache"))})  # cold: an empty figure store
     r = subprocess.run([sys.executable, "-m", "twomass", "--config", str(cfg_file), "campaign", "--archive", str(root), "--json"],

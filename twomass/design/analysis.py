@@ -3,22 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
-import control as ct
 import numpy as np
 
 from .margins import Margins, delay_margins
+from .rational import zpk_of
 from .sensitivity import SydPeak, syd_peak
 
 __all__ = ["ControllerAnalysis", "analyze", "zpk_of"]
-
-
-def zpk_of(G: ct.TransferFunction) -> tuple[np.ndarray, np.ndarray, float]:
-    """Zeros, poles and the gain ``k`` of ``k prod (s - z_i) / prod (s - p_i)``."""
-    num = np.asarray(G.num[0][0], dtype=float)
-    den = np.asarray(G.den[0][0], dtype=float)
-    num = num[np.argmax(np.abs(num) > 1e-14 * np.max(np.abs(num))):]
-    return np.roots(num), np.roots(den), float(num[0] / den[0])
 
 
 @dataclass(frozen=True)
@@ -69,12 +62,12 @@ def _pairs(z: np.ndarray) -> list[list[float]]:
     return [[float(v.real), float(v.imag)] for v in z]
 
 
-def analyze(printed_channel: ct.TransferFunction, loop_sign: float, G_yu, tau_s: float, order: int | None = None) -> ControllerAnalysis:
+def analyze(printed_channel: Any, loop_sign: float, G_yu: Any, tau_s: float, order: int | None = None) -> ControllerAnalysis:
     """Analyse a controller given by its printed feedback channel.
 
     Parameters
     ----------
-    printed_channel : TransferFunction
+    printed_channel : Rational or TransferFunction
         ``C_FO`` or ``C_inf,2`` [V/m].
     loop_sign : float
         ``+1`` if the loop is ``C G`` (FO), ``-1`` if it is ``-C G`` (H-infinity).

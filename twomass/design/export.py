@@ -16,14 +16,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import control as ct
 import numpy as np
-import scipy.io
 
 from ..config import Config
 from ..files import atomic_write, atomic_write_bytes
-from .analysis import zpk_of
 from .controller import Controller, DiscreteController
+from .rational import Rational, zpk_of
 
 __all__ = ["CLEAN_RTOL", "INPUTS", "OUTPUT", "SIGN_CONVENTION", "clean", "clean_poly", "clean_roots", "controller_documents",
            "controller_to_dict", "write_controller_files"]
@@ -139,7 +137,7 @@ class _Zpk:
     gain: float
 
 
-def _zpk(G: ct.TransferFunction) -> _Zpk:
+def _zpk(G: Rational) -> _Zpk:
     """``G`` as cleaned ``num``/``den`` and ``zeros``/``poles`` (sorted) and gain ``k``."""
     z, p, k = zpk_of(G)
     z, p = np.sort_complex(clean_roots(z)), np.sort_complex(clean_roots(p))
@@ -148,7 +146,7 @@ def _zpk(G: ct.TransferFunction) -> _Zpk:
     return _Zpk(num, den, z, p, float(k))
 
 
-def _tf_dict(G: ct.TransferFunction) -> dict[str, Any]:
+def _tf_dict(G: Rational) -> dict[str, Any]:
     """``num``, ``den``, ``zeros`` and ``poles`` as ``[re, im]`` pairs, and ``gain`` of ``k prod(s - z) / prod(s - p)``."""
     t = _zpk(G)
     return {
@@ -168,9 +166,8 @@ def _ss(ctrl: Controller) -> dict[str, np.ndarray]:
     cleaned transfer function of that channel is strictly proper (``C_inf,1``'s
     ``-2.3e-18``), else kept.
     """
-    ss = ctrl.ss
-    out = {k: clean(getattr(ss, k)) for k in ("A", "B", "C")}
-    D = clean(ss.D)
+    out = {k: clean(getattr(ctrl, k)) for k in ("A", "B", "C")}
+    D = clean(ctrl.D)
     for j, G in enumerate((ctrl.C_r, ctrl.C_y)):
         t = _zpk(G)
         if len(t.num) < len(t.den) or not np.any(t.num[: len(t.num) - len(t.den) + 1]):
@@ -288,5 +285,7 @@ def write_controller_files(ctrl: Controller, disc: DiscreteController, out_dir: 
     atomic_write_bytes(jpath, json.dumps(d, indent=1).encode())
     mpath = out_dir / f"{ctrl.name}.mat"
     mat = _mat_variables(ctrl, disc)
+    import scipy.io  # only where a .mat file is written
+
     atomic_write(mpath, lambda tmp: scipy.io.savemat(tmp, mat, appendmat=False))
     return jpath, mpath

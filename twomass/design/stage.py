@@ -25,8 +25,6 @@ from ..paper import (
 from .analysis import ControllerAnalysis, _pairs, analyze
 from .controller import Controller, from_error_feedback, from_two_dof
 from .export import write_controller_files
-from .fo import design_fo
-from .hinf import design_hinf
 from .margins import delay_margins
 from .spec import PlantsStability, SpecVerdict, check_spec
 from .stability import loop_stability
@@ -91,6 +89,9 @@ def _nominal_delay(cfg: Config) -> float:
 
 
 def _build(cfg: Config, name: str) -> Controller:
+    from .fo import design_fo  # the designs need the control toolbox (and slycot): imported only to design
+    from .hinf import design_hinf
+
     _nominal_delay(cfg)
     if name == "fo":
         fo_params = cfg.design.fo
@@ -119,8 +120,7 @@ def build_controller(cfg: Config, name: str) -> Controller:
         return _DESIGNS[key]
     with _design_numerics(label):
         ctrl = _build(cfg, name)
-        ss = ctrl.ss
-        _check_finite(label, A=ss.A, B=ss.B, C=ss.C, D=ss.D, numerator=ctrl.C_y.num[0][0], denominator=ctrl.C_y.den[0][0])
+        _check_finite(label, A=ctrl.A, B=ctrl.B, C=ctrl.C, D=ctrl.D, numerator=ctrl.C_y.numerator, denominator=ctrl.C_y.denominator)
     if len(_DESIGNS) >= _DESIGN_CACHE_SIZE:
         _DESIGNS.pop(next(iter(_DESIGNS)))
     _DESIGNS[key] = ctrl
@@ -170,7 +170,7 @@ _VERDICTS: dict[tuple[Any, ...], SpecVerdict] = {}
 def fingerprint(ctrl: Controller) -> str:
     """What identifies a designed controller: its name and state-space matrices, to the bit."""
     h = hashlib.sha256(ctrl.name.encode())
-    for M in (ctrl.ss.A, ctrl.ss.B, ctrl.ss.C, ctrl.ss.D):
+    for M in (ctrl.A, ctrl.B, ctrl.C, ctrl.D):
         h.update(np.ascontiguousarray(M, dtype=float).tobytes())
     return h.hexdigest()[:16]
 

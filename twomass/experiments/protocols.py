@@ -6,7 +6,6 @@ import functools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import replace
 
-import control as ct
 import numpy as np
 
 from .. import model
@@ -264,7 +263,7 @@ def _disturbance_responses(cfg: Config, ctrl: Controller, tau_s: float, n_fft: i
         w = 2 * np.pi * np.fft.rfftfreq(n_fft, cfg.rig.Ts_s)
         w[0] = 1e-9 * w[1]  # the constant part's response as its limit (with integral action the loop's at 0 is 0/0)
         lin = model.linearized_plant(cfg, cfg.protocol.disturbance.x0[0])
-        T = disturbance_responses(ctrl.C_fb, ct.ss(lin.A, lin.B, lin.C, 0.0), tau_s, w)
+        T = disturbance_responses(ctrl.C_fb, lin, tau_s, w)
         T["v"] = 1.0 + np.exp(-1j * w * tau_s) * T["u"]  # plant input (model volts): d plus the delayed command
         if len(_RESPONSES) >= 8:
             _RESPONSES.pop(next(iter(_RESPONSES)))

@@ -41,29 +41,21 @@ samples) finds that it cannot draw everything its key promises sets
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
-import os
-import re
-import shutil
-import tempfile
-import time
-import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from functools import cache
 from pathlib import Path
 from typing import Any
 
 from .. import __version__
-from ..errors import TwomassWarning
-from ..files import atomic_write_bytes, untrusted_reason
+from ..cachestore import CACHE_ENV, KEY, STORE_FORMAT, CacheStore, code_digest, dist_version
+from ..files import atomic_write_bytes
 from ..processes import WorkerPool, can_fork, usable_cores
 
-__all__ = ["MANIFEST", "MEMORY_ENTRIES", "STORE_ENV", "STORE_MAX_BYTES", "FigureJob", "Produced", "code_digest", "dist_version",
+__all__ = ["MANIFEST", "MEMORY_ENTRIES", "STORE", "STORE_ENV", "STORE_FORMAT", "STORE_MAX_BYTES", "FigureJob", "Produced", "code_digest", "dist_version",
            "figure_key", "forget", "produce", "store_dir", "trusted_store"]
 
 MANIFEST = ".figures.json"
@@ -72,21 +64,14 @@ MANIFEST_FORMAT = 1
 """Version of the manifest's layout; a manifest of another version is ignored (everything is drawn anew)."""
 MEMORY_ENTRIES = 24
 """Figures (keys) whose files this process keeps in memory to write them again elsewhere (about 0.1-1 MB each)."""
-STORE_ENV = "TWOMASS_CACHE_DIR"
-"""Environment variable: the directory of twomass's cache (figures under ``figures/``); set but empty, no store."""
+STORE_ENV = CACHE_ENV
+"""Environment variable: the directory of twomass's caches (figures under ``figures/``); set but empty, no store."""
 STORE_MAX_BYTES = 64 * 2**20
 """Size the figure store is pruned to (least recently used entries first): about 300 figures of 0.2 MB."""
-STORE_FORMAT = 1
-"""Version of a store entry's ``entry.json``; an entry of another version is not used."""
-_ENTRY = "entry.json"
-_KEY = re.compile(r"[0-9a-f]{64}")
-_TMP = re.compile(r"\.tmp-[0-9a-f]{12}-\w+")  # what tempfile.mkdtemp(prefix=".tmp-<key[:12]>-") makes
-_TAG = "CACHEDIR.TAG"
-_TAG_TEXT = ("Signature: 8a477f597d28d172789f06886806bc55\n"
-             "# This directory is twomass's figure store, a cache (https://bford.info/cachedir/).\n")
-_TMP_MAX_AGE_S = 3600.0  # a temporary entry older than this was left by a writer that died: pruned
+STORE = CacheStore("figures", STORE_MAX_BYTES, "figure store", "figures are drawn anew")
+"""The figure store (:mod:`twomass.cachestore`: checksums, atomic entries, LRU bound, trusted only if no one else can write it)."""
+_KEY = KEY
 
-_ROOT = Path(__file__).resolve().parents[1]  # the twomass package
 _MEMORY: OrderedDict[str, dict[str, bytes]] = OrderedDict()
 _PENDING: list[FigureJob] = []  # the jobs the forked workers draw (inherited, never pickled); filled in place
 
@@ -129,58 +114,6 @@ class Produced:
     reused: list[str] = field(default_factory=list)
     copied: list[str] = field(default_factory=list)
     restored: list[str] = field(default_factory=list)
-
-
-@cache
-def dist_version(name: str) -> str:
-    """The installed version of the distribution ``name`` (e.g. ``"matplotlib"``, ``"control"``), found
-    without importing it: from its ``<name>-<version>.dist-info`` beside the package (``importlib.metadata``
-    takes 50 ms), else from the metadata; ``"unknown"`` if it is not installed."""
-    from importlib.util import find_spec
-
-    spec = find_spec(name)
-    if spec is not None and spec.origin:
-        site = Path(spec.origin).parent.parent
-        prefix = name.lower().replace("-", "_") + "-"  # dist-info names are normalised: name_with_underscores-version
-        try:
-            for entry in os.listdir(site):
-                if entry.endswith(".dist-info") and entry.lower().startswith(prefix):
-                    return entry[len(prefix):-len(".dist-info")]
-        except OSError:
-            pass
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(name)
-    except PackageNotFoundError:
-        return "unknown"
-
-
-@cache
-def code_digest(*parts: str) -> str:
-    """sha256 over the source of the given parts of the twomass package (files or directories of ``*.py``).
-
-    Parameters
-    ----------
-    *parts : str
-        Paths relative to the package, e.g. ``"report/figures.py"``, ``"design"``.
-
-    Returns
-    -------
-    str
-        Hex digest; a part that cannot be read (an installation without sources) enters by its name only.
-    """
-    h = hashlib.sha256()
-    for part in parts:
-        p = _ROOT / part
-        files = sorted(p.glob("*.py")) if p.is_dir() else [p]
-        for f in files:
-            h.update(str(f.relative_to(_ROOT)).encode())
-            try:
-                h.update(f.read_bytes())
-            except OSError:
-                h.update(b"?")
-    return h.hexdigest()
 
 
 def figure_key(stem: str, inputs: Mapping[str, Any], code: Iterable[str] = ("report/figures.py",),
@@ -262,137 +195,29 @@ def forget() -> None:
 
 
 def store_dir() -> Path | None:
-    """The figure store shared by all reports of this user: ``$TWOMASS_CACHE_DIR/figures``, else
-    ``$XDG_CACHE_HOME/twomass/figures``, else ``~/.cache/twomass/figures``; None when ``TWOMASS_CACHE_DIR``
-    is set but empty (no store) or there is no home directory."""
-    env = os.environ.get(STORE_ENV)
-    if env is not None:
-        return Path(env) / "figures" if env.strip() else None
-    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
-    if xdg and os.path.isabs(xdg):
-        return Path(xdg) / "twomass" / "figures"
-    try:
-        return Path.home() / ".cache" / "twomass" / "figures"
-    except RuntimeError:  # no home directory
-        return None
-
-
-_DISTRUSTED: set[Path] = set()
-"""The stores this process found untrusted and said so (once each)."""
+    """The figure store shared by all reports of this user: ``figures/`` under the cache root
+    (:func:`~twomass.cachestore.cache_root`); None without one."""
+    return STORE.directory()
 
 
 def trusted_store() -> Path | None:
-    """:func:`store_dir`, unless others could write it (:func:`~twomass.files.untrusted_reason`): then None, and
-    a :class:`~twomass.errors.TwomassWarning` says once that the figures are drawn anew."""
-    store = store_dir()
-    if store is None:
-        return None
-    reason = untrusted_reason(store)
-    if reason is None:
-        return store
-    _distrust(store, reason)
-    return None
-
-
-def _distrust(store: Path, reason: str) -> None:
-    """Say once per store and process why it is not read."""
-    if store not in _DISTRUSTED:
-        _DISTRUSTED.add(store)
-        warnings.warn(TwomassWarning(f"figure store not used: {reason}; figures are drawn anew "
-                                     f"(chmod go-w it, or set {STORE_ENV} to a directory of your own)"), stacklevel=3)
+    """:func:`store_dir`, unless others could write it (then None, said once: :meth:`CacheStore.trusted`)."""
+    return STORE.trusted()
 
 
 def _stored(key: str) -> dict[str, bytes] | None:
     """The files of ``key`` from the store, if its entry is there, of this format and every file as recorded."""
-    store = trusted_store()
-    if store is None or not _KEY.fullmatch(key):
-        return None
-    entry = store / key
-    try:
-        doc = json.loads((entry / _ENTRY).read_bytes())
-        if not (isinstance(doc, dict) and doc.get("format") == STORE_FORMAT and doc.get("key") == key):
-            return None
-        data: dict[str, bytes] = {}
-        for name, sha in doc["files"]:
-            if not isinstance(name, str) or os.path.basename(name) != name or name in ("", ".", "..", _ENTRY):
-                return None
-            for f in (entry / _ENTRY, entry / name):  # the entry's files and directory, as the store itself
-                if (reason := untrusted_reason(f)) is not None:
-                    _distrust(store, reason)
-                    return None
-            b = (entry / name).read_bytes()
-            if hashlib.sha256(b).hexdigest() != sha:
-                return None
-            data[name] = b
-    except (OSError, ValueError, TypeError, KeyError):
-        return None
-    with contextlib.suppress(OSError):  # most recently used: pruned last (a read-only store is still read)
-        os.utime(entry)
-    return data or None
+    return STORE.get(key)
 
 
 def _store(key: str, data: Mapping[str, bytes]) -> None:
-    """Put the files of ``key`` into the store (whole or not at all), then prune it; a store that cannot be
-    written is left as it is."""
-    store = trusted_store()
-    if store is None or not _KEY.fullmatch(key) or not data:
-        return
-    tmp: Path | None = None
-    try:
-        store.mkdir(parents=True, exist_ok=True)
-        if not (store / _TAG).exists():  # backup tools skip it; prune works only in a directory that has it
-            (store / _TAG).write_text(_TAG_TEXT, encoding="ascii")
-        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{key[:12]}-", dir=store))
-        for name, b in data.items():
-            (tmp / name).write_bytes(b)
-        doc = {"format": STORE_FORMAT, "key": key, "files": _files_entry(data)}
-        (tmp / _ENTRY).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-        final = store / key
-        if final.exists():  # an entry that did not verify (or a twin written meanwhile): replaced
-            shutil.rmtree(final, ignore_errors=True)
-        os.rename(tmp, final)  # a reader sees the whole entry or none
-        tmp = None
-    except OSError:
-        return
-    finally:
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
-    _prune(store)
+    """Put the files of ``key`` into the store (whole or not at all), then prune it."""
+    STORE.put(key, data)
 
 
 def _prune(store: Path, max_bytes: int = STORE_MAX_BYTES) -> None:
-    """Remove the least recently used entries until the store holds at most ``max_bytes``, and temporary
-    entries left by writers that died.
-
-    Only what the store itself names is touched (a directory named by a key, or a temporary one), and only in
-    a directory marked as the store (its ``CACHEDIR.TAG``): ``TWOMASS_CACHE_DIR`` pointed at a directory
-    that already had a ``figures/`` of the user's loses nothing."""
-    now = time.time()
-    entries: list[tuple[float, int, Path]] = []
-    try:
-        if (store / _TAG).read_text(encoding="ascii", errors="replace") != _TAG_TEXT:
-            return
-        with os.scandir(store) as it:
-            for d in it:
-                if not d.is_dir(follow_symlinks=False):
-                    continue
-                st = d.stat(follow_symlinks=False)
-                if _TMP.fullmatch(d.name):
-                    if now - st.st_mtime > _TMP_MAX_AGE_S:
-                        shutil.rmtree(d.path, ignore_errors=True)
-                    continue
-                if not _KEY.fullmatch(d.name):
-                    continue
-                size = sum(f.stat(follow_symlinks=False).st_size for f in os.scandir(d.path))
-                entries.append((st.st_mtime, size, Path(d.path)))
-    except OSError:
-        return
-    total = sum(size for _, size, _ in entries)
-    for _, size, path in sorted(entries, key=lambda e: e[0]):
-        if total <= max_bytes:
-            break
-        shutil.rmtree(path, ignore_errors=True)
-        total -= size
+    """:meth:`CacheStore.prune` of the figure store at ``store``."""
+    STORE.prune(store, max_bytes)
 
 
 def _render_pending(i: int, out_dir: str) -> list[Path]:
