@@ -3,9 +3,9 @@
 The client speaks the Foxglove WebSocket protocol with the ``websockets``
 package: ``serverInfo`` and ``advertise`` (JSON text frames), ``subscribe``,
 then binary ``messageData`` frames -- opcode 0x01, uint32 subscription id,
-uint64 log time [ns], payload.  The SDK's server names the protocol
-``foxglove.sdk.v1`` (the same protocol as ``foxglove.websocket.v1``); the
-client offers both.
+uint64 log time [ns], payload.  The live view accepts the protocol under
+both its names, ``foxglove.sdk.v1`` (the SDK's) and ``foxglove.websocket.v1``
+(the published one); this client offers both, test_live_viewers each alone.
 """
 
 from __future__ import annotations
@@ -188,8 +188,8 @@ def test_a_client_receives_every_sample_during_a_realtime_run_bit_exactly(tmp_pa
     assert status[-1][1]["samples"] == n and status[-1][0] == start_ns[0] + n * round(Ts * 1e9)
 
 
-def stuck_client(port: int, proc: subprocess.Popen | None = None) -> socket.socket:
-    """A client that subscribes to everything and then never reads (its receive buffer 4 kB)."""
+def stuck_client(port: int, proc: subprocess.Popen | None = None, ids: dict[str, int] | None = None) -> socket.socket:
+    """A client that subscribes to everything and then never reads (its receive buffer 4 kB); ``ids`` gets the channel ids."""
     from websockets.client import ClientProtocol
     from websockets.frames import Opcode
     from websockets.http11 import Response
@@ -211,7 +211,7 @@ def stuck_client(port: int, proc: subprocess.Popen | None = None) -> socket.sock
     proto = ClientProtocol(parse_uri(f"ws://127.0.0.1:{port}"), subprotocols=[Subprotocol(p) for p in SUBPROTOCOLS])
     proto.send_request(proto.connect())
     sock.sendall(b"".join(proto.data_to_send()))
-    ids: dict[str, int] = {}
+    ids = {} if ids is None else ids
     while set(ids) != {SAMPLE_TOPIC, STATUS_TOPIC}:
         proto.receive_data(sock.recv(4096))
         for ev in proto.events_received():

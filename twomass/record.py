@@ -20,7 +20,8 @@ Why protobuf and not JSON: a JSON number cannot be NaN (the JSON schema's
 float64 is 18-24 bytes against 8.  Foxglove decodes both encodings natively.
 
 :class:`RunObserver` is what the engine calls while a run executes, for
-anything that watches a run besides the archive (the live view).
+anything that watches a run besides the archive (the live view); an observer
+that is also a :class:`ViewerWait` may hold a run's start for its viewer.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from functools import cache
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -44,6 +45,7 @@ __all__ = [
     "STATUS_SCHEMA_NAME",
     "STATUS_TOPIC",
     "RunObserver",
+    "ViewerWait",
     "decode_samples",
     "encode_samples",
     "log_times_ns",
@@ -247,3 +249,16 @@ class RunObserver(Protocol):
 
     def run_finished(self, status: str, reason: str, samples: int) -> None:
         """The run ended with ``status`` (complete, aborted, failed) after ``samples`` samples."""
+
+
+@runtime_checkable
+class ViewerWait(Protocol):
+    """An observer that can hold a run's start until someone watches it (``--live-wait``).
+
+    The engine calls ``wait_for_viewer`` once per run, after ``run_started`` and
+    before the driver loads and starts the run, on every observer that has it.
+    """
+
+    def wait_for_viewer(self) -> None:
+        """Return once a viewer watches, or once the observer's own time limit has passed; never raise into the run
+        (Ctrl-C aside: it ends the run as aborted)."""

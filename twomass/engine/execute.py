@@ -29,7 +29,7 @@ from ..errors import DesignWarning, DriverError, InputError, RunAborted, Termina
 from ..evaluate.metrics import run_metrics
 from ..experiments.plan import ExperimentPlan
 from ..processes import terminated
-from ..record import RunObserver, log_times_ns
+from ..record import RunObserver, ViewerWait, log_times_ns
 from ..status import RunStatus
 
 __all__ = ["RunFailure", "RunResult", "RunSummary", "check_loops", "execute", "run_meta", "summary_of"]
@@ -175,6 +175,9 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
         return row
 
     try:
+        for obs in observers:  # --live-wait: held before the driver starts, so a viewer who comes now sees every sample
+            if isinstance(obs, ViewerWait):
+                obs.wait_for_viewer()
         driver.load(plan)
         batches = driver.run()  # held, not only iterated: an exception raised here would otherwise close it while
         for batch in batches:   # unwinding, before the handlers below stop the driver with the reason

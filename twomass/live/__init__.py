@@ -6,16 +6,32 @@ package) that carries every run as the archive's MCAP does
 sample logged at ``start + k * Ts``, and ``/run``, the JSON status of the run
 (``running`` when it starts and about once a second while it runs, then
 ``complete``, ``aborted`` or ``failed``).  In Foxglove: Open connection ->
-Foxglove WebSocket -> ``ws://127.0.0.1:8765``.  (The SDK's server names the
-protocol ``foxglove.sdk.v1``: the protocol ``foxglove.websocket.v1`` renamed;
-a client that offers only the old name is refused.)
+Foxglove WebSocket -> ``ws://127.0.0.1:8765``.
 
-The live view watches, it never holds a run up:
+* Both names of the protocol are accepted: ``foxglove.sdk.v1`` (the SDK's,
+  Foxglove's now) and ``foxglove.websocket.v1`` (``@foxglove/ws-protocol``,
+  Lichtblick, Foxglove Studio), through a loopback front before the SDK's
+  server (:mod:`twomass.live.front` says why and how).
+* ``/run`` is latched: a client that subscribes gets the current status at
+  once (the last run's final one between runs).  A late joiner misses the
+  samples logged before it subscribed; the archive has them.
+* ``--live-wait [SECONDS]`` holds each run's start until a client subscribes
+  to ``/samples`` (:meth:`LiveServer.wait_for_viewer`, a
+  :class:`~twomass.record.ViewerWait` the engine calls before the driver
+  starts), or until the time runs out; then the run starts anyway, saying so.
+
+The live view watches, it never holds a run up (``--live-wait`` aside, which
+holds a run before it starts):
 
 * nothing is encoded or logged while no client subscribes to a topic;
 * the server keeps at most :data:`BACKLOG_MESSAGES` messages per client and
   drops the oldest for a client that reads too slowly (or not at all);
   :meth:`LiveServer.samples` hands messages to the server and returns;
+* the front never waits on a client: a client that takes nothing for
+  :data:`~twomass.live.front.CLIENT_STALL_S` while data waits for it is
+  dropped, what a client sends is read at a bounded rate, and stopping closes
+  every connection within :data:`STOP_TIMEOUT_S` (a client that never reads
+  once held the command for minutes after its run);
 * a run in real time -- the rig, or the twin with ``--realtime`` -- is
   streamed sample by sample (5000 a second); a run ahead of real time by more
   than :data:`REALTIME_SLACK_S` -- the twin unpaced, a 21 s run in a fraction
@@ -38,7 +54,9 @@ from .server import (
     REALTIME_SLACK_S,
     STATUS_PERIOD_S,
     STOP_GRACE_S,
+    STOP_TIMEOUT_S,
     LiveServer,
+    check_live_wait,
     live_observers,
     parse_live_address,
 )
@@ -51,7 +69,9 @@ __all__ = [
     "REALTIME_SLACK_S",
     "STATUS_PERIOD_S",
     "STOP_GRACE_S",
+    "STOP_TIMEOUT_S",
     "LiveServer",
+    "check_live_wait",
     "live_observers",
     "parse_live_address",
 ]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from types import TracebackType
@@ -25,6 +26,7 @@ from ..record import (
     status_message,
 )
 from ..status import RunStatus
+from .front import CLIENT_STALL_S, Front
 
 if TYPE_CHECKING:
     from ..record import RunObserver
@@ -37,7 +39,9 @@ __all__ = [
     "REALTIME_SLACK_S",
     "STATUS_PERIOD_S",
     "STOP_GRACE_S",
+    "STOP_TIMEOUT_S",
     "LiveServer",
+    "check_live_wait",
     "live_observers",
     "parse_live_address",
 ]
@@ -54,9 +58,12 @@ PREVIEW_RATE_HZ = 1000.0
 PREVIEW_BURST_S = 0.05
 """A preview's largest burst, in seconds of :data:`PREVIEW_RATE_HZ`."""
 STATUS_PERIOD_S = 1.0
-"""A running run repeats its ``/run`` status this often [s wall], for a viewer who connects late."""
+"""A running run repeats its ``/run`` status this often [s wall] (with its sample count so far)."""
 STOP_GRACE_S = 0.25
 """How long a stopping server waits for its queues to reach the subscribed clients [s] (a fixed time, never a client)."""
+STOP_TIMEOUT_S = 0.75
+"""How long a stopping server waits for the SDK's own stop [s] before it closes every connection itself
+(the SDK's stop waits for a client that does not read): stopping takes at most about 2 s in all."""
 
 _USAGE = "--live takes [HOST:]PORT with PORT in 1..65535"
 
@@ -93,6 +100,22 @@ def parse_live_address(text: str) -> tuple[str, int]:
     return host.strip(), port
 
 
+def check_live_wait(address: str | None, wait_s: float | None) -> None:
+    """``--live-wait SECONDS`` makes sense: with ``--live``, and a finite time of at least 0 s.
+
+    Raises
+    ------
+    InputError
+        As one line.
+    """
+    if wait_s is None:
+        return
+    if address is None:
+        raise InputError("--live-wait needs --live [HOST:]PORT (it waits for a viewer of the live view)")
+    if not (np.isfinite(wait_s) and wait_s >= 0):
+        raise InputError(f"--live-wait takes SECONDS >= 0, got {wait_s:g}")
+
+
 class LiveServer:
     """A Foxglove WebSocket server that streams runs as they execute; a :class:`~twomass.record.RunObserver`.
 
@@ -110,6 +133,15 @@ class LiveServer:
         How far ahead of real time a batch may be and still be streamed in full [s] (see the module docstring).
     preview_hz : float
         Sample messages a second of wall time at most for a run further ahead (``inf``: every sample).
+    wait_s : float, optional
+        ``--live-wait``: :meth:`wait_for_viewer` holds each run's start until a client subscribes
+        to ``/samples``, at most this long [s]; None (default) never holds a run.
+    say : callable, optional
+        Where its few lines for the person at the command line go (the wait); default nowhere.
+    tell_waiting : bool
+        Also say that it waits and where to connect (on a terminal); that the time ran out is always said.
+    client_stall_s : float
+        A client that takes no byte for this long while bytes wait for it is dropped [s].
 
     Use it as a context manager (``with LiveServer(...) as live``), or call
     :meth:`start` and :meth:`stop`.  It streams one run at a time, in the
@@ -118,15 +150,23 @@ class LiveServer:
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, name: str = "twomass",
                  backlog: int = BACKLOG_MESSAGES, realtime_slack_s: float = REALTIME_SLACK_S,
-                 preview_hz: float = PREVIEW_RATE_HZ) -> None:
+                 preview_hz: float = PREVIEW_RATE_HZ, wait_s: float | None = None, say: Callable[[str], None] | None = None,
+                 tell_waiting: bool = False, client_stall_s: float = CLIENT_STALL_S) -> None:
         self.host = host
         self._port = int(port)
         self.name = name
         self.backlog = int(backlog)
         self.realtime_slack_s = float(realtime_slack_s)
         self.preview_hz = float(preview_hz)
+        self.wait_s = None if wait_s is None else float(wait_s)
+        self._say = say
+        self.tell_waiting = bool(tell_waiting)
+        self.client_stall_s = float(client_stall_s)
         self._run_t = 0.0
         self._server: Any = None
+        self._front: Front | None = None
+        self._latched: tuple[bytes, int] | None = None  # the current /run status (message, log time), for a new subscriber
+        self._subscribed = threading.Event()  # set by the server's thread when a client subscribes to /samples
         self._ctx: Any = None
         self._samples_ch: Any = None
         self._status_ch: Any = None
@@ -148,7 +188,12 @@ class LiveServer:
     @property
     def port(self) -> int:
         """The port it listens on (the one chosen, once started with port 0)."""
-        return int(self._server.port) if self._server is not None else self._port
+        return self._front.port if self._front is not None else self._port
+
+    @property
+    def front(self) -> Front | None:
+        """The connections' front door (:mod:`twomass.live.front`), while it runs."""
+        return self._front
 
     @property
     def url(self) -> str:
@@ -175,6 +220,12 @@ class LiveServer:
         """
         if self._server is not None:
             return self
+        where = f"[{self.host}]" if ":" in self.host else self.host
+        try:  # the address of --live is the front's (twomass.live.front: it also admits foxglove.websocket.v1)
+            front = Front(self.host, self._port, stall_s=self.client_stall_s)
+        except (OSError, ValueError, OverflowError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc) or type(exc).__name__
+            raise InputError(f"--live {where}:{self._port}: cannot listen: {why}") from None
         import foxglove
 
         # its own context, kept while the server runs: nothing else logged in this process reaches the viewer
@@ -183,15 +234,42 @@ class LiveServer:
                                             schema=foxglove.Schema(name=SAMPLE_SCHEMA_NAME, encoding=SAMPLE_SCHEMA_ENCODING,
                                                                    data=sample_schema()))
         self._status_ch = foxglove.Channel(STATUS_TOPIC, schema=STATUS_SCHEMA, context=ctx)
-        try:
-            self._server = foxglove.start_server(name=self.name, host=self.host, port=self._port, context=ctx,
-                                                 message_backlog_size=self.backlog)
+        try:  # the SDK's server on a free loopback port, reached through the front only
+            self._server = foxglove.start_server(name=self.name, host="127.0.0.1", port=0, context=ctx,
+                                                 message_backlog_size=self.backlog, server_listener=self._listener())
         except (RuntimeError, OSError, ValueError, OverflowError) as exc:
+            front.close()
             self._close_channels()
             why = str(exc).removeprefix("FoxgloveError: ").strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            where = f"[{self.host}]" if ":" in self.host else self.host
-            raise InputError(f"--live {where}:{self._port}: cannot listen: {why}") from None
+            raise InputError(f"--live {where}:{self._port}: cannot start the live server: {why}") from None
+        front.start(int(self._server.port))
+        self._front = front
         return self
+
+    def _listener(self) -> Any:
+        """The SDK's server listener: a new subscriber to ``/run`` gets the current status at once, one to ``/samples`` ends a wait.
+
+        The protocol has no latched topics, and foxglove-sdk 0.30 neither: the status
+        is logged again when a client subscribes (in the server's thread; it reaches the
+        new subscriber, and again the others, which changes nothing for them).
+        """
+        from foxglove.websocket import ServerListener
+
+        live = self
+
+        class Listener(ServerListener):
+            def on_subscribe(self, client: Any, channel: Any) -> None:
+                try:
+                    if channel.topic == SAMPLE_TOPIC:
+                        live._subscribed.set()
+                    elif channel.topic == STATUS_TOPIC:
+                        latched, ch = live._latched, live._status_ch
+                        if latched is not None and ch is not None:
+                            ch.log(latched[0], log_time=latched[1])
+                except Exception:  # never into the server (nor the run)
+                    pass
+
+        return Listener()
 
     def stop(self) -> None:
         """Stop listening and disconnect the clients, after :data:`STOP_GRACE_S` if one is subscribed.
@@ -200,11 +278,23 @@ class LiveServer:
         status -- to a client that reads; it is waited for whatever the clients do.
         """
         server, self._server = self._server, None
+        front, self._front = self._front, None
+        stopper: threading.Thread | None = None
         if server is not None:
+            if front is not None:
+                front.stall_s = min(front.stall_s, STOP_GRACE_S)  # a client that has not read for the grace goes now
             with contextlib.suppress(Exception):
                 if any(ch is not None and ch.has_sinks() for ch in (self._samples_ch, self._status_ch)):
                     time.sleep(STOP_GRACE_S)
-                server.stop()
+            # the SDK's stop closes each connection with a closing handshake and waits for a client that does not
+            # read until its socket goes: it gets STOP_TIMEOUT_S, then the front closes every connection itself
+            stopper = threading.Thread(target=_quietly, args=(server.stop,), name="twomass-live-stop", daemon=True)
+            stopper.start()
+            stopper.join(STOP_TIMEOUT_S)
+        if front is not None:
+            front.close()
+        if stopper is not None:
+            stopper.join(STOP_TIMEOUT_S)  # a daemon: should the SDK still hang, the process does not wait for it
         self._close_channels()
 
     def _close_channels(self) -> None:
@@ -230,11 +320,15 @@ class LiveServer:
         self._samples_ch = self._status_ch = None
 
     def _status(self, status: str, reason: str, samples: int, log_ns: int) -> None:
+        """The run's status on ``/run``, and kept for whoever subscribes later (latched)."""
         ch = self._status_ch
-        if ch is None or not ch.has_sinks():
+        if ch is None:
             return
         try:
-            ch.log(status_message(self._meta, status, reason, samples), log_time=int(log_ns))
+            msg = status_message(self._meta, status, reason, samples)
+            self._latched = (msg, int(log_ns))
+            if ch.has_sinks():
+                ch.log(msg, log_time=int(log_ns))
         except Exception as exc:  # never into the run
             self._failed(exc)
 
@@ -246,6 +340,37 @@ class LiveServer:
         self._run_t = self._token_t = self._status_t = time.monotonic()
         self._tokens = self.preview_hz * PREVIEW_BURST_S if np.isfinite(self.preview_hz) else np.inf
         self._status(RunStatus.RUNNING, "", 0, self._start_ns)
+
+    def wait_for_viewer(self) -> None:
+        """``--live-wait``: return once a client subscribes to ``/samples``, or once :attr:`wait_s` has passed.
+
+        A :class:`~twomass.record.ViewerWait`: the engine calls it after :meth:`run_started`,
+        before the driver starts, so a viewer who subscribes while it waits sees the run from
+        its first sample on (and its status at once: ``/run`` is latched).  Without
+        ``wait_s``, with a subscriber already there, or once streaming failed, it returns at
+        once.  Ctrl-C ends the wait (and the run, as aborted).
+        """
+        if self.wait_s is None or self._samples_ch is None or self.subscribed():
+            return
+        run = self._meta.get("run_id", "the next run")
+        if self.tell_waiting:
+            self._tell(f"live: run {run} waits up to {self.wait_s:g} s for a viewer: in Foxglove, Open connection -> "
+                       f"Foxglove WebSocket -> {self.url} (layout: twomass live layout)")
+        deadline = time.monotonic() + self.wait_s
+        while not self.subscribed():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self._tell(f"live: no viewer subscribed to {SAMPLE_TOPIC} on {self.url} within {self.wait_s:g} s: run {run} starts without one")
+                return
+            self._subscribed.wait(min(left, 0.1))  # set by the server's thread; re-checked: a subscriber may also leave
+            self._subscribed.clear()
+        if self.tell_waiting:
+            self._tell(f"live: a viewer subscribed: run {run} starts")
+
+    def _tell(self, line: str) -> None:
+        if self._say is not None:
+            with contextlib.suppress(Exception):
+                self._say(line)
 
     def samples(self, k: np.ndarray, cols: Mapping[str, np.ndarray], log_ns: np.ndarray) -> None:
         """Samples ``k`` on ``/samples``, each logged at its ``log_ns`` [ns, UTC] (every n-th when faster than the cap)."""
@@ -298,6 +423,12 @@ class LiveServer:
         self._status(str(status), reason, samples, end_ns)
 
 
+def _quietly(fn: Callable[[], object]) -> None:
+    """``fn()``, its exception ignored (the SDK's stop, in a thread of its own)."""
+    with contextlib.suppress(Exception):
+        fn()
+
+
 def _sdk_logging() -> None:
     """The SDK's own diagnostics off the command line's stderr, unless ``FOXGLOVE_LOG_LEVEL`` asks for them.
 
@@ -318,27 +449,35 @@ def _sdk_logging() -> None:
 
 
 @contextlib.contextmanager
-def live_observers(address: str | None, announce: Callable[[str], None] | None = None) -> Iterator[tuple[RunObserver, ...]]:
-    """The observers of ``--live [HOST:]PORT``: a started :class:`LiveServer`, or none without an address.
+def live_observers(address: str | None, announce: Callable[[str], None] | None = None, wait_s: float | None = None,
+                   tell_waiting: bool = False) -> Iterator[tuple[RunObserver, ...]]:
+    """The observers of ``--live [HOST:]PORT`` (and ``--live-wait``): a started :class:`LiveServer`, or none without an address.
 
     Parameters
     ----------
     address : str or None
         ``[HOST:]PORT`` (:func:`parse_live_address`); None streams nothing.
     announce : callable, optional
-        Called once with ``"live: Foxglove WebSocket on ws://HOST:PORT"`` when the server listens.
+        Called once with ``"live: Foxglove WebSocket on ws://HOST:PORT"`` when the server listens,
+        and with the lines of the wait.
+    wait_s : float, optional
+        ``--live-wait SECONDS``: hold each run until a client subscribes to ``/samples``, at most this long.
+    tell_waiting : bool
+        Say that a run waits and where to connect (on a terminal); that the time ran out is always said.
 
     Raises
     ------
     InputError
-        A bad address or one that cannot be listened on, before anything runs.
+        A bad address or one that cannot be listened on, a wait without an address or below 0 s, before anything runs.
     """
+    if wait_s is not None:
+        check_live_wait(address, wait_s)
     if address is None:
         yield ()
         return
     host, port = parse_live_address(address)
     _sdk_logging()
-    with LiveServer(host, port) as live:
+    with LiveServer(host, port, wait_s=wait_s, say=announce, tell_waiting=tell_waiting) as live:
         if announce:
             announce(f"live: Foxglove WebSocket on {live.url}")
         yield (live,)
