@@ -21,8 +21,11 @@ import pytest
 from twomass.archive import open_archive
 from twomass.record import SAMPLE_TOPIC, STATUS_TOPIC, decode_samples
 
-from .conftest import make_cfg, short_protocol
+from .conftest import assert_one_line_error, make_cfg, short_protocol
 from .test_live import (
+    RUN_S,
+    SHORT_TOML,
+    connect_when_listening,
     free_port,
     handshake,
     message_data,
@@ -223,6 +226,43 @@ def test_live_wait_without_a_viewer_ends_and_says_so():
         t0 = time.monotonic()
         live.wait_for_viewer()
         assert time.monotonic() - t0 < 0.05 and len(lines) == 1
+
+
+@pytest.mark.parametrize("args", [
+    ["run", "tracking", "--live-wait", "5"],
+    ["campaign", "--live-wait", "5"],
+    ["identify", "all", "--live-wait", "5"],
+    ["run", "tracking", "--live", "0.0.0.0:1", "--live-wait", "-1"],
+    ["identify", "ku", "--live", "1", "--live-wait", "nan"],
+], ids=["run-without-live", "campaign-without-live", "identify-without-live", "negative", "nan"])
+def test_bad_live_waits_exit_2_with_one_line_before_anything_runs(cli, tmp_path, args):
+    code, out, err = cli(*args, "--archive", tmp_path / "a")
+    assert code == 2 and out == ""
+    assert_one_line_error(err)
+    assert "--live-wait" in err
+    assert not (tmp_path / "a").exists()
+
+
+@pytest.mark.slow
+def test_live_wait_through_the_command_line_holds_a_realtime_run_for_a_late_viewer(tmp_path):
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(SHORT_TOML)
+    port = free_port()
+    proc = start_twomass("--config", cfg, "run", "tracking", "--controller", "fo", "--delay", "1", "--reps", "1",
+                         "--live", str(port), "--live-wait", "60", "--realtime", "--archive", tmp_path / "a")
+    with connect_when_listening(port, proc) as ws:
+        channels = handshake(ws)
+        time.sleep(1.5)  # late: the run would be half over
+        subs = subscribe(ws, channels)
+        t, status = read_run(ws, subs, timeout_s=60)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert err.splitlines() == [f"live: Foxglove WebSocket on ws://127.0.0.1:{port}"]  # off a terminal the wait is silent
+    row = open_archive(tmp_path / "a").index().iloc[0]
+    Ts = float(row["Ts_s"])
+    k = np.rint(t / Ts).astype(np.int64)
+    assert k[0] == 0 and np.array_equal(k, np.arange(round(RUN_S / Ts)))  # every sample, the first one first
+    assert status[-1]["status"] == "complete" and status[-1]["run_id"] == row["run_id"]
 
 
 # ---------------------------------------------------------------------------------------------- clients that never read

@@ -45,6 +45,9 @@ TARGET_OPT = typer.Option(None, "--target", metavar="HOST:PORT", help="The real-
 LIVE_OPT = typer.Option(None, "--live", metavar="[HOST:]PORT",
                         help="Stream every run to Foxglove while it executes: a Foxglove WebSocket server on HOST:PORT "
                              "(host default 127.0.0.1, e.g. --live 8765); the runs go one after the other.")
+LIVE_WAIT_OPT = typer.Option(None, "--live-wait", metavar="SECONDS",
+                             help="With --live: hold each run's start until a viewer subscribes to /samples, at most SECONDS "
+                                  "(then the run starts anyway, saying so), so the viewer sees the run from its first sample.")
 REALTIME_OPT = typer.Option(False, "--realtime", help="Driver sim: pace the runs at Ts (a 21 s run takes 21 s), to watch "
                                                        "them with --live; the rig always runs in real time.")
 ALLOW_UNSTABLE_OPT = typer.Option(False, "--allow-unstable",

@@ -7,7 +7,22 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from .common import ALLOW_UNSTABLE_OPT, ARCHIVE_OPT, DRIVER_OPT, LIVE_OPT, REALTIME_OPT, TARGET_OPT, Command, config, console, emit_json, fmt, say
+from .common import (
+    ALLOW_UNSTABLE_OPT,
+    ARCHIVE_OPT,
+    DRIVER_OPT,
+    LIVE_OPT,
+    LIVE_WAIT_OPT,
+    REALTIME_OPT,
+    TARGET_OPT,
+    Command,
+    config,
+    console,
+    emit_json,
+    err_console,
+    fmt,
+    say,
+)
 from .common import progress as _progress
 
 if TYPE_CHECKING:  # the engine imports the control toolbox: only when a command runs
@@ -49,11 +64,11 @@ def _context(spec: DriverSpec, archive: Path | None, observers: Sequence[RunObse
     return RunContext(open_archive(archive, create=True), spec, workers, observers, allow_unstable)
 
 
-def _live(address: str | None) -> Any:
-    """The live view of ``--live`` (a context manager giving the observers; none without it)."""
+def _live(address: str | None, wait_s: float | None) -> Any:
+    """The live view of ``--live`` and ``--live-wait`` (a context manager giving the observers; none without it)."""
     from ..live import live_observers
 
-    return live_observers(address, lambda line: say(line, err=True))
+    return live_observers(address, lambda line: say(line, err=True), wait_s, err_console().is_terminal)
 
 
 @app.command("ku", cls=Command)
@@ -67,6 +82,7 @@ def ku(
     controller: str = CONTROLLER_OPT,
     workers: int = WORKERS_OPT,
     live: str | None = LIVE_OPT,
+    live_wait: float | None = LIVE_WAIT_OPT,
     realtime: bool = REALTIME_OPT,
     allow_unstable: bool = ALLOW_UNSTABLE_OPT,
     as_json: bool = JSON_OPT,
@@ -80,7 +96,7 @@ def ku(
     grid_mm = parse_grid(grid) if grid is not None else None
     pts = grid_points(cfg, grid_mm)
     spec = _spec(driver, target, realtime)
-    with _live(live) as observers, _progress(not as_json) as bar:
+    with _live(live, live_wait) as observers, _progress(not as_json) as bar:
         ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable)
         task = bar.add_task("identify ku runs", total=2 * len(pts))
         res = identify_ku(cfg, ctx, grid_mm=grid_mm, out=out, plots=plots, controller=controller,
@@ -135,6 +151,7 @@ def eigen(
     out: Path = typer.Option(DEFAULT_OUT, "--out", metavar="FILE", help="Identified-parameters TOML to write ([plant] k, eta; other keys kept)."),
     plots: Path | None = PLOTS_OPT,
     live: str | None = LIVE_OPT,
+    live_wait: float | None = LIVE_WAIT_OPT,
     realtime: bool = REALTIME_OPT,
     as_json: bool = JSON_OPT,
 ) -> None:
@@ -145,7 +162,7 @@ def eigen(
 
     cfg = config()
     spec = _spec(driver, target, realtime)
-    with _live(live) as observers:
+    with _live(live, live_wait) as observers:
         d = identify_eigen(cfg, _context(spec, archive, observers, out, plots), plots=plots, out=out).to_dict()
     if as_json:
         emit_json(d)
@@ -183,6 +200,7 @@ def gain(
     plots: Path | None = PLOTS_OPT,
     controller: str = CONTROLLER_OPT,
     live: str | None = LIVE_OPT,
+    live_wait: float | None = LIVE_WAIT_OPT,
     realtime: bool = REALTIME_OPT,
     allow_unstable: bool = ALLOW_UNSTABLE_OPT,
     as_json: bool = JSON_OPT,
@@ -194,7 +212,7 @@ def gain(
 
     cfg = config()
     spec = _spec(driver, target, realtime)
-    with _live(live) as observers:
+    with _live(live, live_wait) as observers:
         ctx = _context(spec, archive, observers, out, plots, allow_unstable=allow_unstable)
         d = identify_gain(cfg, ctx, out=out, plots=plots, controller=controller).to_dict()
     if as_json:
@@ -218,6 +236,7 @@ def all_(
     controller: str = CONTROLLER_OPT,
     workers: int = WORKERS_OPT,
     live: str | None = LIVE_OPT,
+    live_wait: float | None = LIVE_WAIT_OPT,
     realtime: bool = REALTIME_OPT,
     allow_unstable: bool = ALLOW_UNSTABLE_OPT,
     as_json: bool = JSON_OPT,
@@ -233,7 +252,7 @@ def all_(
     grid_mm = parse_grid(grid) if grid is not None else None
     n_ku = 2 * len(grid_points(cfg, grid_mm))
     spec = _spec(driver, target, realtime)
-    with _live(live) as observers, _progress(not as_json) as bar:
+    with _live(live, live_wait) as observers, _progress(not as_json) as bar:
         ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable)
         task = bar.add_task("identify all: ku", total=n_ku + 3)
         res = identify_all(cfg, ctx, out=out, plots=plots, controller=controller, grid_mm=grid_mm,

@@ -13,11 +13,13 @@ from .common import (
     ARCHIVE_OPT,
     DRIVER_OPT,
     LIVE_OPT,
+    LIVE_WAIT_OPT,
     REALTIME_OPT,
     TARGET_OPT,
     Command,
     config,
     emit_json,
+    err_console,
     fmt,
     progress,
     result_line,
@@ -114,6 +116,7 @@ def register(app: typer.Typer) -> None:
         archive: Path | None = ARCHIVE_OPT,
         workers: int = typer.Option(1, "--workers", metavar="N", help="Parallel processes (driver sim); at most one per plan and per core."),
         live: str | None = LIVE_OPT,
+        live_wait: float | None = LIVE_WAIT_OPT,
         realtime: bool = REALTIME_OPT,
         allow_unstable: bool = ALLOW_UNSTABLE_OPT,
         as_json: bool = typer.Option(False, "--json", help="Print the runs as JSON."),
@@ -133,7 +136,7 @@ def register(app: typer.Typer) -> None:
         if workers < 1:
             raise InputError("--workers must be >= 1")
         spec = DriverSpec(driver, target, realtime)
-        with live_observers(live, _announce) as observers:  # a bad or busy address ends here, before any work
+        with live_observers(live, _announce, live_wait, err_console().is_terminal) as observers:  # a bad or busy address ends here, before any work
             plans, docs = prepare_protocol(cfg, protocol, split_list(controller), delay_factors=factors, repetitions=reps,
                                            seed=seed, amplitude_V=amplitude, driver=spec, allow_unstable=allow_unstable)
             ctx = RunContext(_archive(archive), spec, workers, observers, allow_unstable)
@@ -150,6 +153,7 @@ def register(app: typer.Typer) -> None:
         target: str | None = TARGET_OPT,
         workers: int = typer.Option(2, "--workers", metavar="N", help="Parallel processes (driver sim); at most one per plan and per core."),
         live: str | None = LIVE_OPT,
+        live_wait: float | None = LIVE_WAIT_OPT,
         realtime: bool = REALTIME_OPT,
         allow_unstable: bool = ALLOW_UNSTABLE_OPT,
         as_json: bool = typer.Option(False, "--json", help="Print runs and report as JSON."),
@@ -161,7 +165,7 @@ def register(app: typer.Typer) -> None:
         from ..drivers import DriverSpec
         from ..engine import RunContext
         from ..errors import InputError
-        from ..live import live_observers, parse_live_address
+        from ..live import check_live_wait, live_observers, parse_live_address
 
         cfg = config()
         if workers < 1:
@@ -169,6 +173,7 @@ def register(app: typer.Typer) -> None:
         spec = DriverSpec(driver, target, realtime)
         if live is not None:
             parse_live_address(live)  # a bad address ends here, before the archive is created
+        check_live_wait(live, live_wait)
         plans, docs = prepare_campaign(cfg, driver=spec, allow_unstable=allow_unstable)  # a refused plan ends here, before the archive is created
         arch = _archive(archive)
         if out is not None:
@@ -177,7 +182,7 @@ def register(app: typer.Typer) -> None:
 
             arch.check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
             ensure_out_dir(out, "--out", allow={REPORT})
-        with live_observers(live, _announce) as observers:
+        with live_observers(live, _announce, live_wait, err_console().is_terminal) as observers:
             ctx = RunContext(arch, spec, workers, observers, allow_unstable)
             results = _execute(cfg, plans, docs, ctx, True, as_json, "campaign runs")
         report = _report_after_campaign(cfg, arch, out, as_json)
