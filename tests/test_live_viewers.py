@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from twomass.archive import open_archive
-from twomass.record import SAMPLE_TOPIC, STATUS_TOPIC, decode_samples
+from twomass.record import SAMPLE_FIELDS, SAMPLE_TOPIC, STATUS_TOPIC, decode_samples
 
 from .conftest import assert_one_line_error, make_cfg, short_protocol
 from .test_live import (
@@ -263,6 +263,28 @@ def test_live_wait_through_the_command_line_holds_a_realtime_run_for_a_late_view
     k = np.rint(t / Ts).astype(np.int64)
     assert k[0] == 0 and np.array_equal(k, np.arange(round(RUN_S / Ts)))  # every sample, the first one first
     assert status[-1]["status"] == "complete" and status[-1]["run_id"] == row["run_id"]
+
+
+# ---------------------------------------------------------------------------------------------- the layout
+
+
+def test_the_layout_command_prints_a_foxglove_layout_of_the_topics_and_fields(cli):
+    code, out, err = cli("live", "layout")
+    assert code == 0 and err == ""
+    doc = json.loads(out)
+    assert set(doc) >= {"configById", "layout", "globalVariables", "userNodes", "playbackConfig"}
+    panels = doc["configById"]
+
+    def leaves(node) -> list[str]:
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(doc["layout"])) == sorted(panels)  # every panel placed, none missing
+    paths = [p["value"] for cfg in panels.values() for p in cfg.get("paths", [])]
+    assert all(p.startswith(f"{SAMPLE_TOPIC}.") and p.split(".", 1)[1] in SAMPLE_FIELDS for p in paths)
+    assert {p.split(".", 1)[1] for p in paths} == {"y_m", "r_m", "u_V", "u_ff_V", "d_V"}
+    assert all(cfg["xAxisVal"] == "timestamp" for cfg in panels.values() if "paths" in cfg)  # over time
+    assert [cfg["topicPath"] for cfg in panels.values() if "topicPath" in cfg] == [STATUS_TOPIC]
+    assert all(name.split("!")[0] in {"Plot", "RawMessages"} for name in panels)
 
 
 # ---------------------------------------------------------------------------------------------- clients that never read

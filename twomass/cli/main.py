@@ -43,6 +43,7 @@ COMMANDS: dict[str, tuple[str, str | None]] = {
     "archive": ("archive_cmd", "List, show, verify, export, import and clean up archived runs."),
     "identify": ("identify_cmd", "Identify k_u, the eigenfrequency, k_m; validate the model."),
     "rig": ("rig_cmd", "The real-time target: its emulator and a connectivity check."),
+    "live": ("live_cmd", "The live view in Foxglove: its layout."),
 }
 """Every command (or command group, with its help) and the module under ``twomass.cli`` that defines it, in
 the order ``twomass --help`` lists them.  A module with ``register(app)`` adds its commands to the app; a

@@ -19,6 +19,8 @@ Foxglove WebSocket -> ``ws://127.0.0.1:8765``.
   to ``/samples`` (:meth:`LiveServer.wait_for_viewer`, a
   :class:`~twomass.record.ViewerWait` the engine calls before the driver
   starts), or until the time runs out; then the run starts anyway, saying so.
+* :func:`foxglove_layout` is a Foxglove layout for these topics
+  (``twomass live layout > twomass.json``).
 
 The live view watches, it never holds a run up (``--live-wait`` aside, which
 holds a run before it starts):
@@ -46,6 +48,7 @@ The SDK is imported only when a server starts: ``twomass run`` without
 ``--live`` does not load it.
 """
 
+from .layout import foxglove_layout, layout_json
 from .server import (
     BACKLOG_MESSAGES,
     DEFAULT_HOST,
@@ -72,6 +75,8 @@ __all__ = [
     "STOP_TIMEOUT_S",
     "LiveServer",
     "check_live_wait",
+    "foxglove_layout",
+    "layout_json",
     "live_observers",
     "parse_live_address",
 ]
