@@ -29,7 +29,7 @@ sockets), and it never waits on a client:
 
 The extra hop costs a wake-up of this thread per burst of messages: on the
 development VM (2 cores) the median delivery time of a 5 kHz stream grows by
-tens of microseconds (``docs``: the README's live section has the numbers).
+about 0.1 ms (the README's live section has the numbers).
 """
 
 from __future__ import annotations
@@ -265,12 +265,8 @@ class Front:
             self._drop(link)
 
     def _read_client(self, link: _Link) -> None:
-        n = int(min(_CHUNK, CLIENT_BUFFER_BYTES - len(link.up), link.tokens))
-        if n < 1:
-            return
-        try:
-            data = link.client.recv(n)
-        except (BlockingIOError, InterruptedError):
+        data = _recv(link.client, int(min(_CHUNK, CLIENT_BUFFER_BYTES - len(link.up), link.tokens)))
+        if data is None:
             return
         if not data:  # the client is gone: so is its connection to the SDK
             self._drop(link)
@@ -280,16 +276,12 @@ class Front:
             link.up += data
             self._flush_up(link)
             return
-        link.head += data
-        end = link.head.find(b"\r\n\r\n")
-        if end < 0:
-            if len(link.head) > HEAD_LIMIT_BYTES:
-                self._drop(link)
+        parts = self._head(link, data)
+        if parts is None:
             return
-        request, link.renamed = rename_request(bytes(link.head[:end]))
+        request, link.renamed = rename_request(parts[0])
         self.renamed += link.renamed
-        link.up += request + bytes(link.head[end:])
-        link.head.clear()
+        link.up += request + parts[1]
         link.phase = _Link.RESPONSE
         backend = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         backend.setblocking(False)
@@ -304,12 +296,8 @@ class Front:
 
     def _read_backend(self, link: _Link) -> None:
         assert link.backend is not None
-        n = min(_CHUNK, CLIENT_BUFFER_BYTES - len(link.down))
-        if n < 1:
-            return
-        try:
-            data = link.backend.recv(n)
-        except (BlockingIOError, InterruptedError):
+        data = _recv(link.backend, min(_CHUNK, CLIENT_BUFFER_BYTES - len(link.down)))
+        if data is None:
             return
         if not data:  # the SDK closed it: what it sent still goes to the client, then the client is closed
             link.backend_eof = True
@@ -317,20 +305,27 @@ class Front:
                 self._drop(link)
             return
         if link.phase == _Link.RESPONSE:
-            link.head += data
-            end = link.head.find(b"\r\n\r\n")
-            if end < 0:
-                if len(link.head) > HEAD_LIMIT_BYTES:
-                    self._drop(link)
+            parts = self._head(link, data)
+            if parts is None:
                 return
-            head = bytes(link.head[:end])
-            data = (rename_response(head) if link.renamed else head) + bytes(link.head[end:])
-            link.head.clear()
+            data = (rename_response(parts[0]) if link.renamed else parts[0]) + parts[1]
             link.phase = _Link.OPEN
         if not link.down:
             link.t_progress = time.monotonic()  # the stall clock starts when bytes begin to wait
         link.down += data
         self._flush_down(link)
+
+    def _head(self, link: _Link, data: bytes) -> tuple[bytes, bytes] | None:
+        """An HTTP head read in pieces: ``(head, what follows it)`` once whole, else None (too long: the link goes)."""
+        link.head += data
+        end = link.head.find(b"\r\n\r\n")
+        if end < 0:
+            if len(link.head) > HEAD_LIMIT_BYTES:
+                self._drop(link)
+            return None
+        parts = bytes(link.head[:end]), bytes(link.head[end:])
+        link.head.clear()
+        return parts
 
     def _flush_up(self, link: _Link, writable: bool = False) -> None:
         """Send what waits for the SDK (``writable``: the socket said so, which also ends a connect in progress)."""
@@ -390,6 +385,16 @@ class Front:
         for sock in (self._listener, self._wake_r, self._wake_w):
             with contextlib.suppress(OSError):
                 sock.close()
+
+
+def _recv(sock: socket.socket, n: int) -> bytes | None:
+    """Up to ``n`` bytes; ``b""`` at the end of the stream, None when there is nothing to read now (or no room)."""
+    if n < 1:
+        return None
+    try:
+        return sock.recv(n)
+    except (BlockingIOError, InterruptedError):
+        return None
 
 
 def _hard_close(sock: socket.socket) -> None:
