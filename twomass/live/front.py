@@ -166,6 +166,8 @@ class Front:
         """Of them, those that offered only ``foxglove.websocket.v1``."""
         self.dropped = 0
         """Clients dropped for not reading (:data:`CLIENT_STALL_S`)."""
+        self.error: str | None = None
+        """Why the front stopped serving, if it ever failed."""
 
     @property
     def connections(self) -> int:
@@ -196,8 +198,11 @@ class Front:
         sel.register(self._wake_r, selectors.EVENT_READ)
         try:
             while not self._stopping:
-                for link in self._links:
-                    self._interest(sel, link)
+                for link in list(self._links):
+                    try:
+                        self._interest(sel, link)
+                    except (OSError, ValueError, KeyError):  # a socket gone bad: its link goes
+                        self._drop(link)
                 for key, mask in sel.select(0.1):  # the housekeeping below runs at least every 0.1 s
                     if key.fileobj is self._listener:
                         self._accept()
@@ -209,6 +214,8 @@ class Front:
                         if link in self._links:
                             self._event(link, is_client, mask)
                 self._housekeeping(time.monotonic())
+        except Exception as exc:  # a bug or the selector failing: the live view ends, quietly (the runs go on)
+            self.error = f"{type(exc).__name__}: {exc}"
         finally:
             self._close_all()
             sel.close()
@@ -261,7 +268,7 @@ class Front:
                     self._read_client(link)
                 else:
                     self._read_backend(link)
-        except OSError:  # a reset, a refused connection to the SDK: the link goes
+        except (OSError, ValueError):  # a reset, a refused connection to the SDK: the link goes
             self._drop(link)
 
     def _read_client(self, link: _Link) -> None:

@@ -220,14 +220,14 @@ class LiveServer:
         """
         if self._server is not None:
             return self
+        import foxglove
+
         where = f"[{self.host}]" if ":" in self.host else self.host
         try:  # the address of --live is the front's (twomass.live.front: it also admits foxglove.websocket.v1)
             front = Front(self.host, self._port, stall_s=self.client_stall_s)
         except (OSError, ValueError, OverflowError) as exc:
             why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc) or type(exc).__name__
             raise InputError(f"--live {where}:{self._port}: cannot listen: {why}") from None
-        import foxglove
-
         # its own context, kept while the server runs: nothing else logged in this process reaches the viewer
         self._ctx = ctx = foxglove.Context()
         self._samples_ch = foxglove.Channel(SAMPLE_TOPIC, message_encoding=SAMPLE_SCHEMA_ENCODING, context=ctx,
