@@ -276,6 +276,8 @@ class LiveServer:
 
         The grace lets the server send what it holds -- the last run's final
         status -- to a client that reads; it is waited for whatever the clients do.
+        A client that has not read for the grace is dropped, and whatever the SDK's
+        own stop waits for, every connection is closed after :data:`STOP_TIMEOUT_S`.
         """
         server, self._server = self._server, None
         front, self._front = self._front, None
