@@ -132,6 +132,20 @@ class RunWriter:
         self.fault: Callable[[str], None] | None = None
         """A crash test's hook, called with each of :data:`FAULT_POINTS` as the commit passes it (it may raise)."""
 
+    def restart_clock(self) -> None:
+        """The run starts now, not when the writer was made (it waited, e.g. for a live viewer): :attr:`start_ns`
+        and ``started_utc`` become now, so that sample ``k`` is logged at ``now + k * Ts``.
+
+        Raises
+        ------
+        ArchiveError
+            If a sample was appended already.
+        """
+        if self.count:
+            raise ArchiveError(f"run {self.run_id} has samples: its start cannot move")
+        self.start_ns = self._last_log_ns = time.time_ns()
+        self.meta["started_utc"] = utc_from_ns(self.start_ns)
+
     def append(self, cols: Mapping[str, np.ndarray], published_ns: int | None = None) -> None:
         """Append samples.
 

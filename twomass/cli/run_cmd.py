@@ -13,11 +13,13 @@ from .common import (
     ARCHIVE_OPT,
     DRIVER_OPT,
     LIVE_OPT,
+    LIVE_WAIT_OPT,
     REALTIME_OPT,
     TARGET_OPT,
     Command,
     config,
     emit_json,
+    err_console,
     fmt,
     progress,
     result_line,
@@ -117,6 +119,7 @@ def register(app: typer.Typer) -> None:
         workers: int | None = typer.Option(None, "--workers", metavar="N",
                                            help="Parallel processes (driver sim; default one per core); at most one per plan and per core."),
         live: str | None = LIVE_OPT,
+        live_wait: float | None = LIVE_WAIT_OPT,
         realtime: bool = REALTIME_OPT,
         allow_unstable: bool = ALLOW_UNSTABLE_OPT,
         as_json: bool = typer.Option(False, "--json", help="Print the runs as JSON."),
@@ -136,7 +139,7 @@ def register(app: typer.Typer) -> None:
         if workers < 1:
             raise InputError("--workers must be >= 1")
         spec = DriverSpec(driver, target, realtime)
-        with live_observers(live, _announce) as observers:  # a bad or busy address ends here, before any work
+        with live_observers(live, _announce, live_wait, err_console().is_terminal) as observers:  # a bad or busy address ends here, before any work
             plans, docs = prepare_protocol(cfg, protocol, split_list(controller, "--controller"), delay_factors=factors, repetitions=reps,
                                            seed=seed, amplitude_V=amplitude, driver=spec, allow_unstable=allow_unstable)
             spec.preflight(cfg)  # an unreachable target ends here, before the archive is created
@@ -155,6 +158,7 @@ def register(app: typer.Typer) -> None:
         workers: int | None = typer.Option(None, "--workers", metavar="N",
                                            help="Parallel processes (driver sim; default one per core); at most one per plan and per core."),
         live: str | None = LIVE_OPT,
+        live_wait: float | None = LIVE_WAIT_OPT,
         realtime: bool = REALTIME_OPT,
         allow_unstable: bool = ALLOW_UNSTABLE_OPT,
         as_json: bool = typer.Option(False, "--json", help="Print runs and report as JSON."),
@@ -166,7 +170,7 @@ def register(app: typer.Typer) -> None:
         from ..drivers import DriverSpec
         from ..engine import RunContext
         from ..errors import InputError
-        from ..live import live_observers, parse_live_address
+        from ..live import check_live_wait, live_observers, parse_live_address
         from ..processes import usable_cores
 
         cfg = config()
@@ -176,6 +180,7 @@ def register(app: typer.Typer) -> None:
         spec = DriverSpec(driver, target, realtime)
         if live is not None:
             parse_live_address(live)  # a bad address ends here, before the archive is created
+        check_live_wait(live, live_wait)
         if out is not None:
             from ..archive import resolve_path
             from ..archive.layout import REPORT, Layout
@@ -186,7 +191,7 @@ def register(app: typer.Typer) -> None:
         plans, docs = prepare_campaign(cfg, driver=spec, allow_unstable=allow_unstable)  # a refused plan ends here, before the archive is created
         spec.preflight(cfg)  # and an unreachable target
         arch = _archive(archive)
-        with live_observers(live, _announce) as observers:
+        with live_observers(live, _announce, live_wait, err_console().is_terminal) as observers:
             ctx = RunContext(arch, spec, workers, observers, allow_unstable)
             results = _execute(cfg, plans, docs, ctx, True, as_json, "campaign runs")
         report = _report_after_campaign(cfg, arch, out, as_json)

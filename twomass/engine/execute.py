@@ -29,7 +29,7 @@ from ..errors import DesignWarning, DriverError, InputError, RunAborted, Termina
 from ..evaluate.metrics import run_metrics
 from ..experiments.plan import ExperimentPlan
 from ..processes import terminated
-from ..record import RunObserver, log_times_ns
+from ..record import RunObserver, ViewerWait, log_times_ns
 from ..status import RunStatus
 
 __all__ = ["RunFailure", "RunResult", "RunSummary", "check_loops", "execute", "run_meta", "summary_of"]
@@ -162,19 +162,29 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
     """
     info = driver.describe()
     writer = archive.begin_run(run_meta(plan, cfg, driver.name, info), _attachments(plan, cfg, controller_doc))
-    for obs in observers:
-        obs.run_started(writer.meta, writer.start_ns)
     Ts = plan.Ts_s
     ys, us = [], []
     status, reason = RunStatus.FAILED, ""
+    told: list[RunObserver] = []  # the observers told of the start are told of the end
 
     def finish(st: str, why: str, extra: dict | None = None) -> dict:
         row = writer.finish(st, why, extra)
-        for obs in observers:
+        for obs in told:
             obs.run_finished(st, why, writer.count)
         return row
 
     try:
+        # --live-wait: held before the driver starts, so a viewer who comes now sees every sample; the run then
+        # starts when the wait ends (its log times count from there, not from before the wait)
+        waited = False
+        for obs in observers:
+            if isinstance(obs, ViewerWait):
+                waited = obs.wait_for_viewer(writer.run_id) or waited
+        if waited:
+            writer.restart_clock()
+        for obs in observers:
+            obs.run_started(writer.meta, writer.start_ns)
+            told.append(obs)
         driver.load(plan)
         batches = driver.run()  # held, not only iterated: an exception raised here would otherwise close it while
         for batch in batches:   # unwinding, before the handlers below stop the driver with the reason
