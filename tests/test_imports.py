@@ -25,10 +25,11 @@ ROOT = Path(twomass.__file__).parent
 LAYERS = (
     ("twomass", "status"),
     ("errors",),
-    ("names", "parse", "files", "timestamps", "processes", "record", "paper"),  # vocabulary and helpers
+    ("names", "parse", "files", "timestamps", "processes", "record"),  # vocabulary and helpers
     ("cachestore",),                              # the user's caches (figures, designs)
     ("config",),                                  # parameters
     ("model",),
+    ("paper",),                                   # what the paper prints (on the model's terms)
     ("design",),
     ("experiments",),                             # plans
     ("drivers",),

@@ -1,16 +1,14 @@
 """What the paper prints: reference values to compare against, never used to build anything.
 
 The controllers here are the paper's printed transfer functions (eqs. for
-``C_inf,1``, ``C_inf,2`` and ``C_FO``) on the printed plant; the design stage
-builds its own from their ingredients and reports both side by side.
+``C_inf,1``, ``C_inf,2`` and ``C_FO``) on the printed plant, as numpy polynomials
+(:class:`~twomass.model.rational.Rational`); the design stage builds its own from
+their ingredients and reports both side by side.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:  # the control toolbox takes 1.4 s to import: only where a printed system is built
-    import control as ct
+from .model.rational import Rational
 
 __all__ = [
     "PAPER_ANALYSIS",
@@ -25,20 +23,18 @@ PRINTED_TAU_N_S = 0.3844
 """The nominal delay as printed [s]."""
 
 
-def _s() -> ct.TransferFunction:
+def _s() -> Rational:
     """The Laplace variable ``s``."""
-    import control as ct
-
-    return ct.tf("s")
+    return Rational.s()
 
 
-def printed_g_yu() -> ct.TransferFunction:
+def printed_g_yu() -> Rational:
     """Paper eq. (2): ``0.14583 (s + 1e4) / (s (s + 332.4)(s^2 + 1.027 s + 267.4))`` [m/V]."""
     s = _s()
     return 0.14583 * (s + 1e4) / (s * (s + 332.4) * (s**2 + 1.027 * s + 267.4))
 
 
-def printed_c_fo() -> ct.TransferFunction:
+def printed_c_fo() -> Rational:
     """Paper eq. for ``C_FO`` [V/m]."""
     s = _s()
     num = 120.2 * (s + 14.09) * (s + 6.092) * (s + 5.292) * (s + 2) * (s + 0.6667) * (s**2 + 1.027 * s + 267.4)
@@ -46,7 +42,7 @@ def printed_c_fo() -> ct.TransferFunction:
     return num / den
 
 
-def printed_c_inf() -> tuple[ct.TransferFunction, ct.TransferFunction]:
+def printed_c_inf() -> tuple[Rational, Rational]:
     """Paper eqs. for ``C_inf,1`` (reference channel) and ``C_inf,2`` (measurement channel) [V/m]."""
     s = _s()
     den = s * (s + 507.2) * (s + 72.68) * (s**2 + 9.086 * s + 63.62) * (s**2 + 307.9 * s + 1.36e5)

@@ -43,6 +43,10 @@ def register(app: typer.Typer) -> None:
         if plots is not None:
             check_out_dir(plots, "--plots")
         result = design_stage(cfg, names, out_dir=out)
+        if "fo" in names:  # the protocol's flatness feedforward too: with the design, the design store holds all a campaign needs
+            from ..experiments.protocols import tracking_signals
+
+            tracking_signals(cfg, feedforward=True)
         if plots is not None:
             from ..paper import printed_c_fo, printed_c_inf
             from ..report.figures import design_figures

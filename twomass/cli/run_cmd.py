@@ -64,18 +64,15 @@ def _execute(cfg: Config, plans: Sequence[ExperimentPlan], docs: dict[str, bytes
     """Run the plans with a progress bar (stderr) and one result line per finished run (stdout)."""
     from ..campaign import execute_plans
 
-    results: list[RunResult] = []
     with progress(not as_json) as bar:
         task = bar.add_task(title, total=len(plans))
 
-        def done(r: RunResult) -> None:
-            results.append(r)
+        def done(r: RunResult) -> None:  # as each run ends (in parallel: in the order they end)
             bar.advance(task)
             if not as_json:
                 result_line(bar, _line(r))
 
-        execute_plans(cfg, plans, docs, ctx, resume=resume, on_result=done)
-    return results
+        return execute_plans(cfg, plans, docs, ctx, resume=resume, on_result=done)  # in the plans' order
 
 
 def _exit_if_failed(results: list[RunResult], as_json: bool) -> None:

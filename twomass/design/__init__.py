@@ -3,9 +3,9 @@
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from ..model.rational import Rational
 from ..names import CONTROLLERS, DISPLAY, LABELS, LATEX, PAPER_ORDER, check_controller
 from .controller import Controller, DiscreteController
-from .rational import Rational
 
 # Everything else is imported when first used (PEP 562): the designs (fo, hinf) and the conversions
 # (from_error_feedback, from_two_dof) need the control toolbox, which takes over a second to import, and a

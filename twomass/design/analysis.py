@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from ..model.rational import zpk_of
 from .margins import Margins, delay_margins
-from .rational import zpk_of
 from .sensitivity import SydPeak, syd_peak
 
 __all__ = ["ControllerAnalysis", "analyze", "zpk_of"]

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.linalg as sla
 
-from .rational import Rational
+from ..model.rational import Rational
 
 if TYPE_CHECKING:  # the control toolbox takes over a second to import: only where a design is made
     import control as ct

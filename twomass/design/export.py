@@ -20,8 +20,8 @@ import numpy as np
 
 from ..config import Config
 from ..files import atomic_write, atomic_write_bytes
+from ..model.rational import Rational, zpk_of
 from .controller import Controller, DiscreteController
-from .rational import Rational, zpk_of
 
 __all__ = ["CLEAN_RTOL", "INPUTS", "OUTPUT", "SIGN_CONVENTION", "clean", "clean_poly", "clean_roots", "controller_documents",
            "controller_to_dict", "write_controller_files"]

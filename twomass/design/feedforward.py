@@ -15,13 +15,12 @@ which filters ``r``.  Nothing here is specific to the two-mass numbers.
 from __future__ import annotations
 
 import numpy as np
-from scipy import signal
 
 from ..config import PlantParams
 from ..errors import DesignError
 from ..model import state_matrices
 
-__all__ = ["flatness_feedforward", "inverse_plant_response", "relative_degree", "state_fitting_reference"]
+__all__ = ["flatness_feedforward", "relative_degree", "state_fitting_reference"]
 
 
 def relative_degree(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> int:
@@ -38,6 +37,8 @@ def relative_degree(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> int:
 
 def _state_transfer_numerators(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Numerators ``N_i(s)`` and denominator ``det(sI - A)`` of ``(sI - A)^-1 B``."""
+    from scipy import signal  # imported only where a feedforward is computed (the design store keeps it)
+
     n = A.shape[0]
     num, den = signal.ss2tf(A, B, np.eye(n), np.zeros((n, 1)))
     return np.atleast_2d(num), den
@@ -93,6 +94,8 @@ def state_fitting_reference(p: PlantParams, t_s: np.ndarray, r_derivs: np.ndarra
     r_derivs : array, shape (rho + 1, len(t))
         ``r, r', ..., r^(rho)`` on the grid [m, m/s, ...].
     """
+    from scipy import signal
+
     sm = state_matrices(p)
     A, B, C = sm.A, sm.B, sm.C
     rho = relative_degree(A, B, C)
@@ -132,11 +135,3 @@ def flatness_feedforward(p: PlantParams, t_s: np.ndarray, r_derivs: np.ndarray) 
     CA = C @ np.linalg.matrix_power(A, rho)
     CAB = (C @ np.linalg.matrix_power(A, rho - 1) @ B).item()
     return (r_derivs[rho] - (CA @ x)[0]) / CAB
-
-
-def inverse_plant_response(p: PlantParams, w_rad_s: np.ndarray) -> np.ndarray:
-    """``G_yu^-1(j w)`` [V/m], the frequency response of the feedforward's plant inverse."""
-    sm = state_matrices(p)
-    num, den = signal.ss2tf(sm.A, sm.B, sm.C, np.zeros((1, 1)))
-    jw = 1j * np.asarray(w_rad_s)
-    return np.polyval(den, jw) / np.polyval(_trim(num[0]), jw)

@@ -16,9 +16,10 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from ..model import state_response
 from .margins import default_grid, frequency_response
 
-__all__ = ["SydPeak", "disturbance_responses", "state_response", "syd_peak", "syd_response"]
+__all__ = ["SydPeak", "disturbance_responses", "syd_peak", "syd_response"]
 
 
 def syd_response(C_fb, G_yu, tau_s: float, w_rad_s: np.ndarray) -> np.ndarray:
@@ -53,25 +54,12 @@ def syd_peak(C_fb, G_yu, tau_s: float, w_rad_s: np.ndarray | None = None) -> Syd
     return SydPeak(float(mag[i]), float(w[i]))
 
 
-def state_response(A: np.ndarray, B: np.ndarray, C: np.ndarray, w_rad_s: np.ndarray) -> np.ndarray:
-    """``C (j w I - A)^-1 B`` at every ``w`` [rad/s] for a single-input system: shape ``(outputs, len(w))``.
-
-    By the eigenvalues of ``A`` (``A = V diag(lam) V^-1``): one division per state and frequency, numpy
-    alone (python-control evaluates a state space by one linear solve per frequency).
-    """
-    lam, V = np.linalg.eig(np.asarray(A, dtype=float))
-    left = np.asarray(C, dtype=float) @ V                       # (outputs, n)
-    right = np.linalg.solve(V, np.asarray(B, dtype=float))[:, 0]  # (n,)
-    s = 1j * np.asarray(w_rad_s, dtype=float)
-    return (left * right) @ (1.0 / (s[None, :] - lam[:, None]))
-
-
 def disturbance_responses(C_fb: Any, plant: Any, tau_s: float, w_rad_s: np.ndarray) -> dict[str, np.ndarray]:
     """Frequency responses from an input disturbance ``d_u`` [V] to y [m], the controller output [V] and x1 [m].
 
     ``plant`` is the state-space model (anything with ``A, B, C``: :class:`~twomass.model.StateMatrices`, a
     ``control.StateSpace``) whose first state is x1; ``C_fb`` a SISO transfer function (a
-    :class:`~twomass.design.rational.Rational`).  numpy alone: no control toolbox.
+    :class:`~twomass.model.rational.Rational`).  numpy alone: no control toolbox.
     """
     w = np.asarray(w_rad_s, dtype=float)
     A, B, C = (np.asarray(M, dtype=float) for M in (plant.A, plant.B, plant.C))

@@ -88,6 +88,23 @@ class SpecVerdict:
                           for f, s in self.stability.items()},
         }
 
+    def to_record(self) -> dict[str, Any]:
+        """Everything the verdict is, JSON-ready (the design store keeps it; :meth:`from_record` reads it back)."""
+        return {"ok": self.ok, "violations": list(self.violations), "min_phase_margin_deg": self.min_phase_margin_deg,
+                "min_gain_margin": self.min_gain_margin,
+                "stability": [[f, {name: {"stable": ls.stable, "rhp_roots": ls.rhp_roots, "marginal": ls.marginal,
+                                          "tau_s": ls.tau_s} for name, ls in s.each.items()}]
+                              for f, s in self.stability.items()]}
+
+    @classmethod
+    def from_record(cls, d: Mapping[str, Any]) -> SpecVerdict:
+        """The verdict :meth:`to_record` wrote."""
+        stability = {float(f): PlantsStability({name: LoopStability(bool(v["stable"]), int(v["rhp_roots"]), bool(v["marginal"]),
+                                                                     float(v["tau_s"])) for name, v in each.items()})
+                     for f, each in d["stability"]}
+        return cls(ok=bool(d["ok"]), violations=tuple(d["violations"]), min_phase_margin_deg=float(d["min_phase_margin_deg"]),
+                   min_gain_margin=None if d["min_gain_margin"] is None else float(d["min_gain_margin"]), stability=stability)
+
 
 def check_spec(margins: Margins, stability: Mapping[float, PlantsStability], min_phase_margin_deg: float,
                min_gain_margin: float | None = None) -> SpecVerdict:

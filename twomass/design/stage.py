@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import warnings
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,12 +23,14 @@ from ..paper import (
     printed_c_inf,
     printed_g_yu,
 )
-from .analysis import ControllerAnalysis, _pairs, analyze
+from . import store
 from .controller import Controller, from_error_feedback, from_two_dof
 from .export import write_controller_files
-from .margins import delay_margins
 from .spec import PlantsStability, SpecVerdict, check_spec
 from .stability import loop_stability
+
+if TYPE_CHECKING:
+    from .analysis import ControllerAnalysis
 
 __all__ = [
     "CONTROLLERS",
@@ -105,8 +108,35 @@ def _build(cfg: Config, name: str) -> Controller:
     return from_two_dof("hinf", "C_inf", hinf.K, tuning={"gamma": hinf.gamma})
 
 
+def design_inputs(cfg: Config) -> dict[str, Any]:
+    """What shapes a design: the plant and ``[design.fo]``, ``[design.hinf]`` (JSON-ready; computed once per configuration)."""
+    return _memo(cfg, "_design_inputs", lambda: {k: v for k, v in cfg.to_dict().items() if k == "plant"}
+                 | {"fo": cfg.to_dict()["design"]["fo"], "hinf": cfg.to_dict()["design"]["hinf"]})
+
+
+def model_inputs(cfg: Config) -> dict[str, Any]:
+    """What a loop check depends on besides the controller: the plant, the actuator and the stroke (:func:`model_plants`)."""
+    return _memo(cfg, "_model_inputs", lambda: {"plant": cfg.to_dict()["plant"], "actuator": cfg.to_dict()["actuator"],
+                                                 "x1_m": [cfg.rig.x1_min_m, cfg.rig.x1_max_m]})
+
+
+def _memo(cfg: Config, name: str, make: Any) -> Any:
+    """A value derived from the (frozen) configuration, kept on it."""
+    value = cfg.__dict__.get(name)
+    if value is None:
+        value = make()
+        object.__setattr__(cfg, name, value)
+    return value
+
+
+def _id(inputs: dict[str, Any]) -> str:
+    """A short hash of ``inputs``, for this process's caches."""
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def build_controller(cfg: Config, name: str) -> Controller:
-    """Design controller ``name`` (``"fo"`` or ``"hinf"``) from ``cfg``.
+    """Design controller ``name`` (``"fo"`` or ``"hinf"``) from ``cfg``, or take it from the design store
+    (:mod:`twomass.design.store`: made before, with the same plant, design parameters, code and libraries).
 
     Raises
     ------
@@ -115,12 +145,19 @@ def build_controller(cfg: Config, name: str) -> Controller:
         numerically (overflow, singular matrices, non-finite results).
     """
     label = LABELS[check_controller(name)]
-    key = (cfg.digest(), name)
+    inputs = {**design_inputs(cfg), "controller": name}
+    key = _id(inputs)
     if key in _DESIGNS:
         return _DESIGNS[key]
-    with _design_numerics(label):
-        ctrl = _build(cfg, name)
-        _check_finite(label, A=ctrl.A, B=ctrl.B, C=ctrl.C, D=ctrl.D, numerator=ctrl.C_y.numerator, denominator=ctrl.C_y.denominator)
+    stored = store.load_json("controller", inputs)
+    if stored is not None:
+        ctrl = Controller.from_dict(stored)
+    else:
+        with _design_numerics(label):
+            ctrl = _build(cfg, name)
+            _check_finite(label, A=ctrl.A, B=ctrl.B, C=ctrl.C, D=ctrl.D, numerator=ctrl.C_y.numerator,
+                          denominator=ctrl.C_y.denominator)
+        store.save_json("controller", inputs, ctrl.to_dict())
     if len(_DESIGNS) >= _DESIGN_CACHE_SIZE:
         _DESIGNS.pop(next(iter(_DESIGNS)))
     _DESIGNS[key] = ctrl
@@ -128,14 +165,16 @@ def build_controller(cfg: Config, name: str) -> Controller:
 
 
 _DESIGN_CACHE_SIZE = 16
-_DESIGNS: dict[tuple[str, str], Controller] = {}
-"""Designs made in this process, by (configuration digest, name): a design is a pure function of the
-configuration, and the H-infinity synthesis alone takes about a second (a report, a campaign after its
-runs, identify's stages would each redo it)."""
+_DESIGNS: dict[str, Controller] = {}
+"""Designs made (or loaded) in this process, by their inputs: a design is a pure function of them, and the
+H-infinity synthesis alone takes about a second (a report, a campaign after its runs, identify's stages
+would each redo it)."""
 
 
 def analyze_controller(cfg: Config, ctrl: Controller) -> ControllerAnalysis:
     """Margins and ``||S_yd||`` of a designed controller on the model with ``tau = tau_n``."""
+    from .analysis import analyze  # scipy.optimize: imported only where an analysis is computed
+
     G = model.g_yu(cfg.plant)
     tau = model.nominal_delay(cfg.plant)
     printed = ctrl.C_r if ctrl.name == "fo" else ctrl.C_y
@@ -148,21 +187,29 @@ def design_verdict(cfg: Config, ctrl: Controller, analysis: ControllerAnalysis |
     the margins with ``tau_n``, and stability at every delay of ``[protocol] delay_factors`` on every plant of
     :func:`model_plants`."""
     d = cfg.design  # the specification is not in the digest (it judges a design, it shapes no run)
-    key = (cfg.digest(), tuple(cfg.protocol.delay_factors), d.min_phase_margin_deg, d.min_gain_margin, fingerprint(ctrl))
+    inputs = {**model_inputs(cfg), "delay_factors": [float(f) for f in cfg.protocol.delay_factors],
+              "min_phase_margin_deg": d.min_phase_margin_deg, "min_gain_margin": d.min_gain_margin,
+              "controller": fingerprint(ctrl)}
+    key = _id(inputs)
     if key in _VERDICTS:
         return _VERDICTS[key]
-    with _design_numerics(f"the specification of {ctrl.label}"):
-        an = analysis or analyze_controller(cfg, ctrl)
-        tau_n = model.nominal_delay(cfg.plant)
-        stability = {float(f): loop_check(cfg, ctrl, f * tau_n) for f in cfg.protocol.delay_factors}
-        verdict = check_spec(an.margins, stability, cfg.design.min_phase_margin_deg, cfg.design.min_gain_margin)
+    stored = store.load_json("verdict", inputs)
+    if stored is not None:
+        verdict = SpecVerdict.from_record(stored)
+    else:
+        with _design_numerics(f"the specification of {ctrl.label}"):
+            an = analysis or analyze_controller(cfg, ctrl)
+            tau_n = model.nominal_delay(cfg.plant)
+            stability = {float(f): loop_check(cfg, ctrl, f * tau_n) for f in cfg.protocol.delay_factors}
+            verdict = check_spec(an.margins, stability, cfg.design.min_phase_margin_deg, cfg.design.min_gain_margin)
+        store.save_json("verdict", inputs, verdict.to_record())
     if len(_VERDICTS) >= _DESIGN_CACHE_SIZE:
         _VERDICTS.pop(next(iter(_VERDICTS)))
     _VERDICTS[key] = verdict
     return verdict
 
 
-_VERDICTS: dict[tuple[Any, ...], SpecVerdict] = {}
+_VERDICTS: dict[str, SpecVerdict] = {}
 """Verdicts made in this process, by configuration digest, protocol delays, specification and controller
 (the delays and the specification are not in the digest)."""
 
@@ -188,7 +235,7 @@ def model_plants(cfg: Config) -> dict[str, Any]:
 
 def loop_check(cfg: Config, ctrl: Controller, tau_s: float) -> PlantsStability:
     """Closed-loop stability of ``ctrl`` with the exact delay ``tau_s`` [s] on every plant of :func:`model_plants`."""
-    key = (cfg.digest(), fingerprint(ctrl), float(tau_s))
+    key = (_id(model_inputs(cfg)), fingerprint(ctrl), float(tau_s))
     if key not in _STABILITY:
         with _design_numerics(f"the loop of {ctrl.label}"):
             each = {name: loop_stability(ctrl.C_fb * G, tau_s) for name, G in model_plants(cfg).items()}
@@ -199,7 +246,7 @@ def loop_check(cfg: Config, ctrl: Controller, tau_s: float) -> PlantsStability:
 
 
 _STABILITY: dict[tuple[str, str, float], PlantsStability] = {}
-"""Stability checks made in this process, by (configuration digest, controller, delay): a plan's and the verdict's share them."""
+"""Stability checks made in this process, by (model, controller, delay): a plan's and the verdict's share them."""
 
 
 def loop_prediction(cfg: Config, ctrl: Controller, tau_s: float) -> dict[str, Any]:
@@ -213,24 +260,30 @@ def loop_prediction(cfg: Config, ctrl: Controller, tau_s: float) -> dict[str, An
         ``crossover_rad_s`` [rad/s], ``phase_margin_deg`` [deg] (the smallest over the gain crossovers)
         and ``gain_margin`` [-] (``inf`` when the phase never crosses -180°).
     """
-    key = (cfg.digest(), fingerprint(ctrl), float(tau_s))
+    inputs = {**model_inputs(cfg), "controller": fingerprint(ctrl), "tau_s": float(tau_s)}
+    key = _id(inputs)
     if key in _LOOPS:
         return dict(_LOOPS[key])
-    stab = loop_check(cfg, ctrl, tau_s)
-    with _design_numerics(f"the loop of {ctrl.label}"):
-        m = delay_margins(ctrl.C_fb * model.g_yu(cfg.plant), tau_s)
-    worst = stab.worst
-    out = {"tau_s": float(tau_s), "stable": stab.stable, "rhp_roots": stab.each[worst].rhp_roots,
-           "unstable_on": "" if stab.stable else worst, "crossover_rad_s": m.crossover_rad_s,
-           "phase_margin_deg": m.min_phase_margin_deg, "gain_margin": m.gain_margin}
+    out = store.load_json("loop", inputs)
+    if out is None:
+        from .margins import delay_margins
+
+        stab = loop_check(cfg, ctrl, tau_s)
+        with _design_numerics(f"the loop of {ctrl.label}"):
+            m = delay_margins(ctrl.C_fb * model.g_yu(cfg.plant), tau_s)
+        worst = stab.worst
+        out = {"tau_s": float(tau_s), "stable": stab.stable, "rhp_roots": stab.each[worst].rhp_roots,
+               "unstable_on": "" if stab.stable else worst, "crossover_rad_s": m.crossover_rad_s,
+               "phase_margin_deg": m.min_phase_margin_deg, "gain_margin": m.gain_margin}
+        store.save_json("loop", inputs, out)
     if len(_LOOPS) >= 4 * _DESIGN_CACHE_SIZE:
         _LOOPS.pop(next(iter(_LOOPS)))
     _LOOPS[key] = out
     return dict(out)
 
 
-_LOOPS: dict[tuple[str, str, float], dict[str, Any]] = {}
-"""Loop predictions made in this process, by (configuration digest, controller, delay)."""
+_LOOPS: dict[str, dict[str, Any]] = {}
+"""Loop predictions made (or loaded) in this process, by model, controller and delay."""
 
 
 def describe_loop(label: str, delay_factor: float, loop: dict[str, Any]) -> str:
@@ -253,6 +306,8 @@ def warn_if_violating(ctrl: Controller, verdict: SpecVerdict) -> None:
 
 def analyze_printed(name: str) -> ControllerAnalysis:
     """The paper's printed controller on the printed plant with the printed ``tau_n``."""
+    from .analysis import analyze
+
     if name == "fo":
         return analyze(printed_c_fo(), 1.0, printed_g_yu(), PRINTED_TAU_N_S)
     if name == "hinf":
@@ -262,6 +317,8 @@ def analyze_printed(name: str) -> ControllerAnalysis:
 
 def plant_summary(cfg: Config) -> dict:
     """ω0, ζ0, τn, u_d and the poles and zeros of ``G_yu``."""
+    from .analysis import _pairs
+
     G = model.g_yu(cfg.plant)
     return {
         "omega0_rad_s": model.omega0(cfg.plant),
@@ -293,6 +350,9 @@ def design_stage(cfg: Config, names: Iterable[str] = CONTROLLERS, out_dir: Path 
         an = analysis.to_dict()
         verdict = design_verdict(cfg, ctrl, analysis)
         warn_if_violating(ctrl, verdict)
+        tau_n = model.nominal_delay(cfg.plant)
+        for f in cfg.protocol.delay_factors:  # what every plan of the protocols records (and the design store keeps)
+            loop_prediction(cfg, ctrl, f * tau_n)
         entry = {**an, **ctrl.tuning, "label": ctrl.label, "spec": verdict.to_dict(), "paper": PAPER_ANALYSIS[name],
                  "printed": analyze_printed(name).to_dict()}
         if out_dir is not None:

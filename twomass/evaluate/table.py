@@ -86,7 +86,7 @@ class Cell:
 
 def paper_value(experiment: str, controller: str, metric: str, delay_factor: float) -> float | None:
     """The paper's measured value (Table 2) for a cell, if the paper has that delay."""
-    from ..paper import PAPER_TABLE2, PAPER_TABLE2_DELAY_FACTORS  # here, not at import: twomass.paper loads the control toolbox
+    from ..paper import PAPER_TABLE2, PAPER_TABLE2_DELAY_FACTORS
 
     for i, f in enumerate(PAPER_TABLE2_DELAY_FACTORS):
         if np.isclose(f, delay_factor):

@@ -11,7 +11,6 @@ import numpy as np
 from .. import model
 from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED, Config
 from ..design.controller import Controller, DiscreteController
-from ..design.feedforward import flatness_feedforward
 from ..design.sensitivity import disturbance_responses
 from ..design.stage import design_verdict, fingerprint, loop_prediction
 from ..errors import InputError, LimitError
@@ -38,6 +37,7 @@ __all__ = [
     "predict_disturbance_peaks",
     "setpoint_plan",
     "tracking_plan",
+    "tracking_signals",
 ]
 
 
@@ -144,7 +144,7 @@ def _grid(cfg: Config, duration_s: float) -> np.ndarray:
     return np.arange(n) * cfg.rig.Ts_s
 
 
-def _tracking_signals(cfg: Config, feedforward: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def tracking_signals(cfg: Config, feedforward: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Time [s], reference [m] and feedforward [V] of the tracking protocol: the same for every controller with
     (or without) the feedforward, every delay and every repetition, so computed once (the arrays are shared
     by the plans, which never write them)."""
@@ -155,8 +155,7 @@ def _tracking_signals(cfg: Config, feedforward: bool) -> tuple[np.ndarray, np.nd
         t = _grid(cfg, tp.start_s + tp.horizon_s)
         r = transition(t, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=0)[0]
         if feedforward:
-            ahead = transition(t + tau_n, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=3)
-            u_ff = flatness_feedforward(cfg.plant, t + tau_n, ahead)
+            u_ff = _tracking_feedforward(cfg, t, tau_n)
         else:
             u_ff = zeros(t.size)
         if len(_SIGNALS) >= 8:
@@ -171,6 +170,24 @@ def _tracking_signals(cfg: Config, feedforward: bool) -> tuple[np.ndarray, np.nd
 _SIGNALS: dict[tuple[str, bool], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
+def _tracking_feedforward(cfg: Config, t: np.ndarray, tau_n: float) -> np.ndarray:
+    """The flatness feedforward of the tracking protocol [V], issued ``tau_n`` [s] early, on the grid ``t`` [s]: from
+    the design store (:mod:`twomass.design.store`) when computed before with this plant, protocol and sample time."""
+    from ..design import store
+
+    tp = cfg.protocol.tracking
+    inputs = {"plant": cfg.to_dict()["plant"], "tracking": cfg.to_dict()["protocol"]["tracking"], "Ts_s": cfg.rig.Ts_s,
+              "n": int(t.size), "lead_s": tau_n}
+    u_ff = store.load_array("feedforward", inputs)
+    if u_ff is None or u_ff.shape != t.shape:
+        from ..design.feedforward import flatness_feedforward  # scipy.signal: imported only to compute it
+
+        ahead = transition(t + tau_n, tp.r0_m, tp.r1_m, tp.start_s, tp.transition_s, n_derivs=3)
+        u_ff = flatness_feedforward(cfg.plant, t + tau_n, ahead)
+        store.save_array("feedforward", inputs, u_ff)
+    return u_ff
+
+
 def tracking_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition: int, seed: int,
                   disc: DiscreteController | None = None) -> ExperimentPlan:
     """Set-point change ``r0 -> r1`` by the 7th-order transition polynomial.
@@ -183,7 +200,7 @@ def tracking_plan(cfg: Config, ctrl: Controller, delay_factor: float, repetition
     tau_n = model.nominal_delay(cfg.plant)
     if ctrl.flatness_feedforward and tp.start_s < tau_n:
         raise InputError(f"protocol.tracking.start_s must be >= tau_n = {tau_n:.4f} s to issue the feedforward ahead of the delay")
-    t, r, u_ff = _tracking_signals(cfg, ctrl.flatness_feedforward)
+    t, r, u_ff = tracking_signals(cfg, ctrl.flatness_feedforward)
     disc = disc or ctrl.discretize(cfg.rig.Ts_s)
     x0 = (tp.r0_m, 0.0, tp.r0_m, 0.0)
     info = {"r0_m": tp.r0_m, "r1_m": tp.r1_m, "transition_s": tp.transition_s, "start_s": tp.start_s,

@@ -22,12 +22,14 @@ from ..config.schema import PlantParams
 __all__ = [
     "StateMatrices",
     "g_yu",
+    "g_yu_response",
     "gravity_feedforward",
     "low_damped_pole",
     "nominal_delay",
     "omega0",
     "plant_ss",
     "state_matrices",
+    "state_response",
     "transfer_function",
     "zeta0",
 ]
@@ -114,3 +116,23 @@ def nominal_delay(p: PlantParams) -> float:
 def gravity_feedforward(p: PlantParams) -> float:
     """Voltage that compensates gravity, ``u_d = (m + M) g R / Psi`` [V]."""
     return (p.m + p.M) * p.g * p.R / p.Psi
+
+
+def state_response(A: np.ndarray, B: np.ndarray, C: np.ndarray, w_rad_s: np.ndarray) -> np.ndarray:
+    """``C (j w I - A)^-1 B`` at every ``w`` [rad/s] for a single-input system: shape ``(outputs, len(w))``.
+
+    By the eigenvalues of ``A`` (``A = V diag(lam) V^-1``): one division per state and frequency, numpy
+    alone (python-control evaluates a state space by one linear solve per frequency, and needs importing).
+    """
+    lam, V = np.linalg.eig(np.asarray(A, dtype=float))
+    left = np.asarray(C, dtype=float) @ V                         # (outputs, n)
+    right = np.linalg.solve(V, np.asarray(B, dtype=float))[:, 0]  # (n,)
+    s = 1j * np.asarray(w_rad_s, dtype=float)
+    return (left * right) @ (1.0 / (s[None, :] - lam[:, None]))
+
+
+def g_yu_response(p: PlantParams, w_rad_s: np.ndarray) -> np.ndarray:
+    """``G_yu(j w)`` [m/V] at every ``w`` [rad/s], numpy alone (:func:`state_response`)."""
+    sm = state_matrices(p)
+    return state_response(sm.A, sm.B, sm.C, w_rad_s)[0]
+

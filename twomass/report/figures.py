@@ -196,12 +196,12 @@ def bode_open_loops(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path,
     from ..design.margins import frequency_response
 
     w = _w()
-    G = model.g_yu(cfg.plant)
+    G = model.g_yu_response(cfg.plant, w)  # numpy alone: a report whose designs are stored needs no control toolbox
     tau = model.nominal_delay(cfg.plant)
     fig = new_figure(figsize=(6.4, 5.2), layout="constrained")
     ax_m, ax_p = fig.subplots(2, 1, sharex=True)
     for name, c in ctrls.items():
-        L = frequency_response(c.C_fb * G, w, tau)
+        L = frequency_response(c.C_fb, w, tau) * G
         ax_m.semilogx(w, 20 * np.log10(np.abs(L)), color=COLORS.get(name), label=f"$L$ with {LABELS.get(name, name)}")
         ax_p.semilogx(w, np.degrees(np.unwrap(np.angle(L))), color=COLORS.get(name))
     for name, C_fb in (printed or {}).items():
@@ -227,7 +227,6 @@ def bode_open_loops(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path,
 def feedforward_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path) -> list[Path]:
     """``|F_FO| = |C_FO + G_yu^-1 e^{j w tau_n}|`` (the feedforward issued tau_n early) and ``|F_inf| = |C_inf,1|``."""
     from .. import model
-    from ..design.feedforward import inverse_plant_response
     from ..design.margins import frequency_response
 
     w = _w()
@@ -237,7 +236,7 @@ def feedforward_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir
     for name, c in ctrls.items():
         F = frequency_response(c.C_r, w)
         if c.flatness_feedforward:
-            F = F + inverse_plant_response(cfg.plant, w) * np.exp(1j * w * tau)
+            F = F + np.exp(1j * w * tau) / model.g_yu_response(cfg.plant, w)
         ax.loglog(w, np.abs(F), color=COLORS.get(name), label=f"$F$ of {LABELS.get(name, name)}")
     ax.set_xlabel(r"frequency $\omega$ [rad/s]")
     ax.set_ylabel(r"$|F(j\omega)|$ [V/m]")
@@ -251,15 +250,15 @@ def feedforward_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir
 def sensitivity_magnitudes(cfg: Config, ctrls: Mapping[str, Controller], out_dir: Path) -> list[Path]:
     """``|S_yd(j w)|`` at ``tau = tau_n`` for each controller (paper Fig. 'disturbance sensitivity')."""
     from .. import model
-    from ..design.sensitivity import syd_response
+    from ..design.margins import frequency_response
 
     w = _w()
-    G = model.g_yu(cfg.plant)
+    G = model.g_yu_response(cfg.plant, w)
     tau = model.nominal_delay(cfg.plant)
     fig = new_figure(figsize=(6.4, 3.6), layout="constrained")
     ax = fig.subplots()
     for name, c in ctrls.items():
-        S = syd_response(c.C_fb, G, tau, w)
+        S = G / (1.0 + frequency_response(c.C_fb, w, tau) * G)  # S_yd = G_yu / (1 + C G_yu e^{-s tau})
         ax.loglog(w, np.abs(S), color=COLORS.get(name), label=f"$S_{{yd}}$ with {LABELS.get(name, name)}")
     ax.set_xlabel(r"frequency $\omega$ [rad/s]")
     ax.set_ylabel(r"$|S_\mathrm{yd}(j\omega)|$ [m/V]")

@@ -1,9 +1,11 @@
 """A SISO transfer function as two numpy polynomials (:class:`Rational`), without the control toolbox.
 
-A designed controller's channels are kept so (:class:`~twomass.design.controller.Controller`): what
-uses a stored design -- the plans, the report's figures -- evaluates them with numpy alone and never
-imports python-control (1.4 s) or slycot.  Where the toolbox is wanted, :meth:`Rational.to_tf` builds
-the ``control.TransferFunction`` with the same coefficients.
+A designed controller's channels are kept so (:class:`~twomass.design.controller.Controller`), and the
+paper's printed systems are written with it (:mod:`twomass.paper`): what uses a stored design -- the
+plans, the report's figures -- evaluates them with numpy alone and never imports python-control (1.4 s)
+or slycot.  Where the toolbox is wanted, :meth:`Rational.to_tf` builds the ``control.TransferFunction``
+with the same coefficients.  The arithmetic (``+ - * / **``) is python-control's for SISO systems:
+polynomials multiplied and added, nothing cancelled.
 
 Like python-control, ``num`` and ``den`` are nested ``[[coefficients]]`` (highest power first), so
 :func:`~twomass.design.margins.frequency_response`, the margins, the stability test and the exports
@@ -74,6 +76,46 @@ class Rational:
 
     def __rmul__(self, other: Any) -> Rational:
         return self * other
+
+    def __add__(self, other: Any) -> Rational:
+        o = Rational._coerce(other)
+        return Rational(np.polyadd(np.polymul(self.numerator, o.denominator), np.polymul(o.numerator, self.denominator)),
+                        np.polymul(self.denominator, o.denominator))
+
+    def __radd__(self, other: Any) -> Rational:
+        return Rational._coerce(other) + self
+
+    def __sub__(self, other: Any) -> Rational:
+        return self + (-Rational._coerce(other))
+
+    def __rsub__(self, other: Any) -> Rational:
+        return Rational._coerce(other) + (-self)
+
+    def __truediv__(self, other: Any) -> Rational:
+        o = Rational._coerce(other)
+        return Rational(np.polymul(self.numerator, o.denominator), np.polymul(self.denominator, o.numerator))
+
+    def __rtruediv__(self, other: Any) -> Rational:
+        return Rational._coerce(other) / self
+
+    def __pow__(self, n: int) -> Rational:
+        if not isinstance(n, int) or n < 0:
+            raise ValueError(f"a transfer function's power must be a whole number >= 0, got {n!r}")
+        out = Rational(np.ones(1), np.ones(1))
+        for _ in range(n):
+            out = out * self
+        return out
+
+    @staticmethod
+    def _coerce(x: Any) -> Rational:
+        if isinstance(x, int | float | np.number):
+            return Rational(np.array([float(x)]), np.ones(1))
+        return Rational.of(x)
+
+    @classmethod
+    def s(cls) -> Rational:
+        """The Laplace variable ``s``."""
+        return cls(np.array([1.0, 0.0]), np.ones(1))
 
     def poles(self) -> np.ndarray:
         """Roots of the denominator [rad/s]."""
