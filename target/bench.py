@@ -89,8 +89,8 @@ def _run_line(log: Path, timeout_s: float = 5.0) -> re.Match:
 
 def c_target_numbers(cfg: Any = None, horizon_s: float = 20.0) -> dict[str, Any]:
     """The C target's numbers (and the emulator's beside them) for a ``start_s + horizon_s`` tracking run."""
+    from twomass.bench.link import measure_stream
     from twomass.config import load_config
-    from twomass.drivers.rig.client import measure_stream
     from twomass.drivers.rig.emulator import serve_process
 
     cfg = cfg or load_config()

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from twomass.archive import open_archive
+from twomass.bench.link import measure_stream
 from twomass.config import load_config
 from twomass.drivers.rig import RigDriver
 from twomass.drivers.rig import protocol as P
@@ -373,8 +374,6 @@ def test_a_paced_run_reports_its_per_sample_lateness(c_target_binary, plan):
 
 def test_unpaced_runs_go_as_fast_as_the_host_reads(c_target_binary):
     cfg = load_config()
-    from twomass.drivers.rig.client import measure_stream
-
     with CTarget(cfg) as t:
         m = measure_stream(cfg, target=t.target, horizon_s=4.0)
     assert m["status"] == "complete" and m["n_samples"] == 25000 and not m["realtime"]

@@ -215,7 +215,7 @@ def test_silence_in_a_run_applies_the_safe_output_then_error_silence(target_kind
         assert error_codes(got) == [P.ErrorCode.SILENCE] and isinstance(got[-1], P.Error)
         assert got[-1].text == "no frame from the host for 0.3 s; closing"
         assert 0.3 <= dt < 1.0
-        assert (done.status, done.cause, done.safe_output, done.output_V) == (P.RunStatus.ABORTED, P.Cause.HOST_SILENCE, True, 1.5)
+        assert (done.status, done.cause, done.safe_output, done.output_V) == (P.DoneStatus.ABORTED, P.Cause.HOST_SILENCE, True, 1.5)
         assert done.reason == "host silent for more than 0.3 s: safe output applied"
         assert 0 < samples_of(got) == done.n_samples < plan.n_samples
         assert t.wait_idle() and t.emulator.output_V == 1.5 and t.runs[-1].cause == "host_silence"
@@ -242,7 +242,7 @@ def test_stop_and_abort_in_and_outside_a_run(target_kind, short_cfg, plan):
             h.send(msg)
             got += h.messages(P.Done)
             done = got[-1]
-            assert isinstance(done, P.Done) and done.cause == cause and done.status == P.RunStatus.ABORTED
+            assert isinstance(done, P.Done) and done.cause == cause and done.status == P.DoneStatus.ABORTED
             assert done.reason == said and done.safe_output and done.output_V == 0.5 and done.realtime
             assert 0 < samples_of(got) == done.n_samples < plan.n_samples and done.n_blocks == len([m for m in got if isinstance(m, P.Samples)])
         # outside a run: the plan is dropped, DONE with n = 0 confirms the safe output
@@ -305,7 +305,7 @@ def test_watchdog_and_divergence_end_the_run_as_the_sim_driver_does(tmp_path, ta
             h.send(P.Start())
             got = h.messages(P.Done)
         done, (s,) = got[-1], [m for m in got if isinstance(m, P.Samples)]
-        assert (done.status, done.cause, done.n_samples, done.safe_output) == (P.RunStatus.ABORTED, P.Cause.TARGET_FAULT, 1, True)
+        assert (done.status, done.cause, done.n_samples, done.safe_output) == (P.DoneStatus.ABORTED, P.Cause.TARGET_FAULT, 1, True)
         assert np.isinf(s.u_V[0]) and s.y_m[0] == 0.01
         _, _, end = _sim(quiet_cfg, huge)
         assert done.reason == end.reason and done.reason.startswith("diverged: non-finite command or measurement at sample 0")
@@ -405,7 +405,7 @@ def test_sigterm_and_sigint_end_the_run_with_the_safe_output_and_exit_0(c_target
             got += h.messages(P.Done)
             got += h.messages()  # then the target closes
         done = next(m for m in got if isinstance(m, P.Done))
-        assert (done.cause, done.status, done.reason) == (P.Cause.TARGET_FAULT, P.RunStatus.ABORTED, "target shut down")
+        assert (done.cause, done.status, done.reason) == (P.Cause.TARGET_FAULT, P.DoneStatus.ABORTED, "target shut down")
         assert done.safe_output and done.output_V == 2.0 and samples_of(got) == done.n_samples < plan.n_samples
         assert t.proc.wait(10) == 0
         name = "SIGTERM" if sig == signal.SIGTERM else "SIGINT"
