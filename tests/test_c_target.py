@@ -6,8 +6,8 @@ input, BUSY, the silence timeout, STOP/ABORT, faults, safe output on every end (
 SIGTERM); its configuration against twomass's; pacing and lateness.  Every target listens on
 127.0.0.1, port 0, and is stopped by its test; every wait is bounded.
 
-``target_kind`` runs a test against both targets (the emulator and the C target): the
-parametrisation prepared for tests/test_rig.py.
+The protocol tests that run against both targets (``target_kind``) are in tests/test_rig.py,
+tests/test_rig_fuzz.py and tests/test_c_target_protocol.py.
 """
 
 from __future__ import annotations
@@ -40,7 +40,6 @@ from .test_c_target_harness import (
     SHORT,
     TARGET_DIR,
     TARGET_FLAG_DONE_STATS,
-    TARGET_KINDS,
     CTarget,
     RawHost,
     build,
@@ -63,14 +62,6 @@ _sim, _rig, _overrides = sim_run, rig_run, overrides
 @pytest.fixture(scope="session")
 def c_target_binary():
     return build()
-
-
-@pytest.fixture(params=TARGET_KINDS)
-def target_kind(request) -> str:
-    """Which target a test runs against: the in-process emulator or the C target (built first)."""
-    if request.param == "c":
-        build()
-    return request.param
 
 
 @pytest.fixture(scope="module")

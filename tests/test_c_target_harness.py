@@ -55,6 +55,15 @@ SANITIZER_ENV = {"ASAN_OPTIONS": "abort_on_error=1:halt_on_error=1:detect_leaks=
                  "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1"}
 
 
+@pytest.fixture(params=TARGET_KINDS, name="target_kind")
+def target_kind_fixture(request: pytest.FixtureRequest) -> str:
+    """The fixture ``target_kind``: which target a test runs against, the in-process emulator or the C target
+    (built first).  A module that wants it imports ``target_kind_fixture`` (pytest finds it by its name)."""
+    if request.param == "c":
+        build()
+    return str(request.param)
+
+
 def c_compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc") or shutil.which("clang")
 

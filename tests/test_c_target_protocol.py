@@ -31,7 +31,6 @@ from .test_c_target_harness import (
     HOST_FLAG_DONE_STATS,
     NO_NOISE,
     SHORT,
-    TARGET_KINDS,
     CTarget,
     RawHost,
     build,
@@ -42,6 +41,7 @@ from .test_c_target_harness import (
     samples_of,
     sim_run,
     start_target,
+    target_kind_fixture,  # noqa: F401 (the fixture target_kind)
 )
 
 N_FAULT = 2000
@@ -54,14 +54,6 @@ _sim, _rig, _overrides, _env = sim_run, rig_run, overrides, cli_env
 @pytest.fixture(scope="session")
 def c_target_binary():
     return build()
-
-
-@pytest.fixture(params=TARGET_KINDS)
-def target_kind(request) -> str:
-    """Which target a test runs against: the in-process emulator or the C target (built first)."""
-    if request.param == "c":
-        build()
-    return request.param
 
 
 @pytest.fixture(scope="module")
