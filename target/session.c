@@ -216,6 +216,11 @@ static void out_of_state(ctx_t *c, const char *name) {
 static void on_bad_message(ctx_t *c, unsigned code, const char *text) {
     session_t *s = c->s;
     if (code == ERR_UNKNOWN_TYPE || !s->run_active) {
+        if (code == ERR_BAD_PLAN && (s->state == ST_IDLE || s->state == ST_LOADED)) {
+            plan_free(s->plan); /* a LOAD refused with BAD_PLAN (its N, nc or nd) leaves no plan loaded (section 3) */
+            s->plan = NULL;
+            s->state = ST_IDLE;
+        }
         send_error(c, code, text);
         if (s->state == ST_CONNECTED) close_now(c); /* nothing but HELLO is taken before HELLO */
         return;

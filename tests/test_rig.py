@@ -35,6 +35,12 @@ from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
 from twomass.status import RunStatus
 
 from .conftest import ROOT, assert_one_line_error
+from .test_c_target_harness import RawHost as SpecHost
+from .test_c_target_harness import (
+    error_codes,
+    start_target,
+    target_kind_fixture,  # noqa: F401 (the fixture target_kind)
+)
 
 SHORT = {"protocol": {"tracking": {"horizon_s": 2.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.5}},
          "link": {"reply_timeout_s": 0.5}}
@@ -404,6 +410,26 @@ def test_live_emulator_refuses_bad_input_and_keeps_serving(short_cfg, plan, emu)
     assert emu.wait_idle()
     assert ping(emu.target, short_cfg)["protocol_version"] == 1
     assert {c for c, _ in emu.errors} >= {"BAD_FRAME", "BAD_VERSION", "TOO_LARGE", "UNKNOWN_TYPE", "BAD_STATE", "BAD_PLAN", "BAD_MESSAGE"}
+
+
+def test_a_load_refused_with_bad_plan_while_decoding_leaves_no_plan_loaded(target_kind, short_cfg, plan):
+    # docs/protocol.md, LOAD: a LOAD refused with BAD_PLAN leaves no plan loaded, also when its header's N, nc or nd
+    # is out of bounds (the emulator refused those while decoding the payload and kept the plan loaded before);
+    # one refused with BAD_MESSAGE (a wrong size) leaves the state as it was
+    payload = load_message(plan).encode()
+    order_65 = bytearray(payload)
+    order_65[8:12] = (P.MAX_ORDER + 1).to_bytes(4, "little")
+    with start_target(target_kind, short_cfg) as t, SpecHost(t.target, timeout=2.0) as h:
+        h.hello()
+        for bad, code, then in ((payload + b"\0", P.ErrorCode.BAD_MESSAGE, P.Done), (bytes(order_65), P.ErrorCode.BAD_PLAN, P.Error)):
+            h.send(load_message(plan))
+            assert isinstance(h.messages(P.Ready)[-1], P.Ready)
+            h.send_raw(P.encode_frame(P.MsgType.LOAD, h.seq, bad))
+            assert error_codes(h.messages(P.Error)) == [code]
+            h.send(P.Start())
+            got = h.messages(then)
+            assert isinstance(got[-1], then), (code, got[-3:])
+        assert got[-1].code == P.ErrorCode.BAD_STATE and got[-1].text == "START not allowed in state idle"
 
 
 def test_a_second_host_is_told_busy(short_cfg, plan):

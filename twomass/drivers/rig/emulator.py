@@ -539,6 +539,8 @@ class _Session:
     def on_bad_message(self, exc: P.ProtocolError) -> None:
         """A well-framed but unusable message: unknown types are ignored, anything else ends a run."""
         if exc.code == P.ErrorCode.UNKNOWN_TYPE or self.run is None:
+            if exc.code == P.ErrorCode.BAD_PLAN and self.state in ("idle", "loaded"):
+                self.plan, self.state = None, "idle"  # a LOAD refused with BAD_PLAN (its N, nc or nd) leaves no plan loaded
             self.error(exc.code, str(exc))
             if self.state == "connected":
                 self.close()
