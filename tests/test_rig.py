@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 from typing import Self
 
@@ -430,6 +431,32 @@ def test_a_load_refused_with_bad_plan_while_decoding_leaves_no_plan_loaded(targe
             got = h.messages(then)
             assert isinstance(got[-1], then), (code, got[-3:])
         assert got[-1].code == P.ErrorCode.BAD_STATE and got[-1].text == "START not allowed in state idle"
+
+
+def test_a_label_of_invalid_utf8_is_sized_by_its_byte_count(target_kind, short_cfg, plan):
+    # docs/protocol.md, transport: a str's count alone gives its size; invalid UTF-8 in it is shown replaced, not
+    # refused (the emulator sized the label by its replaced text and refused such a LOAD as BAD_MESSAGE)
+    good = load_message(plan)
+    fixed = good.encode()[:P.Load.size(0, 0) - 2 - 8 * 2]  # the fixed part: the LOAD of nothing less its label, D
+    raw = b"tracking/\xff/1"
+    payload = fixed + len(raw).to_bytes(2, "little") + raw + good.encode()[len(fixed) + 2 + len(good.label.encode()):]
+    msg = P.Load.decode(payload)
+    assert msg.label == "tracking/\ufffd/1" and len(payload) == P.Load.size(plan.n_samples, msg.order, good.label) - len(good.label) + len(raw)
+    assert np.array_equal(msg.r_m, plan.r_m) and msg.nc == good.nc
+    for wrong in (payload[:-1], payload + b"\0"):
+        with pytest.raises(P.ProtocolError) as ei:
+            P.Load.decode(wrong)
+        assert ei.value.code == P.ErrorCode.BAD_MESSAGE
+    with start_target(target_kind, short_cfg) as t, SpecHost(t.target) as h:
+        h.hello()
+        h.send_raw(P.encode_frame(P.MsgType.LOAD, h.seq, payload))
+        ready = h.messages(P.Ready)[-1]
+        assert isinstance(ready, P.Ready) and ready.load_crc32 == zlib.crc32(payload)
+        h.send(P.Start())
+        assert h.messages(P.Done)[-1].cause == P.Cause.COMPLETE
+        assert t.wait_idle()
+        shown = "?" if target_kind == "c" else "\ufffd"  # the C target's log replaces a bad byte with '?', Python with U+FFFD
+        assert t.runs[-1].label == f"tracking/{shown}/1"
 
 
 def test_a_second_host_is_told_busy(short_cfg, plan):

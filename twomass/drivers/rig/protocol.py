@@ -489,6 +489,11 @@ _LOAD_ARRAYS = _LOAD_ITEMS[len(_LOAD_FIXED_ITEMS) + 1:]
 _LOAD_FIXED = struct.Struct("<" + "".join(_STRUCT_CODES[it.dtype] * it.elements(0, 0) for it in _LOAD_FIXED_ITEMS))
 
 
+def _load_arrays_size(nc: int, n: int) -> int:
+    """Bytes of LOAD's arrays (all after the label) for a controller of order ``nc`` and ``n`` samples."""
+    return 8 * sum(it.elements(nc, n) for it in _LOAD_ARRAYS)
+
+
 _T = TypeVar("_T")
 
 
@@ -548,7 +553,7 @@ class Load:
     @staticmethod
     def size(n_samples: int, order: int, label: str = "") -> int:
         """Payload size [bytes] of a LOAD with ``n_samples`` and a controller of ``order``."""
-        return _LOAD_FIXED.size + 2 + len(label.encode("utf-8")) + 8 * sum(it.elements(order, n_samples) for it in _LOAD_ARRAYS)
+        return _LOAD_FIXED.size + 2 + len(label.encode("utf-8")) + _load_arrays_size(order, n_samples)
 
     def shape_of(self, name: str) -> tuple[int, ...]:
         """The shape the layout gives field ``name`` for this message's order and length."""
@@ -622,8 +627,8 @@ class Load:
             raise ProtocolError(f"LOAD: controller order {nc} > {MAX_ORDER}", ErrorCode.BAD_PLAN)
         if nd > MAX_DELAY_SAMPLES:
             raise ProtocolError(f"LOAD: delay of {nd} samples > {MAX_DELAY_SAMPLES}", ErrorCode.BAD_PLAN)
-        label = v["label"] = r.text()
-        expect = cls.size(n, nc, label)
+        v["label"] = r.text()
+        expect = r.pos + _load_arrays_size(nc, n)  # the label's byte count gives its size, whatever its bytes are
         if len(payload) != expect:
             raise ProtocolError(f"LOAD: {len(payload)} bytes, the layout for N = {n}, nc = {nc} needs {expect}", ErrorCode.BAD_MESSAGE)
         for it in _LOAD_ARRAYS:
