@@ -459,6 +459,21 @@ def test_a_label_of_invalid_utf8_is_sized_by_its_byte_count(target_kind, short_c
         assert t.runs[-1].label == f"tracking/{shown}/1"
 
 
+def test_a_host_that_reconnects_at_once_after_a_large_upload_is_not_told_busy(target_kind, short_cfg):
+    # docs/protocol.md, transport: before a target tells a waiting host BUSY it reads what is pending on the current
+    # connection; the emulator read once (1 MB), so a host that uploaded more, closed and reconnected at once was told
+    # BUSY (about half the time); the C target reads until nothing is left
+    n = 200_000  # a 4.8 MB LOAD (40 s)
+    big = P.Load.zeros(n, 0, Ts_s=short_cfg.rig.Ts_s, u_gain=1.0, u_min_V=0.0, u_max_V=10.0, y_min_m=-1.0, y_max_m=1.0)
+    with start_target(target_kind, short_cfg) as t:
+        for _ in range(10):
+            with SpecHost(t.target) as h:
+                h.send(P.Hello())
+                h.send(big)
+            assert ping(t.target, short_cfg, count=1)["protocol_version"] == P.VERSION
+        assert t.wait_idle() and t.emulator.refused == 0
+
+
 def test_a_second_host_is_told_busy(short_cfg, plan):
     with start_emulator(short_cfg, realtime=True) as emu:
         drv = RigDriver(short_cfg, emu.target)

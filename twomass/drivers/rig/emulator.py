@@ -473,8 +473,9 @@ class _Session:
             self._read()
         if "listener" in ready and self.open:
             # A host that closes and at once reconnects (one connection per run) sends
-            # its FIN before the new SYN: read that end first, so it is not told BUSY.
-            if select.select([self.conn], [], [], 0)[0]:
+            # its FIN before the new SYN: read all that is pending, that end included,
+            # so that it is not told BUSY (one read of 1 MB may stop short of the FIN).
+            while self.open and select.select([self.conn], [], [], 0)[0]:
                 self._read()
             if self.open:
                 self.emu.refuse_waiting()
