@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 import socket
 import subprocess
@@ -35,11 +36,9 @@ from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
 
 from .test_c_target_harness import (
     BINARY,
-    HOST_FLAG_DONE_STATS,
     NO_NOISE,
     SHORT,
     TARGET_DIR,
-    TARGET_FLAG_DONE_STATS,
     CTarget,
     RawHost,
     build,
@@ -335,9 +334,9 @@ def test_max_sessions_and_idle_exit_end_the_target_by_itself(c_target_binary, sh
 def test_a_paced_run_reports_its_per_sample_lateness(c_target_binary, plan):
     cfg = load_config(overrides=_overrides(SHORT, {"link": {"silence_timeout_s": 1.0}}))  # a 3 s run
     with CTarget(cfg, realtime=True) as t:
-        with RawHost(t.target, flags=HOST_FLAG_DONE_STATS) as h:
+        with RawHost(t.target, flags=P.HOST_FLAG_DONE_STATS) as h:
             hello = h.hello()
-            assert hello.flags & P.FLAG_REALTIME and hello.flags & TARGET_FLAG_DONE_STATS
+            assert hello.flags & P.FLAG_REALTIME and hello.flags & P.FLAG_DONE_STATS
             h.send(load_message(plan))
             h.messages(P.Ready)
             t0 = time.monotonic()
@@ -348,19 +347,40 @@ def test_a_paced_run_reports_its_per_sample_lateness(c_target_binary, plan):
                 h.send(P.Heartbeat(hb, time.monotonic()))
                 hb += 1
             dt = time.monotonic() - t0
-        done, stats = got[-1], h.stats
+        done = got[-1]
         assert done.cause == P.Cause.COMPLETE and done.realtime and samples_of(got) == plan.n_samples
         assert plan.duration_s <= dt < plan.duration_s + 1.0 and abs(done.elapsed_s - plan.duration_s) < 0.1
-        assert stats is not None and stats.lateness_count == plan.n_samples
-        assert 0 < stats.p99_lateness_s <= done.max_lateness_s < 1.0
-        assert done.deadline_misses <= stats.late_samples <= plan.n_samples
+        assert done.has_stats and done.lateness_count == plan.n_samples
+        assert 0 < done.p99_lateness_s <= done.max_lateness_s < 1.0
+        assert done.deadline_misses <= done.late_samples <= plan.n_samples
         assert json.loads(hello.info)["scheduling"].startswith(("SCHED_FIFO", "normal"))
         # a host that does not ask gets DONE as in section 3 (the emulator's layout)
         with RawHost(t.target) as h:
             h.hello()
             h.send(load_message(plan))
             h.send(P.Stop("x"))
-            assert isinstance(h.messages(P.Done)[-1], P.Done) and h.stats is None
+            done = h.messages(P.Done)[-1]
+            assert isinstance(done, P.Done) and not done.has_stats and done.p99_lateness_s is None
+
+
+def test_the_lateness_statistics_of_a_paced_run_are_archived(tmp_path, c_target_binary, quiet_cfg, cli):
+    """The project's host asks for DONE's statistics tail (docs/protocol.md 8.1); the run's end info, archived as
+    its ``driver_end``, holds them: ``twomass archive show RUN --json`` shows what the target's log says."""
+    n = int(1.0 / quiet_cfg.rig.Ts_s)  # a paced 1 s run, open loop
+    plan = open_loop_plan(quiet_cfg, np.full(n, 4.3), (0.01, 0.0, 0.01, 0.0), "identify-eigen")
+    with CTarget(quiet_cfg, realtime=True) as t:
+        s = execute(plan, RigDriver(quiet_cfg, t.target), open_archive(tmp_path / "a", create=True), quiet_cfg)
+        assert t.wait_idle()
+        line = t.runs[-1].lateness
+    assert s.status == "complete"
+    m = re.search(r"lateness max (?P<max>[\d.]+) us, p99 (?P<p99>\d+) us, (?P<late>\d+) of (?P<count>\d+) samples over Ts/2", line)
+    assert m, line
+    code, out, err = cli("archive", "show", s.run_id, "--archive", tmp_path / "a", "--json")
+    assert code == 0, err
+    end = json.loads(out)["metadata"]["driver_end"]
+    assert end["lateness_count"] == int(m["count"]) == n and end["late_samples"] == int(m["late"])
+    assert end["p99_lateness_s"] * 1e6 == pytest.approx(float(m["p99"]), abs=0.5)  # the log prints whole microseconds
+    assert 0 < end["p99_lateness_s"] <= end["max_lateness_s"] and end["deadline_misses"] <= end["late_samples"]
 
 
 def test_unpaced_runs_go_as_fast_as_the_host_reads(c_target_binary):

@@ -17,7 +17,6 @@ import re
 import shutil
 import signal
 import socket
-import struct
 import subprocess
 import tempfile
 import time
@@ -40,9 +39,6 @@ SANITIZE_BINARY = TARGET_DIR / "twomass-target-sanitize"
 TARGET_KINDS = ("emulator", "c")
 """The two targets a rig protocol test can run against (the ``target_kind`` fixture's params)."""
 
-HOST_FLAG_DONE_STATS = 0x01    # host HELLO flag: "I read DONE's statistics tail" (docs/protocol.md 8.1)
-TARGET_FLAG_DONE_STATS = 0x04  # target HELLO flag: "I append it when asked"
-_DONE_STATS = struct.Struct("<dII")  # p99_lateness_s, late_samples, lateness_count
 SHORT = {"protocol": {"tracking": {"horizon_s": 2.0}, "disturbance": {"start_s": 0.5, "horizon_s": 1.5}},
          "link": {"reply_timeout_s": 0.5}}
 """3 s tracking runs and a quick host (test_rig.py's)."""
@@ -313,26 +309,11 @@ def start_target(kind: str, cfg: Config | None = None, **opts: Any) -> Iterator[
 # a hand-written host on a plain socket
 
 
-@dataclass
-class DoneStats:
-    """DONE's statistics tail (docs/protocol.md section 8.1)."""
-
-    p99_lateness_s: float
-    late_samples: int
-    lateness_count: int
-
-
-def decode_done(payload: bytes, with_stats: bool) -> tuple[P.Done, DoneStats | None]:
-    """DONE with (``with_stats``) or without its tail; the tail must be exactly there or absent."""
-    if not with_stats:
-        return P.Done.decode(payload), None
-    assert len(payload) >= _DONE_STATS.size
-    head, tail = payload[:-_DONE_STATS.size], payload[-_DONE_STATS.size:]
-    return P.Done.decode(head), DoneStats(*_DONE_STATS.unpack(tail))
-
-
 class RawHost:
-    """A host on a plain socket: sends what it is told (also garbage), reads messages with a bound."""
+    """A host on a plain socket: sends what it is told (also garbage), reads messages with a bound.
+
+    ``flags`` go into its HELLO; with :data:`~twomass.drivers.rig.protocol.HOST_FLAG_DONE_STATS` it reads the
+    statistics tail of the DONEs of a target whose HELLO offers it (and only then)."""
 
     def __init__(self, target: str, timeout: float = 5.0, flags: int = 0) -> None:
         host, port = target.rsplit(":", 1)
@@ -342,7 +323,7 @@ class RawHost:
         self.seq = 0
         self.timeout = timeout
         self.flags = flags
-        self.stats: DoneStats | None = None
+        self.target_flags = 0
         self.frames: list[P.Frame] = []
 
     def send(self, msg: Any) -> None:
@@ -359,10 +340,10 @@ class RawHost:
         return got[-1]
 
     def _decode(self, fr: P.Frame) -> Any:
-        if fr.type == P.MsgType.DONE and self.flags & HOST_FLAG_DONE_STATS:
-            done, self.stats = decode_done(fr.payload, True)
-            return done
-        return P.decode_message(fr)
+        msg = P.decode_message(fr, with_stats=bool(self.flags & P.HOST_FLAG_DONE_STATS and self.target_flags & P.FLAG_DONE_STATS))
+        if isinstance(msg, P.Hello):
+            self.target_flags = msg.flags
+        return msg
 
     def messages(self, until: type | None = None, timeout: float | None = None) -> list:
         """Messages until one of type ``until`` (or EOF / a reset / the timeout)."""

@@ -28,7 +28,6 @@ from twomass.experiments import open_loop_plan, tracking_plan
 
 from .conftest import ROOT
 from .test_c_target_harness import (
-    HOST_FLAG_DONE_STATS,
     NO_NOISE,
     SHORT,
     CTarget,
@@ -388,7 +387,7 @@ def test_sigterm_and_sigint_end_the_run_with_the_safe_output_and_exit_0(c_target
     cfg = load_config(overrides=_overrides(SHORT, {"rig": {"safe_output_V": 2.0}}))
     t = CTarget(cfg, realtime=True)
     try:
-        with RawHost(t.target, flags=HOST_FLAG_DONE_STATS) as h:
+        with RawHost(t.target, flags=P.HOST_FLAG_DONE_STATS) as h:
             h.hello()
             h.send(load_message(plan))
             h.send(P.Start())

@@ -275,6 +275,23 @@ def test_done_status_is_the_archive_status_on_the_wire():
     done = P.Done.decode(P.Done(1, int(P.Cause.WATCHDOG), True, False, 5, 0, 1, 0.0, 0.0, 0.1).encode())
     assert done.run_status is RunStatus.ABORTED and done.status == P.DoneStatus.ABORTED
 
+def test_dones_statistics_tail_reaches_the_run_end(target_kind, short_cfg):
+    # the host asks for DONE's statistics tail (docs/protocol.md 8.1) and both targets send it: the emulator's
+    # lateness values are per block (section 8, section 12), the C target's per sample; unpaced, there are none
+    n = int(0.5 / short_cfg.rig.Ts_s)
+    plan = open_loop_plan(short_cfg, np.full(n, 4.3), (0.01, 0.0, 0.01, 0.0), "identify-eigen")
+    for realtime in (True, False):
+        with start_target(target_kind, short_cfg, realtime=realtime) as t:
+            drv = RigDriver(short_cfg, t.target)
+            drv.load(plan)
+            assert sum(len(b) for b in drv.run()) == n and drv.end.status == "complete"
+        assert drv.target_hello.flags & P.FLAG_DONE_STATS
+        info = drv.end.info
+        values = (info["blocks"] if target_kind == "emulator" else n) if realtime else 0
+        assert info["lateness_count"] == values and info["deadline_misses"] <= info["late_samples"] <= values
+        assert 0 <= info["p99_lateness_s"] <= info["max_lateness_s"] and (info["p99_lateness_s"] > 0) == realtime
+
+
 # --------------------------------------------------------------------------
 # (4) host silence: the target applies the safe output on its own and aborts
 

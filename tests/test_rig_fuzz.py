@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import time
 
@@ -133,6 +134,26 @@ text = st.text(max_size=200)
 def test_messages_round_trip(msg):
     frame = P.FrameDecoder().feed(P.encode_message(msg, 0))[0]
     assert P.decode_message(frame) == msg
+
+
+@FAST
+@given(st.builds(P.Done, st.integers(0, 255), st.integers(0, 255), st.booleans(), st.booleans(), u32, u32, u32, f64, f64, f64,
+                 text, f64, u32, u32))
+def test_done_with_its_statistics_tail_decodes_only_when_negotiated(done):
+    # docs/protocol.md 8.1: the 16 bytes after DONE's reason are there only if both HELLOs set DONE_STATS
+    frame = P.FrameDecoder().feed(P.encode_message(done, 0))[0]
+    assert P.decode_message(frame, with_stats=True) == done and done.has_stats
+    plain = dataclasses.replace(done, p99_lateness_s=None, late_samples=None, lateness_count=None)
+    assert len(frame.payload) == len(plain.encode()) + 16 and not plain.has_stats
+    for payload, with_stats in ((frame.payload, False), (plain.encode(), True)):  # 16 bytes too many, too few
+        with pytest.raises(P.ProtocolError) as ei:
+            P.decode_message(P.Frame(P.MsgType.DONE, 0, payload), with_stats=with_stats)
+        assert ei.value.code == P.ErrorCode.BAD_MESSAGE
+
+
+def test_done_has_all_three_statistics_or_none():
+    with pytest.raises(ValueError, match="together, or none"):
+        P.Done(0, 0, True, True, 1, 0, 1, 0.0, 0.0, 0.1, "", 1e-5, None, None)
 
 
 @FAST

@@ -115,6 +115,7 @@ class _Link:
         self.dead = False
         self.failure: DriverError | None = None
         self.wait_s = 0.0
+        self.done_stats = False  # the target's HELLO offers DONE's statistics tail (the host always asks for it)
 
     @classmethod
     def open(cls, host: str, port: int, lp: LinkParams) -> tuple[_Link, P.Hello]:
@@ -130,7 +131,7 @@ class _Link:
         sock.settimeout(lp.reply_timeout_s)  # bounds every send
         link = cls(sock, where)
         try:
-            link.send(P.Hello(role=P.ROLE_HOST, name=f"twomass {__version__} host"))
+            link.send(P.Hello(role=P.ROLE_HOST, flags=P.HOST_FLAG_DONE_STATS, name=f"twomass {__version__} host"))
             hello = link.expect(P.Hello, lp.reply_timeout_s, "HELLO")
             if hello.version != P.VERSION:
                 raise DriverError(f"target {where} speaks protocol version {hello.version}, this host speaks version {P.VERSION}")
@@ -204,7 +205,10 @@ class _Link:
     def _decode(self, frames: list[P.Frame]) -> None:
         for fr in frames:
             try:
-                self.inbox.append(P.decode_message(fr))
+                msg = P.decode_message(fr, with_stats=self.done_stats)
+                if isinstance(msg, P.Hello) and msg.role == P.ROLE_TARGET:  # from now on its DONEs have the tail if it offers it
+                    self.done_stats = bool(msg.flags & P.FLAG_DONE_STATS)
+                self.inbox.append(msg)
             except P.ProtocolError as exc:
                 if exc.code != P.ErrorCode.UNKNOWN_TYPE:  # unknown types from a newer target are skipped
                     raise DriverError(f"bad message from target {self.where}: {exc}") from None
@@ -444,7 +448,9 @@ class RigDriver:
         return {
             "target": self.target, "target_info": self._target_info(), "cause": done.cause_name,
             "realtime": done.realtime, "deadline_misses": done.deadline_misses, "blocks": done.n_blocks,
-            "max_lateness_s": done.max_lateness_s, "target_elapsed_s": done.elapsed_s,
+            "max_lateness_s": done.max_lateness_s, "p99_lateness_s": done.p99_lateness_s,  # these three: None from a
+            "late_samples": done.late_samples, "lateness_count": done.lateness_count,     # target without DONE_STATS
+            "target_elapsed_s": done.elapsed_s,
             "output_V": done.output_V, "safe_output": done.safe_output,
             "host_elapsed_s": elapsed, "host_busy_fraction": max(0.0, 1.0 - wait / elapsed) if elapsed > 0 else 0.0,
             "host_max_gap_s": st.max_gap_s, "frames": st.frames, "heartbeats": st.heartbeats,

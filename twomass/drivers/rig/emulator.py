@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import select
@@ -32,7 +33,7 @@ import time
 import zlib
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
@@ -124,10 +125,21 @@ class RunRecord:
     deadline_misses: int = 0
     n_blocks: int = 0
     max_lateness_s: float = 0.0
+    lateness_s: list[float] = field(default_factory=list)  # of each block, paced runs only (docs/protocol.md 8)
     elapsed_s: float = 0.0
     output_V: float = float("nan")
     safe_output: bool = False
     done_sent: bool = False
+
+    @property
+    def p99_lateness_s(self) -> float:
+        """The 99th percentile of the block latenesses (nearest rank: the ceil(0.99 n)-th smallest; 0 unpaced)."""
+        v = sorted(self.lateness_s)
+        return v[math.ceil(0.99 * len(v)) - 1] if v else 0.0
+
+    def late_blocks(self, Ts_s: float) -> int:
+        """Blocks later than ``Ts/2`` (DONE's ``late_samples``: the emulator's lateness values are per block)."""
+        return sum(late > Ts_s / 2 for late in self.lateness_s)
 
 
 @dataclass
@@ -255,7 +267,7 @@ class Emulator:
 
     def hello(self, version: int = P.VERSION) -> P.Hello:
         """The HELLO this target answers with."""
-        flags = P.FLAG_SIMULATED | (P.FLAG_REALTIME if self.realtime else 0)
+        flags = P.FLAG_SIMULATED | P.FLAG_DONE_STATS | (P.FLAG_REALTIME if self.realtime else 0)
         return P.Hello(version=version, role=P.ROLE_TARGET, flags=flags, max_payload=self.max_payload,
                        Ts_s=self.cfg.rig.Ts_s, name="twomass-emulator", info=json.dumps(self.describe()))
 
@@ -407,6 +419,7 @@ class _Session:
         self.inbox: deque[P.Frame] = deque()
         self.frame: P.Frame | None = None  # the frame being handled
         self.open = True
+        self.host_flags = 0  # of the host's HELLO: HOST_FLAG_DONE_STATS asks for DONE's statistics tail
 
     # ---------------------------------------------------------------- plumbing
 
@@ -573,6 +586,7 @@ class _Session:
             self.send(hello, raw=P.encode_frame(P.MsgType.HELLO, self.tx_seq, hello.encode(), version=bad))
             return
         self.send(self.emu.hello())
+        self.host_flags = msg.flags
         self.state = "idle"
 
     def on_load(self, msg: P.Load) -> None:
@@ -613,8 +627,16 @@ class _Session:
         # outside a run: drop the plan, make safe, confirm
         self.plan, self.state = None, "idle"
         self.emu.output_V = self.emu.safe_output_V
-        self.send(P.Done(int(P.DoneStatus.ABORTED), int(cause), True, self.emu.realtime, 0, 0, 0,
-                         self.emu.output_V, 0.0, 0.0, reason))
+        self.send(self.done(P.DoneStatus.ABORTED, cause, RunRecord("", 0, realtime=self.emu.realtime,
+                                                                    output_V=self.emu.output_V, safe_output=True), reason))
+
+    def done(self, status: P.DoneStatus, cause: P.Cause, rec: RunRecord, reason: str) -> P.Done:
+        """The DONE of the run ``rec``; with the statistics tail if the host asked (its values per block, section 8.1)."""
+        stats: tuple[float, int, int] | tuple[()] = ()
+        if self.host_flags & P.HOST_FLAG_DONE_STATS:
+            stats = (rec.p99_lateness_s, rec.late_blocks(self.emu.cfg.rig.Ts_s), len(rec.lateness_s))
+        return P.Done(int(status), int(cause), rec.safe_output, rec.realtime, rec.n_samples, rec.deadline_misses,
+                      rec.n_blocks, rec.output_V, rec.max_lateness_s, rec.elapsed_s, reason, *stats)
 
     def on_host_error(self, msg: P.Error) -> None:
         self.emu.log(f"host {self.peer} reports {msg.code_name}: {msg.text}")
@@ -696,6 +718,7 @@ class _Session:
         self.emu.live["k"] = k1
         if self.emu.realtime:
             late = time.monotonic() - release
+            rec.lateness_s.append(late)
             rec.max_lateness_s = max(rec.max_lateness_s, late)
             if late > self.emu.block_samples * p.Ts_s:
                 rec.deadline_misses += 1
@@ -748,8 +771,7 @@ class _Session:
         rec.output_V, rec.safe_output = emu.output_V, True
         code = P.DoneStatus.of(st)
         if not run.link_dead and self.open:
-            rec.done_sent = self.send(P.Done(int(code), int(cause), True, rec.realtime, rec.n_samples, rec.deadline_misses,
-                                             rec.n_blocks, rec.output_V, rec.max_lateness_s, rec.elapsed_s, reason))
+            rec.done_sent = self.send(self.done(code, cause, rec, reason))
         self.plan, self.state = None, ("idle" if self.open else "closed")
         emu.live = {"state": "idle", "k": rec.n_samples}
         misses = f", {rec.deadline_misses} deadline misses (max lateness {rec.max_lateness_s * 1e3:.2f} ms)" if rec.realtime else ""

@@ -40,9 +40,11 @@ from ...experiments.plan import PLAN_FIELDS, ExperimentPlan, PlanField, check_pr
 from ...status import RunStatus
 
 __all__ = [
+    "FLAG_DONE_STATS",
     "FLAG_REALTIME",
     "FLAG_SIMULATED",
     "HEADER_SIZE",
+    "HOST_FLAG_DONE_STATS",
     "LOAD_LAYOUT",
     "LOAD_NAMES",
     "MAGIC",
@@ -91,8 +93,10 @@ MAX_SAMPLES = (1 << 31) - 1           # largest sample count / index
 
 ROLE_HOST = 0
 ROLE_TARGET = 1
-FLAG_REALTIME = 0x01   # HELLO flags: the target paces at Ts
-FLAG_SIMULATED = 0x02  # HELLO flags: the target is a simulation (x0 and seed are used)
+FLAG_REALTIME = 0x01    # target HELLO flags: the target paces at Ts
+FLAG_SIMULATED = 0x02   # target HELLO flags: the target is a simulation (x0 and seed are used)
+FLAG_DONE_STATS = 0x04  # target HELLO flags: it appends DONE's statistics tail when the host asks (docs/protocol.md 8.1)
+HOST_FLAG_DONE_STATS = 0x01  # host HELLO flags: the host asks for DONE's statistics tail
 
 
 class MsgType(IntEnum):
@@ -369,7 +373,8 @@ def _f64(a: np.ndarray) -> bytes:
 class Hello:
     """HELLO, both directions: who speaks, which version, the receive limit, the target's Ts.
 
-    ``flags``: :data:`FLAG_REALTIME`, :data:`FLAG_SIMULATED` (target only).
+    ``flags``: a target's :data:`FLAG_REALTIME`, :data:`FLAG_SIMULATED`, :data:`FLAG_DONE_STATS`;
+    a host's :data:`HOST_FLAG_DONE_STATS`.
     ``info`` is free text (the emulator sends a JSON object).
     """
 
@@ -761,11 +766,18 @@ class Abort(_Reason):
 
 
 _DONE_FIXED = struct.Struct("<BBBBIIIddd")
+_DONE_STATS = struct.Struct("<dII")  # the negotiated tail (docs/protocol.md 8.1): p99_lateness_s, late_samples, lateness_count
 
 
 @dataclass(frozen=True)
 class Done:
-    """DONE: how the run ended (``status``: a :class:`DoneStatus`), the output now applied and the real-time statistics."""
+    """DONE: how the run ended (``status``: a :class:`DoneStatus`), the output now applied and the real-time statistics.
+
+    ``p99_lateness_s``, ``late_samples`` (lateness values over Ts/2) and ``lateness_count`` are the optional
+    statistics tail of docs/protocol.md section 8.1: all three or none (None: a DONE without the tail, the
+    layout of section 3).  Only a host that asked for it (:data:`HOST_FLAG_DONE_STATS`) of a target that
+    offers it (:data:`FLAG_DONE_STATS`) decodes it: :meth:`decode` with ``with_stats``.
+    """
 
     TYPE: ClassVar[MsgType] = MsgType.DONE
     status: int
@@ -779,19 +791,37 @@ class Done:
     max_lateness_s: float
     elapsed_s: float
     reason: str = ""
+    p99_lateness_s: float | None = None
+    late_samples: int | None = None
+    lateness_count: int | None = None
+
+    def __post_init__(self) -> None:
+        if len({v is None for v in self._stats()}) != 1:
+            raise ValueError("DONE's statistics tail is p99_lateness_s, late_samples and lateness_count together, or none of them")
+
+    def _stats(self) -> tuple[float | None, int | None, int | None]:
+        return self.p99_lateness_s, self.late_samples, self.lateness_count
+
+    @property
+    def has_stats(self) -> bool:
+        """This DONE carries the statistics tail."""
+        return self.p99_lateness_s is not None
 
     def encode(self) -> bytes:
-        return _DONE_FIXED.pack(self.status, self.cause, int(self.safe_output), int(self.realtime), self.n_samples,
-                                self.deadline_misses, self.n_blocks, self.output_V, self.max_lateness_s,
-                                self.elapsed_s) + _text(self.reason)
+        out = _DONE_FIXED.pack(self.status, self.cause, int(self.safe_output), int(self.realtime), self.n_samples,
+                               self.deadline_misses, self.n_blocks, self.output_V, self.max_lateness_s,
+                               self.elapsed_s) + _text(self.reason)
+        return out + _DONE_STATS.pack(*self._stats()) if self.has_stats else out
 
     @classmethod
-    def decode(cls, payload: bytes) -> Done:
+    def decode(cls, payload: bytes, with_stats: bool = False) -> Done:
+        """The DONE in ``payload``; ``with_stats``: it ends with the statistics tail (exactly 16 bytes more)."""
         r = _Reader(payload, "DONE")
         status, cause, safe, realtime, n, misses, blocks, output, lateness, elapsed = r.unpack(_DONE_FIXED.format[1:])
         reason = r.text()
+        stats = r.unpack(_DONE_STATS.format[1:]) if with_stats else (None, None, None)
         r.end()
-        return cls(status, cause, bool(safe), bool(realtime), n, misses, blocks, output, lateness, elapsed, reason)
+        return cls(status, cause, bool(safe), bool(realtime), n, misses, blocks, output, lateness, elapsed, reason, *stats)
 
     @property
     def run_status(self) -> RunStatus:
@@ -839,13 +869,16 @@ _DECODERS: dict[int, Callable[[bytes], Any]] = {
 }
 
 
-def decode_message(frame: Frame) -> Message:
-    """The message in ``frame``; :class:`ProtocolError` for unknown types or malformed payloads."""
+def decode_message(frame: Frame, with_stats: bool = False) -> Message:
+    """The message in ``frame``; :class:`ProtocolError` for unknown types or malformed payloads.
+
+    ``with_stats``: a DONE carries the statistics tail (both HELLOs set ``DONE_STATS``, :meth:`Done.decode`).
+    """
     dec = _DECODERS.get(frame.type)
     if dec is None:
         raise ProtocolError(f"unknown message type 0x{frame.type:02x}", ErrorCode.UNKNOWN_TYPE)
     try:
-        return dec(frame.payload)
+        return Done.decode(frame.payload, with_stats) if frame.type == MsgType.DONE else dec(frame.payload)
     except ProtocolError:
         raise
     except (struct.error, ValueError, OverflowError) as exc:  # defensive: layouts are checked above
