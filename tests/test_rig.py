@@ -214,9 +214,12 @@ def test_plan_for_another_sample_time_is_refused(tmp_path, short_cfg, ctrls, emu
     slow = load_config(overrides={**SHORT, "rig": {"Ts_s": 1e-3}})
     p = tracking_plan(slow, ctrls["fo"], 1.0, 1, 1)
     arch = open_archive(tmp_path / "a", create=True)
-    with pytest.raises(RunAborted, match=r"refused LOAD: BAD_PLAN: plan refused: plan Ts = 0\.001 s"):
+    # the host refuses a target of another Ts before it uploads (the target's own refusal of such a LOAD, BAD_PLAN,
+    # is in test_c_target_protocol.py's bad frames)
+    with pytest.raises(RunAborted, match=r"target 127\.0\.0\.1:\d+ runs at Ts = 0\.0002 s, this host's \[rig\] Ts_s is 0\.001 s"):
         execute(p, RigDriver(slow, emu.target), arch, slow)
     assert arch.runs().iloc[-1]["status"] == "aborted" and arch.runs().iloc[-1]["samples"] == 0
+    assert "BAD_PLAN" not in {c for c, _ in emu.errors}
 
 
 def test_unreachable_target_is_an_aborted_run(tmp_path, short_cfg, plan):

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import selectors
 import socket
 import statistics
@@ -137,6 +138,8 @@ class _Link:
                 raise DriverError(f"target {where} speaks protocol version {hello.version}, this host speaks version {P.VERSION}")
             if hello.role != P.ROLE_TARGET:
                 raise DriverError(f"{where} answered HELLO as a host, not a target")
+            if not (math.isfinite(hello.Ts_s) and hello.Ts_s > 0):
+                raise DriverError(f"target {where} sent HELLO with Ts_s = {hello.Ts_s:g} s, not a sample time")
         except BaseException:
             link.close()
             raise
@@ -294,6 +297,13 @@ class _Stream:
         return SampleBatch(k0=ms[0].k0, y_m=y, u_V=u, x1_m=np.full(y.size, np.nan))
 
 
+def _unknown_codes(done: P.Done) -> str:
+    """What of ``done``'s status and cause protocol v1 does not define ("unknown status 7"); empty if nothing."""
+    out = [f"unknown {what} {code}" for what, code, known in (("status", done.status, P.DoneStatus), ("cause", done.cause, P.Cause))
+           if code not in known.__members__.values()]
+    return " and ".join(out)
+
+
 def _interrupt_reason(exc: KeyboardInterrupt) -> str:
     """The ABORT reason for the target when the host is interrupted: Ctrl-C, or SIGTERM (:class:`Terminated`).
 
@@ -349,6 +359,9 @@ class RigDriver:
         link, hello = _Link.open(self.host, self.port, self.lp)
         self._link, self.target_hello = link, hello
         try:
+            Ts = self.cfg.rig.Ts_s
+            if abs(hello.Ts_s - Ts) > 1e-9 * Ts:  # the target's own check of a LOAD (docs/protocol.md, LOAD)
+                raise DriverError(f"target {self.target} runs at Ts = {hello.Ts_s:g} s, this host's [rig] Ts_s is {Ts:g} s")
             if len(payload) > hello.max_payload:
                 raise DriverError(f"plan {plan.key} needs a LOAD of {len(payload)} bytes; target {self.target} accepts at most {hello.max_payload}")
             link.send(msg, payload)
@@ -436,11 +449,26 @@ class RigDriver:
         return None
 
     def _finish(self, done: P.Done, st: _Stream) -> None:
+        """The run's end from the target's DONE: complete only if the host has every sample of the plan and the
+        target says complete; a DONE that the protocol does not define fails the run as the target's fault."""
+        unknown = _unknown_codes(done)
+        if unknown:
+            self._fail(f"target {self.target} sent DONE with {unknown}", st)
         if done.n_samples != st.k:
             self._fail(f"target {self.target} reports {done.n_samples} samples in DONE, the host received {st.k}", st)
-        status = done.run_status
-        reason = "" if status == RunStatus.COMPLETE else (done.reason or done.cause_name)
+        status, reason = self._verdict(done, st.k, st.plan.n_samples)
         self._end = RunEnd(status=status, reason=reason, n_samples=st.k, info=self._end_info(done, st))
+
+    def _verdict(self, done: P.Done, received: int, n_plan: int) -> tuple[RunStatus, str]:
+        """The status and reason of a run that ``done`` (of known status and cause) ended after ``received`` samples."""
+        if done.run_status != RunStatus.COMPLETE:
+            return done.run_status, done.reason or done.cause_name
+        said = f"target {self.target} reported the run complete"
+        if done.cause != P.Cause.COMPLETE:
+            return RunStatus.ABORTED, f"{said} with cause {done.cause_name}"
+        if received != n_plan:
+            return RunStatus.ABORTED, f"{said} after {received} of {n_plan} samples"
+        return RunStatus.COMPLETE, ""
 
     def _end_info(self, done: P.Done, st: _Stream) -> dict[str, Any]:
         elapsed = time.monotonic() - st.t_start
@@ -493,7 +521,10 @@ class RigDriver:
             link.send(P.Stop("stopped by the host"))
             done = link.wait_done(self.lp.reply_timeout_s)
             if done is not None and self._plan is not None:
-                self._end = RunEnd(status=done.run_status, reason=done.reason, n_samples=done.n_samples,
+                unknown = _unknown_codes(done)
+                status, reason = ((RunStatus.ABORTED, f"target {self.target} sent DONE with {unknown}") if unknown
+                                  else self._verdict(done, done.n_samples, self._plan.n_samples))
+                self._end = RunEnd(status=status, reason=reason, n_samples=done.n_samples,
                                    info={"cause": done.cause_name, "output_V": done.output_V, "safe_output": done.safe_output})
         except DriverError:
             pass
