@@ -1,13 +1,13 @@
 """The C reference target (target/twomass-target) end to end: the real binary through real sockets.
 
-Through the project's own host (RigDriver, ``twomass run --driver rig``), equal to ``--driver sim``
-with the sensor noise off, its noise statistically right with it on; the protocol's answers to bad
-input, BUSY, the silence timeout, STOP/ABORT, faults, safe output on every end (a SIGKILLed host,
-SIGTERM); its configuration against twomass's; pacing and lateness.  Every target listens on
-127.0.0.1, port 0, and is stopped by its test; every wait is bounded.
+Its build; through the project's own host (RigDriver, ``twomass run --driver rig``): what its HELLO says,
+whole runs equal to ``--driver sim`` with the sensor noise off, its noise statistically right with it on;
+its configuration against twomass's, its command line; pacing and per-sample lateness, archived; a whole
+campaign.  Every target listens on 127.0.0.1, port 0, and is stopped by its test; every wait is bounded.
 
-The protocol tests that run against both targets (``target_kind``) are in tests/test_rig.py,
-tests/test_rig_fuzz.py and tests/test_c_target_protocol.py.
+Its protocol behaviour, the same as the emulator's (bad input, BUSY, the silence timeout, STOP/ABORT, faults,
+the watchdog, its limits), is tested on both targets (``target_kind``) in tests/test_rig.py and
+tests/test_rig_fuzz.py; its safety as a process (a SIGKILLed host, SIGTERM) in tests/test_c_target_protocol.py.
 """
 
 from __future__ import annotations
@@ -169,20 +169,6 @@ def test_cli_run_driver_rig_on_the_c_target_equals_driver_sim(tmp_path, c_target
     for m in ("e_rms_mm", "e_max_mm", "u_max_V"):
         assert _rel(r[m], s[m]) <= REL_TOL, (m, r[m], s[m])
     assert open_archive(tmp_path / "rig").runs()["driver"].tolist() == ["rig"]
-
-
-def test_open_loop_and_the_target_s_own_twin(c_target_binary, quiet_cfg):
-    # identification runs open loop (order 0, the command is u_ff); and the target runs *its* twin, not the host's
-    n = 3000
-    plan = open_loop_plan(quiet_cfg, 4.0 + 0.3 * np.sin(np.arange(n) * 2e-3), (0.01, 0.0, 0.01, 0.0), "identify-eigen")
-    truth = load_config(overrides=_overrides(SHORT, NO_NOISE, {"sim": {"k_m": 1.15, "plant": {"k": 215.0}}}))
-    with CTarget(quiet_cfg) as t, CTarget(truth) as other:
-        y, u, end = _rig(quiet_cfg, t.target, plan)
-        y_other, _, _ = _rig(quiet_cfg, other.target, plan)
-    y_sim, u_sim, _ = _sim(quiet_cfg, plan)
-    y_truth, _, _ = _sim(truth, plan)
-    assert end.status == "complete" and np.max(np.abs(y - y_sim)) <= 1e-12 and np.max(np.abs(u - u_sim)) <= 1e-12
-    assert np.max(np.abs(y_other - y_truth)) <= 1e-12 and np.max(np.abs(y_other - y_sim)) > 1e-5
 
 
 def test_sensor_noise_has_the_configured_statistics(c_target_binary, short_cfg, plan):

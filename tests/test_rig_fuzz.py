@@ -1,4 +1,6 @@
-"""Property-based tests of the rig protocol: the frame parser and the message codecs on any bytes, and a live emulator under fire."""
+"""Property-based tests of the rig protocol: the frame parser and the message codecs on any bytes, and a live target
+under fire (both targets: the emulator and the C target; the C target's sanitizer build gets 10 000 frames in
+test_c_target_fuzz.py)."""
 
 from __future__ import annotations
 
@@ -12,10 +14,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from twomass.config import load_config
-from twomass.drivers.rig import RigDriver, start_emulator
+from twomass.drivers.rig import RigDriver
 from twomass.drivers.rig import protocol as P
 from twomass.drivers.rig.client import ping
 from twomass.experiments import tracking_plan
+
+from .test_c_target_harness import TARGET_KINDS, build, start_target
 
 FAST = settings(max_examples=300, deadline=1000, suppress_health_check=[HealthCheck.too_slow])
 
@@ -178,13 +182,16 @@ def test_load_round_trip(n, nc, seed, rng_seed, label):
 
 
 # --------------------------------------------------------------------------
-# a live emulator under fire
+# a live target under fire
 
 
-@pytest.fixture(scope="module")
-def live():
+@pytest.fixture(scope="module", params=TARGET_KINDS)
+def live(request):
+    """One target of each kind for the module (the fuzzing and the run after it), as ``target_kind`` does."""
+    if request.param == "c":
+        build()
     cfg = load_config(overrides={"protocol": {"tracking": {"horizon_s": 1.0}}, "link": {"silence_timeout_s": 1.0}})
-    with start_emulator(cfg) as emu:
+    with start_target(request.param, cfg) as emu:
         yield cfg, emu
 
 
@@ -224,16 +231,16 @@ attack_st = st.one_of(
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(attack=attack_st)
-def test_live_emulator_answers_garbage_with_well_formed_frames(live, attack):
+def test_live_target_answers_garbage_with_well_formed_frames(live, attack):
     _cfg, emu = live
     answer = _hit(emu.target, attack)
-    # whatever the emulator says is well-formed protocol v1: a HELLO, ERRORs, DONEs, echoes
+    # whatever the target says is well-formed protocol v1: a HELLO, ERRORs, DONEs, echoes
     msgs = [P.decode_message(f) for f in P.FrameDecoder().feed(answer)]
     assert all(isinstance(m, (P.Hello, P.Error, P.Done, P.Heartbeat, P.Ready)) for m in msgs)
     assert emu.thread.is_alive()
 
 
-def test_live_emulator_still_runs_plans_after_the_fuzzing(live, ctrls):
+def test_live_target_still_runs_plans_after_the_fuzzing(live, ctrls):
     cfg, emu = live
     assert emu.wait_idle()
     assert ping(emu.target, cfg)["protocol_version"] == 1

@@ -44,7 +44,9 @@ def measure_stream(cfg: Config | None = None, target: str | None = None, realtim
     dict
         ``n_samples``, ``plan_s`` (plan duration), ``load_s`` (connect + upload), ``run_s`` (START to DONE),
         ``samples_per_s``, ``speedup`` (plan duration / run time), the target's ``deadline_misses``,
-        ``max_lateness_s`` and ``blocks``, the host's ``host_busy_fraction`` and ``host_max_gap_s``.
+        ``max_lateness_s`` and ``blocks``, DONE's statistics ``p99_lateness_s``, ``late_samples`` and
+        ``lateness_count`` (None from a target that does not send them, docs/protocol.md 8.1), the host's
+        ``host_busy_fraction`` and ``host_max_gap_s``.
     """
     base = cfg or load_config()
     tp = dataclasses.replace(base.protocol.tracking, horizon_s=float(horizon_s))
@@ -66,6 +68,8 @@ def measure_stream(cfg: Config | None = None, target: str | None = None, realtim
             "load_s": t1 - t0, "run_s": t2 - t1, "total_s": t2 - t0, "samples_per_s": n / (t2 - t1),
             "speedup": plan.duration_s / (t2 - t1), "status": end.status if end else RunStatus.FAILED,
             "deadline_misses": info.get("deadline_misses"), "max_lateness_s": info.get("max_lateness_s"),
+            "p99_lateness_s": info.get("p99_lateness_s"), "late_samples": info.get("late_samples"),
+            "lateness_count": info.get("lateness_count"),
             "blocks": info.get("blocks"), "host_busy_fraction": info.get("host_busy_fraction"),
             "host_max_gap_s": info.get("host_max_gap_s"),
         }
