@@ -12,10 +12,10 @@ test; every wait is bounded.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
-import re
 import signal
 import socket
 import subprocess
@@ -23,8 +23,9 @@ import sys
 import tempfile
 import time
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 import pytest
@@ -35,6 +36,7 @@ from twomass.config import load_config
 from twomass.drivers.rig import RigDriver
 from twomass.drivers.rig import protocol as P
 from twomass.drivers.rig.client import load_message, parse_target, ping
+from twomass.drivers.rig.emulator import serve_process
 from twomass.engine import execute
 from twomass.errors import DriverError, InputError, RunAborted, Terminated
 from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
@@ -647,47 +649,20 @@ def test_ping_and_measure(target_kind, short_cfg, emu):
 # `twomass rig ping`
 
 
-class Serve:
-    """``twomass rig serve --port 0 ARGS`` as a process, its log in a file; the interface of the C target's handle
-    (``target``, ``log()``, ``stop()``, a context manager)."""
-
-    def __init__(self, *args: str, timeout: float = 60.0) -> None:
-        self._tmp = tempfile.TemporaryDirectory(prefix="twomass-serve-")
-        self.log_path = Path(self._tmp.name) / "serve.log"
-        with open(self.log_path, "w") as out:
-            self.proc = subprocess.Popen([sys.executable, "-m", "twomass", "rig", "serve", "--port", "0", "--idle-exit", "60", *args],
-                                         stdout=out, stderr=subprocess.STDOUT, text=True, env=cli_env(), cwd=ROOT)
-        end, m = time.monotonic() + timeout, None
-        while m is None and self.proc.poll() is None and time.monotonic() < end:
-            m = re.search(r"listening on (127\.0\.0\.1:\d+)", self.log())
-            time.sleep(0.02)
-        if m is None:
-            self.stop()
-            raise AssertionError(f"twomass rig serve did not start: {self.log()}")
-        self.target = m.group(1)
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-
-def _target_process(target_kind: str, *args: str) -> Any:
-    """The target of ``target_kind`` as a process of its own, with command-line ``args`` (both take the same)."""
-    return Serve(*args) if target_kind == "emulator" else CTarget(args=args)
+@contextlib.contextmanager
+def _target_process(target_kind: str, log: Path, *args: str) -> Iterator[str]:
+    """The target of ``target_kind`` as a process of its own with command-line ``args`` (both take the same), its
+    log in ``log`` (also after it stopped): ``twomass rig serve`` or target/twomass-target; yields its HOST:PORT."""
+    if target_kind == "emulator":
+        with serve_process(args=args, log=log) as target:
+            yield target
+        return
+    t = CTarget(args=args)
+    try:
+        yield t.target
+    finally:
+        t.close()
+        log.write_text(t.log())
 
 
 def _wait_running(t: Any, target_kind: str, k: int, host: subprocess.Popen, timeout: float = 60.0) -> None:
@@ -712,20 +687,19 @@ def _short_toml(tmp_path: Path) -> Path:
 @pytest.mark.slow  # measured >= 5 s on 2 cores; CI runs it
 def test_cli_run_against_a_faulty_target_process(tmp_path, target_kind):
     toml = _short_toml(tmp_path)
-    with _target_process(target_kind, "--fault", "drop-after=3000") as srv:
+    with _target_process(target_kind, tmp_path / "target.log", "--fault", "drop-after=3000") as target:
         r = twomass_cli("--config", toml, "run", "tracking", "--controller", "fo", "--delay", "1", "--reps", "1",
-                        "--driver", "rig", "--target", srv.target, "--archive", tmp_path / "arch", timeout=120)
+                        "--driver", "rig", "--target", target, "--archive", tmp_path / "arch", timeout=120)
         assert r.returncode == 1, r.stderr
         assert "Traceback" not in r.stderr and "Traceback" not in r.stdout
         errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
         assert len(errors) == 1, r.stderr
         assert "did not complete" in errors[0] and "lost the link to target" in errors[0]
         # the target serves on: ping it through the CLI
-        p = twomass_cli("rig", "ping", "--target", srv.target, "--json", timeout=30)
+        p = twomass_cli("rig", "ping", "--target", target, "--json", timeout=30)
         assert p.returncode == 0, p.stderr
         assert json.loads(p.stdout)["protocol_version"] == 1
-        srv.stop()
-        log = srv.log()
+    log = (tmp_path / "target.log").read_text()
     assert "injected fault drop-after=3000" in log and "Traceback" not in log
     runs = open_archive(tmp_path / "arch").runs()
     assert list(runs["status"]) == ["aborted"] and list(runs["driver"]) == ["rig"]
@@ -870,8 +844,8 @@ def test_realtime_20s_run_is_paced_and_keeps_its_deadlines(target_kind):
     # late.  So 10 % of the samples may be late.  The zero-miss figures come from `twomass bench` (on a quiet
     # machine); a timed assertion of zero would flake on a busy CI machine.
     cfg = load_config()
-    with _target_process(target_kind, "--realtime") as srv:
-        m = measure_stream(cfg, target=srv.target, horizon_s=19.0)
+    with tempfile.TemporaryDirectory() as td, _target_process(target_kind, Path(td) / "target.log", "--realtime") as target:
+        m = measure_stream(cfg, target=target, horizon_s=19.0)
     deadlines, allowed = (2000, 0.01) if target_kind == "emulator" else (100000, 0.10)  # blocks of 10 ms, or samples
     assert m["status"] == "complete" and m["n_samples"] == 100000 and m["realtime"]
     assert m["blocks"] == 2000 and m["lateness_count"] == deadlines and m["deadline_misses"] <= allowed * deadlines, m

@@ -54,6 +54,7 @@ __all__ = [
     "EmulatorHandle",
     "Fault",
     "RunRecord",
+    "listening_process",
     "parse_fault",
     "plan_from_load",
     "realtime_scheduling",
@@ -847,27 +848,24 @@ def start_emulator(cfg: Config | None = None, host: str = "127.0.0.1", port: int
 
 
 @contextlib.contextmanager
-def serve_process(config_paths: Sequence[str | Path] = (), realtime: bool = False, log: str | Path | None = None,
-                  timeout_s: float = 60.0) -> Iterator[str]:
-    """``twomass [--config F ..] rig serve --port 0 [--realtime]`` as a process of its own; yields its ``HOST:PORT``.
+def listening_process(cmd: Sequence[str], log: str | Path | None = None, timeout_s: float = 60.0,
+                      name: str = "the target") -> Iterator[str]:
+    """``cmd``, a target whose first line is ``listening on HOST:PORT`` (``twomass rig serve --port 0``, the C
+    target's ``twomass-target --port 0``), as a process of its own; yields its ``HOST:PORT``, SIGTERMs it at the end.
 
     Its log goes to ``log`` (default: a temporary file), never into an undrained pipe.
 
     Raises
     ------
     DriverError
-        If the emulator does not report its address within ``timeout_s``.
+        If the target does not report its address within ``timeout_s``: "``name`` did not start: " its last line.
     """
-    cmd = [sys.executable, "-m", "twomass"]
-    for p in config_paths:
-        cmd += ["--config", str(p)]
-    cmd += ["rig", "serve", "--port", "0"] + (["--realtime"] if realtime else [])
     with contextlib.ExitStack() as stack:
         if log is None:
-            log = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="twomass-emulator-"))) / "emulator.log"
+            log = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="twomass-target-"))) / "target.log"
         log = Path(log)
         with open(log, "w", encoding="utf-8") as fh:
-            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, text=True)
+            proc = subprocess.Popen(list(cmd), stdout=fh, stderr=subprocess.STDOUT, text=True)
         try:
             t_end = time.monotonic() + timeout_s
             hit = None
@@ -877,7 +875,18 @@ def serve_process(config_paths: Sequence[str | Path] = (), realtime: bool = Fals
                     time.sleep(0.05)
             if hit is None:
                 lines = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
-                raise DriverError(f"the target emulator did not start: {lines[-1] if lines else 'no output'}")
+                raise DriverError(f"{name} did not start: {lines[-1] if lines else 'no output'}")
             yield hit.group(1)
         finally:
             stop_process(proc)
+
+
+def serve_process(config_paths: Sequence[str | Path] = (), realtime: bool = False, log: str | Path | None = None,
+                  timeout_s: float = 60.0, args: Sequence[str] = ()) -> contextlib.AbstractContextManager[str]:
+    """``twomass [--config F ..] rig serve --port 0 [--realtime] [ARGS]`` as a process of its own
+    (:func:`listening_process`): a context manager that yields its ``HOST:PORT``."""
+    cmd = [sys.executable, "-m", "twomass"]
+    for p in config_paths:
+        cmd += ["--config", str(p)]
+    cmd += ["rig", "serve", "--port", "0", *(["--realtime"] if realtime else []), *args]
+    return listening_process(cmd, log, timeout_s, "the target emulator")
