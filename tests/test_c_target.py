@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from twomass.archive import open_archive
+from twomass.bench import ctarget
 from twomass.bench.link import measure_stream
 from twomass.config import load_config
 from twomass.drivers.rig import RigDriver
@@ -376,6 +377,18 @@ def test_unpaced_runs_go_as_fast_as_the_host_reads(c_target_binary):
     assert m["status"] == "complete" and m["n_samples"] == 25000 and not m["realtime"]
     assert m["deadline_misses"] == 0 and m["max_lateness_s"] == 0.0
     assert m["samples_per_s"] > 10 * 5000  # well beyond real time
+
+
+def test_the_bench_measures_the_c_target_or_says_why_not(tmp_path, c_target_binary, monkeypatch):
+    """``twomass bench`` (twomass.bench.ctarget): the C target's stream rate (``--quick``: not its paced run); on a
+    machine where it cannot be built, the reason and nothing else, never a failed bench."""
+    cfg = load_config()
+    nums = ctarget.c_target_numbers(cfg, quick=True, horizon_s=1.0)
+    assert nums.keys() == {"c_target_stream_samples_per_s"} and nums["c_target_stream_samples_per_s"] > 10 * 5000
+    with pytest.raises(ctarget.CTargetUnavailable, match=r"no C target sources at .* \(not a source checkout of twomass\)"):
+        ctarget.build(target_dir=tmp_path)
+    monkeypatch.setattr(ctarget, "c_compiler", lambda: None)
+    assert ctarget.c_target_numbers(cfg) == {"c_target_error": "no C compiler (cc, gcc or clang) on this machine: the C target cannot be built"}
 
 
 # --------------------------------------------------------------------------

@@ -28,14 +28,14 @@ from typing import Any, Self
 import numpy as np
 import pytest
 
+from twomass.bench import ctarget
+from twomass.bench.ctarget import TARGET_DIR, c_compiler
 from twomass.config import Config, load_config
 from twomass.drivers.rig import protocol as P
 from twomass.drivers.rig.emulator import Fault
 
 ROOT = Path(__file__).resolve().parents[1]
-TARGET_DIR = ROOT / "target"
-BINARY = TARGET_DIR / "twomass-target"
-SANITIZE_BINARY = TARGET_DIR / "twomass-target-sanitize"
+BINARY = TARGET_DIR / ctarget.BINARIES[False]
 TARGET_KINDS = ("emulator", "c")
 """The two targets a rig protocol test can run against (the ``target_kind`` fixture's params)."""
 
@@ -60,23 +60,18 @@ def target_kind_fixture(request: pytest.FixtureRequest) -> str:
     return str(request.param)
 
 
-def c_compiler() -> str | None:
-    return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc") or shutil.which("clang")
-
-
 @functools.cache
 def build(sanitize: bool = False) -> Path:
-    """``make -C target [sanitize]`` once per session; the binary's path (skips the test without a C compiler)."""
+    """``make -C target [sanitize]`` once per session (:func:`twomass.bench.ctarget.build`); the binary's path.
+    Skips the test where the target cannot be built (no C compiler or make); make's warnings fail it."""
     if c_compiler() is None or shutil.which("make") is None:
         pytest.skip("no C compiler (cc/gcc/clang) or make on this machine: the C target cannot be built")
-    goal = ["sanitize"] if sanitize else []
     with open(TARGET_DIR / ".build.lock", "w") as lock:  # pytest-xdist workers build one at a time
         fcntl.flock(lock, fcntl.LOCK_EX)
-        r = subprocess.run(["make", "-C", str(TARGET_DIR), *goal], capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stdout + r.stderr
-    warnings = [ln for ln in (r.stdout + r.stderr).splitlines() if "warning:" in ln]
+        binary, out = ctarget.build(sanitize)  # a failed make raises, with its last line
+    warnings = [ln for ln in out.splitlines() if "warning:" in ln]
     assert not warnings, "\n".join(warnings)
-    return SANITIZE_BINARY if sanitize else BINARY
+    return binary
 
 
 # --------------------------------------------------------------------------

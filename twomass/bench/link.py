@@ -2,7 +2,8 @@
 
 :func:`measure_stream` times one run against a target (an emulator in this process unless
 one is given); :func:`rig_numbers` is what ``twomass bench`` reports of it: the throughput of
-an unpaced emulator, and the deadline misses and host load of a ``twomass rig serve --realtime``.
+an unpaced emulator, and the deadline misses, block lateness and host load of a
+``twomass rig serve --realtime`` (the C target's: :mod:`.ctarget`).
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ def measure_stream(cfg: Config | None = None, target: str | None = None, realtim
         ``n_samples``, ``plan_s`` (plan duration), ``load_s`` (connect + upload), ``run_s`` (START to DONE),
         ``samples_per_s``, ``speedup`` (plan duration / run time), the target's ``deadline_misses``,
         ``max_lateness_s`` and ``blocks``, DONE's statistics ``p99_lateness_s``, ``late_samples`` and
-        ``lateness_count`` (None from a target that does not send them, docs/protocol.md 8.1), the host's
-        ``host_busy_fraction`` and ``host_max_gap_s``.
+        ``lateness_count`` (None from a target that does not send them, docs/protocol.md 8.1), what the
+        target's HELLO says of itself (``target_info``), the host's ``host_busy_fraction`` and ``host_max_gap_s``.
     """
     base = cfg or load_config()
     tp = dataclasses.replace(base.protocol.tracking, horizon_s=float(horizon_s))
@@ -69,7 +70,7 @@ def measure_stream(cfg: Config | None = None, target: str | None = None, realtim
             "speedup": plan.duration_s / (t2 - t1), "status": end.status if end else RunStatus.FAILED,
             "deadline_misses": info.get("deadline_misses"), "max_lateness_s": info.get("max_lateness_s"),
             "p99_lateness_s": info.get("p99_lateness_s"), "late_samples": info.get("late_samples"),
-            "lateness_count": info.get("lateness_count"),
+            "lateness_count": info.get("lateness_count"), "target_info": info.get("target_info"),
             "blocks": info.get("blocks"), "host_busy_fraction": info.get("host_busy_fraction"),
             "host_max_gap_s": info.get("host_max_gap_s"),
         }
@@ -92,4 +93,6 @@ def rig_numbers(cfg: Config, realtime: bool) -> dict:
         return {"rig_realtime_error": str(exc)}
     return {"rig_realtime_deadline_misses": m["deadline_misses"], "rig_realtime_blocks": m["blocks"],
             "rig_realtime_max_lateness_s": m["max_lateness_s"], "rig_realtime_run_s": m["run_s"],
-            "rig_host_busy_fraction": m["host_busy_fraction"]}
+            "rig_host_busy_fraction": m["host_busy_fraction"],
+            # beside the C target's per-sample lateness (twomass.bench.ctarget): the emulator's is per 10 ms block
+            "emulator_lateness_p99_us": m["p99_lateness_s"] * 1e6, "emulator_lateness_max_us": m["max_lateness_s"] * 1e6}

@@ -11,8 +11,9 @@
   empty store (the first report ever drawn of a configuration);
 * peak memory.
 
-:func:`run_bench` adds the kernel's (:mod:`.kernel`), the live view's (:mod:`.live`) and the
-rig link's numbers (:mod:`.link`).  The bench keeps its own figure store (``TWOMASS_CACHE_DIR``
+:func:`run_bench` adds the kernel's (:mod:`.kernel`), the live view's (:mod:`.live`), the
+rig link's (:mod:`.link`) and the C reference target's numbers (:mod:`.ctarget`; with ``quick``
+only its stream rate, not its paced 21 s run).  The bench keeps its own figure store (``TWOMASS_CACHE_DIR``
 in its temporary directory): it neither reads nor fills the user's.
 """
 
@@ -36,6 +37,7 @@ from ..design import build_controller
 from ..drivers.sim import SimDriver
 from ..engine import execute
 from ..experiments import tracking_plan
+from .ctarget import c_target_numbers
 from .kernel import best_time, c_reference_ns_per_step, kernel_ns_per_step
 from .link import rig_numbers
 from .live import measure_overhead
@@ -200,5 +202,7 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
     if not quick:
         say("rig realtime (20 s)")
         out.update(rig_numbers(cfg, realtime=True))
+    say("C target" if quick else "C target (and a paced 20 s run)")
+    out.update(c_target_numbers(cfg, quick=quick))
     out["peak_rss_MB"] = _peak_rss_mb()
     return out

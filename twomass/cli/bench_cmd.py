@@ -32,6 +32,15 @@ LABELS = [
     ("rig_realtime_blocks", "  out of blocks", ""),
     ("rig_realtime_max_lateness_s", "  largest lateness of a block", "s"),
     ("rig_host_busy_fraction", "  host busy fraction while streaming", ""),
+    ("emulator_lateness_p99_us", "  block lateness, 99th percentile", "us"),
+    ("emulator_lateness_max_us", "  block lateness, largest", "us"),
+    ("emulator_stream_samples_per_s", "rig serve as a process: host receives (not paced)", "samples/s"),
+    ("c_target_stream_samples_per_s", "C target: host receives (not paced)", "samples/s"),
+    ("c_target_lateness_p99_us", "C target --realtime, 21 s run: sample lateness, p99", "us"),
+    ("c_target_lateness_max_us", "  sample lateness, largest", "us"),
+    ("c_target_late_samples", "  samples later than Ts/2", ""),
+    ("c_target_deadline_misses", "  samples later than Ts (deadline misses)", ""),
+    ("c_target_lateness_count", "  out of samples", ""),
     ("peak_rss_MB", "peak memory", "MB"),
 ]
 
@@ -61,6 +70,10 @@ def register(app: typer.Typer) -> None:
             if key in res and res[key] is not None:
                 v = res[key]
                 say(f"{label:<58} {v:>12.4g} {unit}")
+        if res.get("c_target_scheduling"):
+            say(f"{'  C target scheduling':<58} {res['c_target_scheduling']} (network thread {res.get('c_target_network_scheduling')})")
+        if "c_target_error" in res:
+            say(f"C target: not measured ({res['c_target_error']})")
 
 
 def _calibration(rigs: list[str], as_json: bool, err: Any) -> None:
