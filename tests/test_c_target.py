@@ -334,7 +334,7 @@ def test_a_paced_run_reports_its_per_sample_lateness(c_target_binary, plan):
                 h.send(P.Heartbeat(hb, time.monotonic()))
                 hb += 1
             dt = time.monotonic() - t0
-        done = got[-1]
+        done = next(m for m in got if isinstance(m, P.Done))  # (the echo of a heartbeat that came after it may follow)
         assert done.cause == P.Cause.COMPLETE and done.realtime and samples_of(got) == plan.n_samples
         assert plan.duration_s <= dt < plan.duration_s + 1.0 and abs(done.elapsed_s - plan.duration_s) < 0.1
         assert done.has_stats and done.lateness_count == plan.n_samples
