@@ -19,6 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/mman.h>
+#include <sys/prctl.h>
 #include <unistd.h>
 #ifdef __linux__
 #include <sys/eventfd.h>
@@ -38,6 +39,8 @@
 #define RING_MARGIN_S 1.0    /* the sample queue holds 2 silence timeouts + this much of a run */
 #define RING_MIN_BLOCKS 16
 #define MS_PER_S 1e3
+#define EXIT_TERMINATED 143  /* 128 + SIGTERM, as the twomass CLI */
+#define PARENT_PID_VARIABLE "TWOMASS_PARENT_PID"
 
 static int signal_pipe[2] = {-1, -1};
 static volatile sig_atomic_t got_signal;
@@ -251,7 +254,23 @@ static int make_pipe(int fds[2]) {
     return 0;
 }
 
+/* Started by twomass as a child (its processes.child_env sets TWOMASS_PARENT_PID): end with that parent, also
+ * when it is SIGKILLed -- the kernel then sends SIGTERM (PR_SET_PDEATHSIG), which this target answers as an
+ * operator's (safe output, exit).  A parent already gone: exit at once.  A value that is no pid is ignored. */
+static void end_with_parent_if_asked(void) {
+    const char *want = getenv(PARENT_PID_VARIABLE);
+    if (!want || !*want) return;
+    char *end = NULL;
+    errno = 0;
+    long pid = strtol(want, &end, 10);
+    if (errno || *end != '\0' || pid <= 1) return;
+    (void)unsetenv(PARENT_PID_VARIABLE); /* not passed on */
+    if (prctl(PR_SET_PDEATHSIG, SIGTERM, 0, 0, 0) != 0) return;
+    if ((long)getppid() != pid) _exit(EXIT_TERMINATED); /* the parent died before prctl: no signal will come */
+}
+
 int main(int argc, char **argv) {
+    end_with_parent_if_asked();
     options_t opt;
     if (parse_args(argc, argv, &opt)) return EXIT_USAGE;
     setvbuf(stdout, NULL, _IOLBF, 0);

@@ -1,19 +1,20 @@
 """The C reference target (target/twomass-target) end to end: the real binary through real sockets.
 
-Through the project's own host (RigDriver, ``twomass run --driver rig``), equal to ``--driver sim``
-with the sensor noise off, its noise statistically right with it on; the protocol's answers to bad
-input, BUSY, the silence timeout, STOP/ABORT, faults, safe output on every end (a SIGKILLed host,
-SIGTERM); its configuration against twomass's; pacing and lateness.  Every target listens on
-127.0.0.1, port 0, and is stopped by its test; every wait is bounded.
+Its build; through the project's own host (RigDriver, ``twomass run --driver rig``): what its HELLO says,
+whole runs equal to ``--driver sim`` with the sensor noise off, its noise statistically right with it on;
+its configuration against twomass's, its command line; pacing and per-sample lateness, archived; a whole
+campaign.  Every target listens on 127.0.0.1, port 0, and is stopped by its test; every wait is bounded.
 
-``target_kind`` runs a test against both targets (the emulator and the C target): the
-parametrisation prepared for tests/test_rig.py.
+Its protocol behaviour, the same as the emulator's (bad input, BUSY, the silence timeout, STOP/ABORT, faults,
+the watchdog, its limits), is tested on both targets (``target_kind``) in tests/test_rig.py and
+tests/test_rig_fuzz.py; its safety as a process (a SIGKILLed host, SIGTERM) in tests/test_c_target_protocol.py.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 import socket
 import subprocess
@@ -24,6 +25,8 @@ import numpy as np
 import pytest
 
 from twomass.archive import open_archive
+from twomass.bench import ctarget
+from twomass.bench.link import measure_stream
 from twomass.config import load_config
 from twomass.drivers.rig import RigDriver
 from twomass.drivers.rig import protocol as P
@@ -34,12 +37,9 @@ from twomass.experiments import disturbance_plan, open_loop_plan, tracking_plan
 
 from .test_c_target_harness import (
     BINARY,
-    HOST_FLAG_DONE_STATS,
     NO_NOISE,
     SHORT,
     TARGET_DIR,
-    TARGET_FLAG_DONE_STATS,
-    TARGET_KINDS,
     CTarget,
     RawHost,
     build,
@@ -62,14 +62,6 @@ _sim, _rig, _overrides = sim_run, rig_run, overrides
 @pytest.fixture(scope="session")
 def c_target_binary():
     return build()
-
-
-@pytest.fixture(params=TARGET_KINDS)
-def target_kind(request) -> str:
-    """Which target a test runs against: the in-process emulator or the C target (built first)."""
-    if request.param == "c":
-        build()
-    return request.param
 
 
 @pytest.fixture(scope="module")
@@ -178,20 +170,6 @@ def test_cli_run_driver_rig_on_the_c_target_equals_driver_sim(tmp_path, c_target
     for m in ("e_rms_mm", "e_max_mm", "u_max_V"):
         assert _rel(r[m], s[m]) <= REL_TOL, (m, r[m], s[m])
     assert open_archive(tmp_path / "rig").runs()["driver"].tolist() == ["rig"]
-
-
-def test_open_loop_and_the_target_s_own_twin(c_target_binary, quiet_cfg):
-    # identification runs open loop (order 0, the command is u_ff); and the target runs *its* twin, not the host's
-    n = 3000
-    plan = open_loop_plan(quiet_cfg, 4.0 + 0.3 * np.sin(np.arange(n) * 2e-3), (0.01, 0.0, 0.01, 0.0), "identify-eigen")
-    truth = load_config(overrides=_overrides(SHORT, NO_NOISE, {"sim": {"k_m": 1.15, "plant": {"k": 215.0}}}))
-    with CTarget(quiet_cfg) as t, CTarget(truth) as other:
-        y, u, end = _rig(quiet_cfg, t.target, plan)
-        y_other, _, _ = _rig(quiet_cfg, other.target, plan)
-    y_sim, u_sim, _ = _sim(quiet_cfg, plan)
-    y_truth, _, _ = _sim(truth, plan)
-    assert end.status == "complete" and np.max(np.abs(y - y_sim)) <= 1e-12 and np.max(np.abs(u - u_sim)) <= 1e-12
-    assert np.max(np.abs(y_other - y_truth)) <= 1e-12 and np.max(np.abs(y_other - y_sim)) > 1e-5
 
 
 def test_sensor_noise_has_the_configured_statistics(c_target_binary, short_cfg, plan):
@@ -343,9 +321,9 @@ def test_max_sessions_and_idle_exit_end_the_target_by_itself(c_target_binary, sh
 def test_a_paced_run_reports_its_per_sample_lateness(c_target_binary, plan):
     cfg = load_config(overrides=_overrides(SHORT, {"link": {"silence_timeout_s": 1.0}}))  # a 3 s run
     with CTarget(cfg, realtime=True) as t:
-        with RawHost(t.target, flags=HOST_FLAG_DONE_STATS) as h:
+        with RawHost(t.target, flags=P.HOST_FLAG_DONE_STATS) as h:
             hello = h.hello()
-            assert hello.flags & P.FLAG_REALTIME and hello.flags & TARGET_FLAG_DONE_STATS
+            assert hello.flags & P.FLAG_REALTIME and hello.flags & P.FLAG_DONE_STATS
             h.send(load_message(plan))
             h.messages(P.Ready)
             t0 = time.monotonic()
@@ -356,30 +334,61 @@ def test_a_paced_run_reports_its_per_sample_lateness(c_target_binary, plan):
                 h.send(P.Heartbeat(hb, time.monotonic()))
                 hb += 1
             dt = time.monotonic() - t0
-        done, stats = got[-1], h.stats
+        done = next(m for m in got if isinstance(m, P.Done))  # (the echo of a heartbeat that came after it may follow)
         assert done.cause == P.Cause.COMPLETE and done.realtime and samples_of(got) == plan.n_samples
         assert plan.duration_s <= dt < plan.duration_s + 1.0 and abs(done.elapsed_s - plan.duration_s) < 0.1
-        assert stats is not None and stats.lateness_count == plan.n_samples
-        assert 0 < stats.p99_lateness_s <= done.max_lateness_s < 1.0
-        assert done.deadline_misses <= stats.late_samples <= plan.n_samples
+        assert done.has_stats and done.lateness_count == plan.n_samples
+        assert 0 < done.p99_lateness_s <= done.max_lateness_s < 1.0
+        assert done.deadline_misses <= done.late_samples <= plan.n_samples
         assert json.loads(hello.info)["scheduling"].startswith(("SCHED_FIFO", "normal"))
         # a host that does not ask gets DONE as in section 3 (the emulator's layout)
         with RawHost(t.target) as h:
             h.hello()
             h.send(load_message(plan))
             h.send(P.Stop("x"))
-            assert isinstance(h.messages(P.Done)[-1], P.Done) and h.stats is None
+            done = h.messages(P.Done)[-1]
+            assert isinstance(done, P.Done) and not done.has_stats and done.p99_lateness_s is None
+
+
+def test_the_lateness_statistics_of_a_paced_run_are_archived(tmp_path, c_target_binary, quiet_cfg, cli):
+    """The project's host asks for DONE's statistics tail (docs/protocol.md 8.1); the run's end info, archived as
+    its ``driver_end``, holds them: ``twomass archive show RUN --json`` shows what the target's log says."""
+    n = int(1.0 / quiet_cfg.rig.Ts_s)  # a paced 1 s run, open loop
+    plan = open_loop_plan(quiet_cfg, np.full(n, 4.3), (0.01, 0.0, 0.01, 0.0), "identify-eigen")
+    with CTarget(quiet_cfg, realtime=True) as t:
+        s = execute(plan, RigDriver(quiet_cfg, t.target), open_archive(tmp_path / "a", create=True), quiet_cfg)
+        assert t.wait_idle()
+        line = t.runs[-1].lateness
+    assert s.status == "complete"
+    m = re.search(r"lateness max (?P<max>[\d.]+) us, p99 (?P<p99>\d+) us, (?P<late>\d+) of (?P<count>\d+) samples over Ts/2", line)
+    assert m, line
+    code, out, err = cli("archive", "show", s.run_id, "--archive", tmp_path / "a", "--json")
+    assert code == 0, err
+    end = json.loads(out)["metadata"]["driver_end"]
+    assert end["lateness_count"] == int(m["count"]) == n and end["late_samples"] == int(m["late"])
+    assert end["p99_lateness_s"] * 1e6 == pytest.approx(float(m["p99"]), abs=0.5)  # the log prints whole microseconds
+    assert 0 < end["p99_lateness_s"] <= end["max_lateness_s"] and end["deadline_misses"] <= end["late_samples"]
 
 
 def test_unpaced_runs_go_as_fast_as_the_host_reads(c_target_binary):
     cfg = load_config()
-    from twomass.drivers.rig.client import measure_stream
-
     with CTarget(cfg) as t:
         m = measure_stream(cfg, target=t.target, horizon_s=4.0)
     assert m["status"] == "complete" and m["n_samples"] == 25000 and not m["realtime"]
     assert m["deadline_misses"] == 0 and m["max_lateness_s"] == 0.0
     assert m["samples_per_s"] > 10 * 5000  # well beyond real time
+
+
+def test_the_bench_measures_the_c_target_or_says_why_not(tmp_path, c_target_binary, monkeypatch):
+    """``twomass bench`` (twomass.bench.ctarget): the C target's stream rate (``--quick``: not its paced run); on a
+    machine where it cannot be built, the reason and nothing else, never a failed bench."""
+    cfg = load_config()
+    nums = ctarget.c_target_numbers(cfg, quick=True, horizon_s=1.0)
+    assert nums.keys() == {"c_target_stream_samples_per_s"} and nums["c_target_stream_samples_per_s"] > 10 * 5000
+    with pytest.raises(ctarget.CTargetUnavailable, match=r"no C target sources at .* \(not a source checkout of twomass\)"):
+        ctarget.build(target_dir=tmp_path)
+    monkeypatch.setattr(ctarget, "c_compiler", lambda: None)
+    assert ctarget.c_target_numbers(cfg) == {"c_target_error": "no C compiler (cc, gcc or clang) on this machine: the C target cannot be built"}
 
 
 # --------------------------------------------------------------------------

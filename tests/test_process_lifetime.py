@@ -112,3 +112,19 @@ def test_the_benchmarks_emulator_ends_with_a_killed_benchmark(tmp_path):
     left = _kill_when(_twomass("bench", "--calibration", "--rig", "D"),
                       lambda kids: any("serve" in " ".join(k.cmdline()) for k in kids if k.is_running()), timeout_s=180)
     assert left == [], left
+
+
+def test_the_c_target_a_command_started_ends_with_it(tmp_path):
+    """The C target started for a benchmark (listening_process, child_env): SIGKILL its parent while it serves, and
+    the kernel's SIGTERM ends it (it applies the safe output and exits), also when it was started by a command
+    that never stops it."""
+    from .test_c_target_harness import build
+
+    target = build()
+    script = tmp_path / "parent.py"
+    script.write_text("import time\nfrom twomass.drivers.rig.emulator import listening_process\n"
+                      f"with listening_process([{str(target)!r}, '--port', '0'], name='the C target') as where:\n"
+                      "    print(where, flush=True)\n    time.sleep(600)\n")
+    left = _kill_when([sys.executable, str(script)],
+                      lambda kids: any(Path(k.exe()).name == target.name for k in kids if k.is_running()), timeout_s=60)
+    assert left == [], left

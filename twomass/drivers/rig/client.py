@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import selectors
 import socket
 import statistics
@@ -115,6 +116,7 @@ class _Link:
         self.dead = False
         self.failure: DriverError | None = None
         self.wait_s = 0.0
+        self.done_stats = False  # the target's HELLO offers DONE's statistics tail (the host always asks for it)
 
     @classmethod
     def open(cls, host: str, port: int, lp: LinkParams) -> tuple[_Link, P.Hello]:
@@ -130,12 +132,14 @@ class _Link:
         sock.settimeout(lp.reply_timeout_s)  # bounds every send
         link = cls(sock, where)
         try:
-            link.send(P.Hello(role=P.ROLE_HOST, name=f"twomass {__version__} host"))
+            link.send(P.Hello(role=P.ROLE_HOST, flags=P.HOST_FLAG_DONE_STATS, name=f"twomass {__version__} host"))
             hello = link.expect(P.Hello, lp.reply_timeout_s, "HELLO")
             if hello.version != P.VERSION:
                 raise DriverError(f"target {where} speaks protocol version {hello.version}, this host speaks version {P.VERSION}")
             if hello.role != P.ROLE_TARGET:
                 raise DriverError(f"{where} answered HELLO as a host, not a target")
+            if not (math.isfinite(hello.Ts_s) and hello.Ts_s > 0):
+                raise DriverError(f"target {where} sent HELLO with Ts_s = {hello.Ts_s:g} s, not a sample time")
         except BaseException:
             link.close()
             raise
@@ -204,7 +208,10 @@ class _Link:
     def _decode(self, frames: list[P.Frame]) -> None:
         for fr in frames:
             try:
-                self.inbox.append(P.decode_message(fr))
+                msg = P.decode_message(fr, with_stats=self.done_stats)
+                if isinstance(msg, P.Hello) and msg.role == P.ROLE_TARGET:  # from now on its DONEs have the tail if it offers it
+                    self.done_stats = bool(msg.flags & P.FLAG_DONE_STATS)
+                self.inbox.append(msg)
             except P.ProtocolError as exc:
                 if exc.code != P.ErrorCode.UNKNOWN_TYPE:  # unknown types from a newer target are skipped
                     raise DriverError(f"bad message from target {self.where}: {exc}") from None
@@ -290,6 +297,13 @@ class _Stream:
         return SampleBatch(k0=ms[0].k0, y_m=y, u_V=u, x1_m=np.full(y.size, np.nan))
 
 
+def _unknown_codes(done: P.Done) -> str:
+    """What of ``done``'s status and cause protocol v1 does not define ("unknown status 7"); empty if nothing."""
+    out = [f"unknown {what} {code}" for what, code, known in (("status", done.status, P.DoneStatus), ("cause", done.cause, P.Cause))
+           if code not in known.__members__.values()]
+    return " and ".join(out)
+
+
 def _interrupt_reason(exc: KeyboardInterrupt) -> str:
     """The ABORT reason for the target when the host is interrupted: Ctrl-C, or SIGTERM (:class:`Terminated`).
 
@@ -345,6 +359,9 @@ class RigDriver:
         link, hello = _Link.open(self.host, self.port, self.lp)
         self._link, self.target_hello = link, hello
         try:
+            Ts = self.cfg.rig.Ts_s
+            if abs(hello.Ts_s - Ts) > 1e-9 * Ts:  # the target's own check of a LOAD (docs/protocol.md, LOAD)
+                raise DriverError(f"target {self.target} runs at Ts = {hello.Ts_s:g} s, this host's [rig] Ts_s is {Ts:g} s")
             if len(payload) > hello.max_payload:
                 raise DriverError(f"plan {plan.key} needs a LOAD of {len(payload)} bytes; target {self.target} accepts at most {hello.max_payload}")
             link.send(msg, payload)
@@ -432,11 +449,26 @@ class RigDriver:
         return None
 
     def _finish(self, done: P.Done, st: _Stream) -> None:
+        """The run's end from the target's DONE: complete only if the host has every sample of the plan and the
+        target says complete; a DONE that the protocol does not define fails the run as the target's fault."""
+        unknown = _unknown_codes(done)
+        if unknown:
+            self._fail(f"target {self.target} sent DONE with {unknown}", st)
         if done.n_samples != st.k:
             self._fail(f"target {self.target} reports {done.n_samples} samples in DONE, the host received {st.k}", st)
-        status = done.run_status
-        reason = "" if status == RunStatus.COMPLETE else (done.reason or done.cause_name)
+        status, reason = self._verdict(done, st.k, st.plan.n_samples)
         self._end = RunEnd(status=status, reason=reason, n_samples=st.k, info=self._end_info(done, st))
+
+    def _verdict(self, done: P.Done, received: int, n_plan: int) -> tuple[RunStatus, str]:
+        """The status and reason of a run that ``done`` (of known status and cause) ended after ``received`` samples."""
+        if done.run_status != RunStatus.COMPLETE:
+            return done.run_status, done.reason or done.cause_name
+        said = f"target {self.target} reported the run complete"
+        if done.cause != P.Cause.COMPLETE:
+            return RunStatus.ABORTED, f"{said} with cause {done.cause_name}"
+        if received != n_plan:
+            return RunStatus.ABORTED, f"{said} after {received} of {n_plan} samples"
+        return RunStatus.COMPLETE, ""
 
     def _end_info(self, done: P.Done, st: _Stream) -> dict[str, Any]:
         elapsed = time.monotonic() - st.t_start
@@ -444,7 +476,9 @@ class RigDriver:
         return {
             "target": self.target, "target_info": self._target_info(), "cause": done.cause_name,
             "realtime": done.realtime, "deadline_misses": done.deadline_misses, "blocks": done.n_blocks,
-            "max_lateness_s": done.max_lateness_s, "target_elapsed_s": done.elapsed_s,
+            "max_lateness_s": done.max_lateness_s, "p99_lateness_s": done.p99_lateness_s,  # these three: None from a
+            "late_samples": done.late_samples, "lateness_count": done.lateness_count,     # target without DONE_STATS
+            "target_elapsed_s": done.elapsed_s,
             "output_V": done.output_V, "safe_output": done.safe_output,
             "host_elapsed_s": elapsed, "host_busy_fraction": max(0.0, 1.0 - wait / elapsed) if elapsed > 0 else 0.0,
             "host_max_gap_s": st.max_gap_s, "frames": st.frames, "heartbeats": st.heartbeats,
@@ -487,7 +521,10 @@ class RigDriver:
             link.send(P.Stop("stopped by the host"))
             done = link.wait_done(self.lp.reply_timeout_s)
             if done is not None and self._plan is not None:
-                self._end = RunEnd(status=done.run_status, reason=done.reason, n_samples=done.n_samples,
+                unknown = _unknown_codes(done)
+                status, reason = ((RunStatus.ABORTED, f"target {self.target} sent DONE with {unknown}") if unknown
+                                  else self._verdict(done, done.n_samples, self._plan.n_samples))
+                self._end = RunEnd(status=status, reason=reason, n_samples=done.n_samples,
                                    info={"cause": done.cause_name, "output_V": done.output_V, "safe_output": done.safe_output})
         except DriverError:
             pass

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import select
@@ -32,7 +33,7 @@ import time
 import zlib
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
@@ -53,6 +54,7 @@ __all__ = [
     "EmulatorHandle",
     "Fault",
     "RunRecord",
+    "listening_process",
     "parse_fault",
     "plan_from_load",
     "realtime_scheduling",
@@ -124,10 +126,21 @@ class RunRecord:
     deadline_misses: int = 0
     n_blocks: int = 0
     max_lateness_s: float = 0.0
+    lateness_s: list[float] = field(default_factory=list)  # of each block, paced runs only (docs/protocol.md 8)
     elapsed_s: float = 0.0
     output_V: float = float("nan")
     safe_output: bool = False
     done_sent: bool = False
+
+    @property
+    def p99_lateness_s(self) -> float:
+        """The 99th percentile of the block latenesses (nearest rank: the ceil(0.99 n)-th smallest; 0 unpaced)."""
+        v = sorted(self.lateness_s)
+        return v[math.ceil(0.99 * len(v)) - 1] if v else 0.0
+
+    def late_blocks(self, Ts_s: float) -> int:
+        """Blocks later than ``Ts/2`` (DONE's ``late_samples``: the emulator's lateness values are per block)."""
+        return sum(late > Ts_s / 2 for late in self.lateness_s)
 
 
 @dataclass
@@ -255,7 +268,7 @@ class Emulator:
 
     def hello(self, version: int = P.VERSION) -> P.Hello:
         """The HELLO this target answers with."""
-        flags = P.FLAG_SIMULATED | (P.FLAG_REALTIME if self.realtime else 0)
+        flags = P.FLAG_SIMULATED | P.FLAG_DONE_STATS | (P.FLAG_REALTIME if self.realtime else 0)
         return P.Hello(version=version, role=P.ROLE_TARGET, flags=flags, max_payload=self.max_payload,
                        Ts_s=self.cfg.rig.Ts_s, name="twomass-emulator", info=json.dumps(self.describe()))
 
@@ -407,6 +420,7 @@ class _Session:
         self.inbox: deque[P.Frame] = deque()
         self.frame: P.Frame | None = None  # the frame being handled
         self.open = True
+        self.host_flags = 0  # of the host's HELLO: HOST_FLAG_DONE_STATS asks for DONE's statistics tail
 
     # ---------------------------------------------------------------- plumbing
 
@@ -473,8 +487,9 @@ class _Session:
             self._read()
         if "listener" in ready and self.open:
             # A host that closes and at once reconnects (one connection per run) sends
-            # its FIN before the new SYN: read that end first, so it is not told BUSY.
-            if select.select([self.conn], [], [], 0)[0]:
+            # its FIN before the new SYN: read all that is pending, that end included,
+            # so that it is not told BUSY (one read of 1 MB may stop short of the FIN).
+            while self.open and select.select([self.conn], [], [], 0)[0]:
                 self._read()
             if self.open:
                 self.emu.refuse_waiting()
@@ -539,6 +554,8 @@ class _Session:
     def on_bad_message(self, exc: P.ProtocolError) -> None:
         """A well-framed but unusable message: unknown types are ignored, anything else ends a run."""
         if exc.code == P.ErrorCode.UNKNOWN_TYPE or self.run is None:
+            if exc.code == P.ErrorCode.BAD_PLAN and self.state in ("idle", "loaded"):
+                self.plan, self.state = None, "idle"  # a LOAD refused with BAD_PLAN (its N, nc or nd) leaves no plan loaded
             self.error(exc.code, str(exc))
             if self.state == "connected":
                 self.close()
@@ -570,6 +587,7 @@ class _Session:
             self.send(hello, raw=P.encode_frame(P.MsgType.HELLO, self.tx_seq, hello.encode(), version=bad))
             return
         self.send(self.emu.hello())
+        self.host_flags = msg.flags
         self.state = "idle"
 
     def on_load(self, msg: P.Load) -> None:
@@ -610,8 +628,16 @@ class _Session:
         # outside a run: drop the plan, make safe, confirm
         self.plan, self.state = None, "idle"
         self.emu.output_V = self.emu.safe_output_V
-        self.send(P.Done(int(P.DoneStatus.ABORTED), int(cause), True, self.emu.realtime, 0, 0, 0,
-                         self.emu.output_V, 0.0, 0.0, reason))
+        self.send(self.done(P.DoneStatus.ABORTED, cause, RunRecord("", 0, realtime=self.emu.realtime,
+                                                                    output_V=self.emu.output_V, safe_output=True), reason))
+
+    def done(self, status: P.DoneStatus, cause: P.Cause, rec: RunRecord, reason: str) -> P.Done:
+        """The DONE of the run ``rec``; with the statistics tail if the host asked (its values per block, section 8.1)."""
+        stats: tuple[float, int, int] | tuple[()] = ()
+        if self.host_flags & P.HOST_FLAG_DONE_STATS:
+            stats = (rec.p99_lateness_s, rec.late_blocks(self.emu.cfg.rig.Ts_s), len(rec.lateness_s))
+        return P.Done(int(status), int(cause), rec.safe_output, rec.realtime, rec.n_samples, rec.deadline_misses,
+                      rec.n_blocks, rec.output_V, rec.max_lateness_s, rec.elapsed_s, reason, *stats)
 
     def on_host_error(self, msg: P.Error) -> None:
         self.emu.log(f"host {self.peer} reports {msg.code_name}: {msg.text}")
@@ -693,6 +719,7 @@ class _Session:
         self.emu.live["k"] = k1
         if self.emu.realtime:
             late = time.monotonic() - release
+            rec.lateness_s.append(late)
             rec.max_lateness_s = max(rec.max_lateness_s, late)
             if late > self.emu.block_samples * p.Ts_s:
                 rec.deadline_misses += 1
@@ -745,8 +772,7 @@ class _Session:
         rec.output_V, rec.safe_output = emu.output_V, True
         code = P.DoneStatus.of(st)
         if not run.link_dead and self.open:
-            rec.done_sent = self.send(P.Done(int(code), int(cause), True, rec.realtime, rec.n_samples, rec.deadline_misses,
-                                             rec.n_blocks, rec.output_V, rec.max_lateness_s, rec.elapsed_s, reason))
+            rec.done_sent = self.send(self.done(code, cause, rec, reason))
         self.plan, self.state = None, ("idle" if self.open else "closed")
         emu.live = {"state": "idle", "k": rec.n_samples}
         misses = f", {rec.deadline_misses} deadline misses (max lateness {rec.max_lateness_s * 1e3:.2f} ms)" if rec.realtime else ""
@@ -822,28 +848,25 @@ def start_emulator(cfg: Config | None = None, host: str = "127.0.0.1", port: int
 
 
 @contextlib.contextmanager
-def serve_process(config_paths: Sequence[str | Path] = (), realtime: bool = False, log: str | Path | None = None,
-                  timeout_s: float = 60.0) -> Iterator[str]:
-    """``twomass [--config F ..] rig serve --port 0 [--realtime]`` as a process of its own; yields its ``HOST:PORT``.
+def listening_process(cmd: Sequence[str], log: str | Path | None = None, timeout_s: float = 60.0,
+                      name: str = "the target") -> Iterator[str]:
+    """``cmd``, a target whose first line is ``listening on HOST:PORT`` (``twomass rig serve --port 0``, the C
+    target's ``twomass-target --port 0``), as a process of its own; yields its ``HOST:PORT``, SIGTERMs it at the end.
 
     Its log goes to ``log`` (default: a temporary file), never into an undrained pipe.
 
     Raises
     ------
     DriverError
-        If the emulator does not report its address within ``timeout_s``.
+        If the target does not report its address within ``timeout_s``: "``name`` did not start: " its last line.
     """
-    cmd = [sys.executable, "-m", "twomass"]
-    for p in config_paths:
-        cmd += ["--config", str(p)]
-    cmd += ["rig", "serve", "--port", "0"] + (["--realtime"] if realtime else [])
     with contextlib.ExitStack() as stack:
         if log is None:
-            log = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="twomass-emulator-"))) / "emulator.log"
+            log = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="twomass-target-"))) / "target.log"
         log = Path(log)
         with open(log, "w", encoding="utf-8") as fh:
             # ends with this process, also when it is SIGKILLed (the child sets PR_SET_PDEATHSIG: child_env)
-            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, text=True, env=child_env())
+            proc = subprocess.Popen(list(cmd), stdout=fh, stderr=subprocess.STDOUT, text=True, env=child_env())
         try:
             t_end = time.monotonic() + timeout_s
             hit = None
@@ -853,7 +876,18 @@ def serve_process(config_paths: Sequence[str | Path] = (), realtime: bool = Fals
                     time.sleep(0.05)
             if hit is None:
                 lines = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
-                raise DriverError(f"the target emulator did not start: {lines[-1] if lines else 'no output'}")
+                raise DriverError(f"{name} did not start: {lines[-1] if lines else 'no output'}")
             yield hit.group(1)
         finally:
             stop_process(proc)
+
+
+def serve_process(config_paths: Sequence[str | Path] = (), realtime: bool = False, log: str | Path | None = None,
+                  timeout_s: float = 60.0, args: Sequence[str] = ()) -> contextlib.AbstractContextManager[str]:
+    """``twomass [--config F ..] rig serve --port 0 [--realtime] [ARGS]`` as a process of its own
+    (:func:`listening_process`): a context manager that yields its ``HOST:PORT``."""
+    cmd = [sys.executable, "-m", "twomass"]
+    for p in config_paths:
+        cmd += ["--config", str(p)]
+    cmd += ["rig", "serve", "--port", "0", *(["--realtime"] if realtime else []), *args]
+    return listening_process(cmd, log, timeout_s, "the target emulator")
