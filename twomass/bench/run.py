@@ -42,6 +42,7 @@ from .ctarget import c_target_numbers
 from .kernel import best_time, c_reference_ns_per_step, kernel_ns_per_step
 from .link import rig_numbers
 from .live import measure_overhead
+from .scale import reps_numbers
 
 __all__ = ["run_bench"]
 
@@ -99,6 +100,16 @@ def _cli_s(args: Sequence[str], repeat: int = 1, cache_dir: Path | None = None) 
     return best
 
 
+def _designs_only(cache: Path, fresh: Path) -> Path:
+    """A cache root at ``fresh`` holding the designs of ``cache`` and no figure: a first report of a configuration
+    whose designs are stored (after a ``twomass design`` or a campaign), figures drawn anew."""
+    import shutil
+
+    if (cache / "designs").is_dir() and not (fresh / "designs").exists():
+        shutil.copytree(cache / "designs", fresh / "designs")
+    return fresh
+
+
 @contextlib.contextmanager
 def _own_store(root: Path):
     """The bench's figure store under ``root`` for the duration (this process and the processes it starts)."""
@@ -115,58 +126,74 @@ def _own_store(root: Path):
             os.environ[STORE_ENV] = old
 
 
-def _campaign_cold(cfg: Config, root: Path) -> dict:
-    """``twomass campaign`` as a new process (imports, designs, 36 runs on 2 workers, evaluation, report)
-    with this configuration: its wall time and the stored bytes per sample of its runs."""
+def _campaign_cold(cfg: Config, root: Path, cache: Path) -> dict:
+    """``twomass campaign`` as a new process (imports, 36 runs on 2 workers, evaluation, report) with this
+    configuration and the cache root ``cache``: its wall time and the stored bytes per sample of its runs.
+
+    First with ``cache`` empty (nothing stored: the designs are made, ``campaign_first_s``), then again into a
+    new archive with the designs that run stored and an empty figure store (``campaign_cold_s``: a user's
+    campaign after ``twomass design``, or of a configuration run before)."""
     cfg_file = root.with_suffix(".toml")
     cfg_file.write_text(cfg.to_toml())
-    t0 = time.perf_counter()
     from ..cachestore import CACHE_ENV as STORE_ENV
 
-    env = child_env({**os.environ, STORE_ENV: str(root.with_name(root.name + "-cache"))})  # cold: an empty figure store
-    r = subprocess.run([sys.executable, "-m", "twomass", "--config", str(cfg_file), "campaign", "--archive", str(root), "--json"],
-                       capture_output=True, check=False, env=env)
-    wall = time.perf_counter() - t0
-    if r.returncode != 0:
-        return {"campaign_cold_error": r.stderr.decode(errors="replace").strip().splitlines()[-1:]}
-    return {"campaign_cold_s": wall, "bytes_per_sample": _bytes_per_sample(open_archive(root))}
+    out: dict = {}
+    for key, archive, cache_root in (("campaign_first_s", root.with_name(root.name + "-first"), cache),
+                                     ("campaign_cold_s", root, _designs_only(cache, cache.with_name(cache.name + "-designs")))):
+        env = child_env({**os.environ, STORE_ENV: str(cache_root)})
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "twomass", "--config", str(cfg_file), "campaign", "--archive", str(archive),
+                            "--json"], capture_output=True, check=False, env=env)
+        wall = time.perf_counter() - t0
+        if r.returncode != 0:
+            return {"campaign_cold_error": r.stderr.decode(errors="replace").strip().splitlines()[-1:]}
+        out[key] = wall
+    return {**out, "bytes_per_sample": _bytes_per_sample(open_archive(root))}
+
+
+RUN_REPEATS = 5
+"""``run_end_to_end_s`` is the median of this many runs (after one that loads the kernel and predicts the loop)."""
 
 
 def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] | None = None) -> dict:
     """Run the benchmarks; returns the numbers (see the module docstring)."""
     say = progress or (lambda _msg: None)
     out: dict = {}
-    ctrl = build_controller(cfg, "fo")
-    plan = tracking_plan(cfg, ctrl, 1.0, 1, 1)
-    say("kernel")
-    out["kernel_ns_per_step"] = kernel_ns_per_step(cfg, plan)
-    c_ns, c_diff = c_reference_ns_per_step(cfg, plan)
-    out["c_reference_ns_per_step"] = c_ns
-    out["kernel_vs_c"] = out["kernel_ns_per_step"] / c_ns if c_ns else None
-    out["c_reference_max_abs_diff_y_m"] = c_diff
-    out["steps_per_run"] = plan.n_samples
     with tempfile.TemporaryDirectory(prefix="twomass-bench-") as td, _own_store(Path(td)):
         root = Path(td)
+        ctrl = build_controller(cfg, "fo")
+        plan = tracking_plan(cfg, ctrl, 1.0, 1, 1)
+        say("kernel")
+        out["kernel_ns_per_step"] = kernel_ns_per_step(cfg, plan)
+        c_ns, c_diff = c_reference_ns_per_step(cfg, plan)
+        out["c_reference_ns_per_step"] = c_ns
+        out["kernel_vs_c"] = out["kernel_ns_per_step"] / c_ns if c_ns else None
+        out["c_reference_max_abs_diff_y_m"] = c_diff
+        out["steps_per_run"] = plan.n_samples
         say("one run")
         a = open_archive(root / "one", create=True)
         hinf = build_controller(cfg, "hinf")  # designing is a stage of its own: a campaign designs once
-        t0 = time.perf_counter()
-        p = tracking_plan(cfg, hinf, 1.0, 1, 1)
-        s = execute(p, SimDriver(cfg), a, cfg)
-        out["run_end_to_end_s"] = out["run_s"] = time.perf_counter() - t0
+        driver = SimDriver(cfg)
+        times = []
+        for rep in range(1, RUN_REPEATS + 2):
+            t0 = time.perf_counter()
+            s = execute(tracking_plan(cfg, hinf, 1.0, rep, rep), driver, a, cfg)
+            times.append(time.perf_counter() - t0)
+        out["run_end_to_end_s"] = out["run_s"] = float(np.median(times[1:]))
+        out["run_first_s"] = times[0]
         # archiving alone: the same samples once more through the writer
         df = a.samples(s.run_id)
         cols = {c: df[c].to_numpy() for c in df.columns}
         t0 = time.perf_counter()
-        with a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 1.0, "repetition": 2}) as w:
+        with a.begin_run({"protocol": "tracking", "controller": "hinf", "delay_factor": 1.0, "repetition": 99}) as w:
             w.append(cols)
         out["archive_write_s"] = time.perf_counter() - t0
         out["archive_write_samples"] = len(df)
         out["samples_read_s"] = best_time(lambda: a.samples(s.run_id), 5)
         out["run_bytes_per_sample"] = _bytes_per_sample(a, [s.run_id])
         if not quick:
-            say("campaign (a cold `twomass campaign` process)")
-            out.update(_campaign_cold(cfg, root / "campaign"))
+            say("campaign (a cold `twomass campaign` process, without and with stored designs)")
+            out.update(_campaign_cold(cfg, root / "campaign", root / "campaign-cache"))
             from ..campaign import run_campaign
             from ..engine import RunContext
             from ..report.build import build_report
@@ -193,17 +220,19 @@ def run_bench(cfg: Config, quick: bool = False, progress: Callable[[str], None] 
             out["report_1000_cli_s"] = min((t for t in (_cli_s([*report, "--out", str(root / f"many-report-{i}")])
                                                        for i in range(3)) if t is not None), default=None)
             out["report_1000_cold_s"] = _cli_s([*report, "--out", str(root / "many-report-cold")],
-                                               cache_dir=root / "cache-empty")
+                                               cache_dir=_designs_only(root / "cache", root / "cache-empty"))
+            say("many repetitions (run --reps 10, 100, 300 as processes)")
+            out.update(reps_numbers(root / "reps"))
         else:
             out["campaign_s"] = None
-    say("live view")
-    out["live_overhead"] = measure_overhead(cfg)["live_overhead"]  # best of 3, one subscribed client
-    say("rig link")
-    out.update(rig_numbers(cfg, realtime=False))
-    if not quick:
-        say("rig realtime (20 s)")
-        out.update(rig_numbers(cfg, realtime=True))
-    say("C target" if quick else "C target (and a paced 20 s run)")
-    out.update(c_target_numbers(cfg, quick=quick))
+        say("live view")
+        out["live_overhead"] = measure_overhead(cfg)["live_overhead"]  # best of 3, one subscribed client
+        say("rig link")
+        out.update(rig_numbers(cfg, realtime=False))
+        if not quick:
+            say("rig realtime (20 s)")
+            out.update(rig_numbers(cfg, realtime=True))
+        say("C target" if quick else "C target (and a paced 20 s run)")
+        out.update(c_target_numbers(cfg, quick=quick))
     out["peak_rss_MB"] = _peak_rss_mb()
     return out
