@@ -38,7 +38,7 @@ LAYERS = (
     ("outputs",),
     ("engine",),                                  # connects plans, drivers and the archive
     ("report",),
-    ("campaign", "identify", "live", "sweep"),    # workflows over the engine
+    ("campaign", "catalog", "identify", "live", "sweep"),  # workflows over the engine, the analyst's catalog
     ("prediction",),
     ("bench",),
     ("cli",),

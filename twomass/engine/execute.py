@@ -124,6 +124,7 @@ def run_meta(plan: ExperimentPlan, cfg: Config, driver_name: str, driver_info: d
         "eval_stop_s": plan.eval_stop_s,
         "plan_key": plan.key,
         "config_digest": cfg.digest(),
+        "config_sources": list(cfg.sources),
         "design_spec": plan.design_spec,
         "parameters": cfg.to_dict(),
         "plan": d,

@@ -58,10 +58,13 @@ __all__ = [
     "DRIVER_CHOICES",
     "MEASURED_DRIVERS",
     "Report",
+    "Table2",
     "build_report",
     "check_driver_choice",
     "open_compare_archive",
+    "other_configurations",
     "select_runs",
+    "table2",
 ]
 
 MEASURED_DRIVERS = ("rig", "import")
@@ -164,6 +167,27 @@ def select_runs(metrics: pd.DataFrame, cfg: Config, drivers: tuple[str, ...] | N
     if not any_config:
         m = m[(m["config_digest"] == cfg.digest()) | (m["driver"] == "import")]
     return m.reset_index(drop=True)
+
+
+def other_configurations(archive: Archive, metrics: pd.DataFrame, cfg: Config | None = None) -> list[dict[str, Any]]:
+    """The configurations the archive's runs of Table 2 were made with, other than ``cfg``'s (all of them without
+    ``cfg``), most runs first: ``config_digest``, ``runs`` (how many), ``config_sources`` (the ``--config`` files of
+    one of them, as its metadata records them; empty for runs made before they were recorded) and ``run_id`` (that run).
+    Imported runs (no configuration) are left out."""
+    if metrics.empty:
+        return []
+    m = metrics[metrics["protocol"].isin(EXPERIMENTS) & (metrics["driver"] != "import")]
+    if cfg is not None:
+        m = m[m["config_digest"] != cfg.digest()]
+    out = []
+    for digest, group in sorted(m.groupby("config_digest"), key=lambda g: (-len(g[1]), g[0])):
+        run_id = str(group["run_id"].iloc[0])
+        try:
+            sources = [str(x) for x in archive.metadata(run_id).get("config_sources", [])]
+        except ArchiveError:
+            sources = []
+        out.append({"config_digest": str(digest), "runs": int(len(group)), "config_sources": sources, "run_id": run_id})
+    return out
 
 
 def open_compare_archive(archive: Layout, compare: Archive | str | Path, out_dir: str | Path | None = None) -> Archive:
@@ -461,23 +485,75 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
         release_file(fd, out / LOCK)
 
 
-def _write_report(cfg: Config, archive: Archive, out: Path, compare_paper: bool, driver: str, any_config: bool, figures: bool,
-                  cmp_arch: Archive | None, workers: int | None) -> Report:
-    """:func:`build_report` holding the report directory's lock."""
+@dataclass
+class Table2:
+    """The paper's Table 2 of an archive, and what it was made from (:func:`table2`).
+
+    Attributes
+    ----------
+    cells : list of Cell
+        Every cell (experiment x controller x metric x delay), marked, with the paper's value.
+    source : str
+        The driver source its runs were taken from (``sim``, ``measured``, ...).
+    drivers : tuple of str or None
+        Those drivers (None: any).
+    metrics : pandas.DataFrame
+        The metrics of every evaluated complete run of the archive.
+    selected : pandas.DataFrame
+        The rows of ``metrics`` the cells are the means of.
+    evaluation : Evaluation
+        What was evaluated for it.
+    compare : Table2 or None
+        The compare archive's table (its cells are attached to ``cells`` as ``compare``).
+    """
+
+    cells: list[Cell]
+    source: str
+    drivers: tuple[str, ...] | None
+    metrics: pd.DataFrame
+    selected: pd.DataFrame
+    evaluation: Evaluation
+    compare: Table2 | None = None
+
+
+def table2(cfg: Config, archive: Archive, driver: str = "auto", any_config: bool = False,
+           compare_archive: Archive | None = None) -> Table2:
+    """Table 2 of ``archive``: its complete runs evaluated (what is missing or stale first), those of ``cfg``'s
+    configuration (unless ``any_config``) and ``driver``'s source selected, each cell their mean; with
+    ``compare_archive``, its cells (driver source ``auto``) attached to each cell.  What ``twomass report``
+    prints and writes, and what :meth:`twomass.catalog.Catalog.table` returns."""
+    check_driver_choice(driver)
     ev, all_metrics = _evaluated_metrics(archive)
     source, drivers = _drivers_for(driver, all_metrics)
     sel = select_runs(all_metrics, cfg, drivers, any_config)
     cells = comparison_table(sel, cfg.protocol.delay_factors)
+    cmp = None
+    if compare_archive is not None:
+        cmp = table2(cfg, compare_archive, "auto", any_config)
+        attach_compare(cells, cmp.cells)
+    return Table2(cells=cells, source=source, drivers=drivers, metrics=all_metrics, selected=sel, evaluation=ev, compare=cmp)
+
+
+def _write_report(cfg: Config, archive: Archive, out: Path, compare_paper: bool, driver: str, any_config: bool, figures: bool,
+                  cmp_arch: Archive | None, workers: int | None) -> Report:
+    """:func:`build_report` holding the report directory's lock."""
+    t2 = table2(cfg, archive, driver, any_config, cmp_arch)
+    ev, all_metrics, source, drivers, sel, cells = t2.evaluation, t2.metrics, t2.source, t2.drivers, t2.selected, t2.cells
     missing = missing_cells(cells)
     arch_opt = "" if str(archive.root) == "twomass-archive" else f" --archive {archive.root}"
     cfg_opt = "".join(f" --config {p}" for p in cfg.sources)
     commands = [c.replace("twomass run", f"twomass{cfg_opt} run", 1) + arch_opt for c in fill_commands(missing, cfg.protocol.repetitions)]
     notes = []
     if not all_metrics.empty and sel.empty:
-        other = all_metrics[all_metrics["protocol"].isin(EXPERIMENTS)]
-        if not other.empty:
-            notes.append(f"{len(other)} evaluated runs exist but none with this configuration ({cfg.digest()}) and "
-                         f"driver source '{source}'; use --any-config or the --config they were made with")
+        others = other_configurations(archive, all_metrics, cfg)
+        if others:
+            listed = "; ".join(f"{o['config_digest']} ({', '.join(o['config_sources']) or 'its --config files unknown'}, "
+                               f"{o['runs']} run{'s' if o['runs'] != 1 else ''})" for o in others)
+            notes.append(f"this archive's runs of Table 2 were made with other configurations than this one ({cfg.digest()}): "
+                         f"{listed}; select one with the --config file(s) it was made with, or all with --any-config")
+        elif not all_metrics[all_metrics["protocol"].isin(EXPERIMENTS)].empty:
+            notes.append(f"the archive's evaluated runs of this configuration ({cfg.digest()}) are not of driver source "
+                         f"'{source}'; choose another with --driver")
     problems = [p for p in ev.skipped if not p["problem"].startswith("status ")]
     label = None
     cmp_ev = None
@@ -486,13 +562,10 @@ def _write_report(cfg: Config, archive: Archive, out: Path, compare_paper: bool,
     cmp_problems: list[dict[str, str]] = []
     cmp_sel = pd.DataFrame()
     cmp_fig = None
-    if cmp_arch is not None:
+    if cmp_arch is not None and t2.compare is not None:
         label = str(cmp_arch.root)
-        cmp_ev, cmp_metrics = _evaluated_metrics(cmp_arch)
-        cmp_source, cmp_drivers = _drivers_for("auto", cmp_metrics)
-        cmp_sel = select_runs(cmp_metrics, cfg, cmp_drivers, any_config)
-        cmp_cells = comparison_table(cmp_sel, cfg.protocol.delay_factors)
-        attach_compare(cells, cmp_cells)
+        c2 = t2.compare
+        cmp_ev, cmp_metrics, cmp_source, cmp_drivers, cmp_sel, cmp_cells = c2.evaluation, c2.metrics, c2.source, c2.drivers, c2.selected, c2.cells
         cmp_missing = missing_cells(cmp_cells)
         cmp_problems = [p for p in cmp_ev.skipped if not p["problem"].startswith("status ")]
         cmp_fig = (cmp_arch, cmp_metrics, cmp_drivers)
