@@ -237,6 +237,10 @@ def test_export_and_import_round_trip(tmp_path, short_cfg, short_ctrls, cli):
     imp = a.row(row["run_id"])
     assert imp["driver"] == "import" and imp["status"] == "complete" and imp["samples"] == plan.n_samples
     assert np.array_equal(a.samples(row["run_id"])["y_m"].to_numpy(), back["y_m"].to_numpy())
+    import scipy.io
+
+    mat = scipy.io.loadmat(tmp_path / "x.mat")  # as MATLAB sees it: every column an N x 1 vector (iddata, timeseries)
+    assert mat["y_m"].shape == (plan.n_samples, 1) and np.array_equal(mat["y_m"][:, 0], back["y_m"].to_numpy())
     mrow = import_measurement(a, tmp_path / "x.mat", "tracking", "fo", 1.0)
     assert a.row(mrow["run_id"])["samples"] == plan.n_samples
     assert a.verify().ok

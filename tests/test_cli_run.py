@@ -38,6 +38,19 @@ def test_run_json_shape(cli, small, tmp_path):
     assert sorted(a.runs()["run_id"]) == sorted(r["run_id"] for r in runs)
 
 
+def test_run_json_names_the_archived_id_of_an_aborted_run(cli, small, tmp_path):
+    """An aborted run is archived with an id: --json gives it (it said "run_id": null)."""
+    tight = tmp_path / "tight.toml"
+    tight.write_text("[rig]\ny_max_m = 0.0101\n")  # the move to r1 = 10 mm overshoots by 0.4 mm: the watchdog ends it
+    code, out, err = cli("--config", small, "--config", tight, "run", "tracking", "--controller", "fo", "--delay", "1",
+                         "--reps", "1", "--archive", tmp_path / "a", "--json")
+    assert code == 1, err
+    (run,) = json.loads(out)["runs"]
+    assert run["status"] == "aborted" and "stroke watchdog" in run["error"]
+    row = open_archive(tmp_path / "a").row(run["run_id"])
+    assert row["status"] == "aborted" and row["plan_key"] == run["plan_key"]
+
+
 def test_run_seed_option(cli, small, tmp_path):
     code, out, _ = cli("--config", small, "run", "disturbance", "--controller", "hinf", "--delay", "1", "--seed", "40",
                        "--archive", tmp_path / "a", "--json")

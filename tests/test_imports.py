@@ -104,13 +104,29 @@ def test_every_part_has_a_layer():
     assert {_part(m) for m in MODULES} == set(RANK)
 
 
+FACADE = {"twomass": {"twomass.catalog", "twomass.config"}}
+"""The package's own ``twomass.open`` (the analyst's entry point, :mod:`twomass.catalog`) imports from the top of the
+house, inside the function and for its annotations only: ``import twomass`` itself imports nothing."""
+
+
 def test_a_part_imports_only_lower_layers_even_lazily():
     bad = []
     for name, path in MODULES.items():
         for target in _imports(name, path, top_level_only=False):
+            if target in FACADE.get(name, ()):
+                continue
             if _part(target) != _part(name) and RANK[_part(target)] >= RANK[_part(name)]:
                 bad.append(f"{name} imports {target}")
     assert not bad, "\n".join(bad)
+
+
+def test_import_twomass_imports_nothing_of_it():
+    import subprocess
+    import sys
+
+    code = "import sys, twomass; print(sorted(m for m in sys.modules if m.startswith('twomass')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "['twomass']"
 
 
 def test_no_import_cycle_even_lazily():

@@ -238,11 +238,12 @@ def test_live_wait_without_a_viewer_ends_and_says_so():
 
 @pytest.mark.parametrize("args", [
     ["run", "tracking", "--live-wait", "5"],
+    ["run", "tracking", "--live-wait"],  # bare: the default wait, still without --live
     ["campaign", "--live-wait", "5"],
     ["identify", "all", "--live-wait", "5"],
     ["run", "tracking", "--live", "0.0.0.0:1", "--live-wait", "-1"],
     ["identify", "ku", "--live", "1", "--live-wait", "nan"],
-], ids=["run-without-live", "campaign-without-live", "identify-without-live", "negative", "nan"])
+], ids=["run-without-live", "bare-without-live", "campaign-without-live", "identify-without-live", "negative", "nan"])
 def test_bad_live_waits_exit_2_with_one_line_before_anything_runs(cli, tmp_path, args):
     code, out, err = cli(*args, "--archive", tmp_path / "a")
     assert code == 2 and out == ""

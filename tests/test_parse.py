@@ -67,3 +67,14 @@ def test_every_number_and_path_option_of_every_command_is_strict():
     assert {"_StrictNumber", "_NonEmptyPath"} <= strict
     assert sum(type(p.type).__name__ == "_StrictNumber" for _c, p in params) >= 15
     assert math.isfinite(parse_float("1e308", "--x"))
+
+
+def test_an_option_with_an_optional_value_takes_its_default_when_bare():
+    from twomass.cli.common import LIVE_WAIT_DEFAULT_S, optional_values
+
+    d = f"{LIVE_WAIT_DEFAULT_S:g}"
+    assert optional_values(["run", "tracking", "--live", "1", "--live-wait"]) == ["run", "tracking", "--live", "1", "--live-wait", d]
+    assert optional_values(["run", "--live-wait", "--live", "1"]) == ["run", "--live-wait", d, "--live", "1"]
+    assert optional_values(["run", "--live-wait", "5"]) == ["run", "--live-wait", "5"]
+    assert optional_values(["run", "--live-wait", "-1"]) == ["run", "--live-wait", "-1"]  # a value (refused later), not bare
+    assert optional_values(["run", "--", "--live-wait"]) == ["run", "--", "--live-wait"]

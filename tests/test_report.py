@@ -132,6 +132,20 @@ def test_paper_values_are_attached():
     assert c.paper == 4.942
 
 
+def test_the_terminal_table_says_what_the_value_in_parentheses_is():
+    """``report --compare-paper`` printed ``1.684 (1.624)`` with no word on what the second number is."""
+    from rich.console import Console
+
+    from twomass.report.render import PAPER_LEGEND, to_rich
+
+    cells = comparison_table(_synthetic_metrics(), (0.9, 1.0, 1.1))
+    for compare_paper in (True, False):
+        con = Console(record=True, width=200)
+        con.print(to_rich(cells, compare_paper=compare_paper))
+        text = con.export_text()
+        assert (PAPER_LEGEND in text) == compare_paper and ("(0.221)" in text) == compare_paper
+
+
 def test_latex_table_structure():
     tex = to_latex(comparison_table(_synthetic_metrics(), (0.9, 1.0, 1.1)), compare_paper=True)
     body = tex[tex.index("\\midrule"):tex.index("\\bottomrule")]

@@ -411,6 +411,9 @@ def test_cluster_sweep_equals_embedded_and_nominal_equals_twomass_run(tmp_path, 
     assert remote["boundary"] == local["boundary"]
     assert set(remote) >= {"sweep", "points", "complete", "boundary", "linear_boundary", "files"}
     assert all(Path(f).is_file() for f in remote["files"])
+    page = next(Path(f) for f in remote["files"] if f.endswith("report.html")).read_text()  # one file, its figures inside
+    n_png = sum(f.endswith(".png") for f in remote["files"])
+    assert n_png and page.count("src='data:image/png;base64,") == n_png and ".png'" not in page
     # a nominal point (draws = 1, no uncertainty) is `twomass run` with the same delay and seed
     nom = tmp_path / "nominal.toml"
     nom.write_text(spec_text(name="nominal", controllers='["fo", "hinf"]', protocols='["tracking", "disturbance"]',

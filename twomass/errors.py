@@ -62,10 +62,12 @@ class DriverError(TwomassError):
 class RunAborted(DriverError):
     """A run ended early; the partial run is archived with this reason."""
 
-    def __init__(self, reason: str, status: RunStatus = RunStatus.ABORTED) -> None:
+    def __init__(self, reason: str, status: RunStatus = RunStatus.ABORTED, run_id: str | None = None) -> None:
         super().__init__(reason)
         self.reason = reason
         self.status = status
+        self.run_id = run_id
+        """The archived run's id (None: nothing was archived)."""
 
 
 class Terminated(KeyboardInterrupt):

@@ -132,8 +132,8 @@ def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None)
         columns :data:`EXPORT_METADATA_KEYS` as flat keys (strings as they are,
         other values as JSON) and the whole :func:`export_metadata` document as
         JSON under ``twomass``.
-        ``mat``: one variable per column, ``run_id``, ``run_json`` (the index
-        row) and ``metadata_json``.
+        ``mat``: one ``N x 1`` column vector per column (as MATLAB's ``iddata`` and
+        ``timeseries`` take them), ``run_id``, ``run_json`` (the index row) and ``metadata_json``.
     out : Path, optional
         The file (default ``<run_id>.<fmt>`` in the working directory).
 
@@ -171,7 +171,8 @@ def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None)
         else:
             import scipy.io
 
-            mat = {**{c: df[c].to_numpy() for c in df.columns}, "run_id": run_id,
+            # columns as N x 1 (savemat writes a 1-D array as 1 x N): what iddata, timeseries and plot take
+            mat = {**{c: df[c].to_numpy().reshape(-1, 1) for c in df.columns}, "run_id": run_id,
                    "run_json": json.dumps(doc["run"], allow_nan=False), "metadata_json": json.dumps(doc["metadata"], allow_nan=False)}
             atomic_write(out, lambda p: scipy.io.savemat(p, mat, appendmat=False), tmp=tmp)
     except OSError as exc:

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from .common import ARCHIVE_OPT, Command, console, emit_json, fmt, say, stdout_is_terminal
+from .common import ARCHIVE_OPT, Command, complete_controller, complete_run_id, console, emit_json, fmt, say, stdout_is_terminal
 
 if TYPE_CHECKING:
     from ..archive import Archive
@@ -71,7 +71,8 @@ def list_lines(rows: list[dict[str, Any]], terminal: bool, width: int) -> list[s
 @app.command("list", cls=Command)
 def list_runs(
     protocol: str | None = typer.Option(None, "--protocol", metavar="NAME", help="Only runs of this protocol (tracking, disturbance, identify-...)."),
-    controller: str | None = typer.Option(None, "--controller", metavar="NAME", help="Only runs of this controller (fo or hinf)."),
+    controller: str | None = typer.Option(None, "--controller", metavar="NAME", help="Only runs of this controller (fo or hinf).",
+                                          autocompletion=complete_controller),
     delay: float | None = typer.Option(None, "--delay", metavar="FACTOR", help="Only runs at this delay factor tau/tau_n."),
     status: str | None = typer.Option(None, "--status", metavar="STATUS", help="Only runs that ended so: complete, aborted or failed."),
     driver: str | None = typer.Option(None, "--driver", metavar="NAME", help="Only runs of this driver: sim, rig or import."),
@@ -100,7 +101,7 @@ def list_runs(
 
 
 @app.command("show", cls=Command)
-def show(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (see twomass archive list)."),
+def show(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (see twomass archive list).", autocompletion=complete_run_id),
          archive: Path | None = ARCHIVE_OPT, as_json: bool = JSON_OPT) -> None:
     """Show one run: its index row and the metadata recorded in its MCAP file."""
     from ..archive import check_run_id
@@ -175,7 +176,7 @@ def repair(archive: Path | None = ARCHIVE_OPT, dry_run: bool = typer.Option(Fals
 
 
 @app.command("export", cls=Command)
-def export(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (see twomass archive list)."),
+def export(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (see twomass archive list).", autocompletion=complete_run_id),
            fmt_: str = typer.Option(..., "--format", metavar="FORMAT", help="csv, parquet or mat."),
            out: Path | None = typer.Option(None, "--out", metavar="FILE", help="Output file (default <run_id>.<format>)."),
            archive: Path | None = ARCHIVE_OPT, as_json: bool = JSON_OPT) -> None:
@@ -198,7 +199,8 @@ def export(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (se
 @app.command("import", cls=Command)
 def import_(file: Path = typer.Argument(..., metavar="FILE", help="CSV or .mat with named columns t, r, y, u [, u_ff, d, x1] in s, m, V."),
             protocol: str = typer.Option(..., "--protocol", metavar="NAME", help="The experiment measured: tracking or disturbance."),
-            controller: str = typer.Option(..., "--controller", metavar="NAME", help="The controller that ran it: fo or hinf."),
+            controller: str = typer.Option(..., "--controller", metavar="NAME", help="The controller that ran it: fo or hinf.",
+                                           autocompletion=complete_controller),
             delay: float = typer.Option(..., "--delay", metavar="FACTOR", help="Delay factor tau/tau_n of the measurement."),
             repetition: int | None = typer.Option(None, "--rep", metavar="N", help="Repetition number (default: the next free one)."),
             eval_start: float | None = typer.Option(None, "--eval-start", metavar="SECONDS", help="Evaluation window start [s] (default: the protocol's)."),

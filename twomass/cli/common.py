@@ -46,9 +46,38 @@ TARGET_OPT = typer.Option(None, "--target", metavar="HOST:PORT", help="The real-
 LIVE_OPT = typer.Option(None, "--live", metavar="[HOST:]PORT",
                         help="Stream every run to Foxglove while it executes: a Foxglove WebSocket server on HOST:PORT "
                              "(host default 127.0.0.1, e.g. --live 8765); the runs go one after the other.")
-LIVE_WAIT_OPT = typer.Option(None, "--live-wait", metavar="SECONDS",
+LIVE_WAIT_DEFAULT_S = 300.0
+"""``--live-wait`` without SECONDS: five minutes, time to open Foxglove and connect (:func:`optional_values`)."""
+LIVE_WAIT_OPT = typer.Option(None, "--live-wait", metavar="[SECONDS]",
                              help="With --live: hold each run's start until a viewer subscribes to /samples, at most SECONDS "
-                                  "(then the run starts anyway, saying so), so the viewer sees the run from its first sample.")
+                                  f"(default {LIVE_WAIT_DEFAULT_S:g}; then the run starts anyway, saying so), so the viewer sees "
+                                  "the run from its first sample.")
+OPTIONAL_VALUES = {"--live-wait": LIVE_WAIT_DEFAULT_S}
+"""Options whose value may be left out, and the value they then take."""
+
+
+def optional_values(args: list[str]) -> list[str]:
+    """``args`` with the value filled in after an option of :data:`OPTIONAL_VALUES` given bare (``--live-wait`` at the
+    end, or before another option): the command-line parser has no optional values."""
+    out: list[str] = []
+    for i, a in enumerate(args):
+        out.append(a)
+        if a == "--":
+            out.extend(args[i + 1:])
+            break
+        if a in OPTIONAL_VALUES:
+            nxt = args[i + 1] if i + 1 < len(args) else None
+            if nxt is None or (nxt.startswith("-") and not _is_number(nxt)):
+                out.append(f"{OPTIONAL_VALUES[a]:g}")
+    return out
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 REALTIME_OPT = typer.Option(False, "--realtime", help="Driver sim: pace the runs at Ts (a 21 s run takes 21 s), to watch "
                                                        "them with --live; the rig always runs in real time.")
 ALLOW_UNSTABLE_OPT = typer.Option(False, "--allow-unstable",
@@ -94,6 +123,32 @@ class Command(TyperCommand):
             if records:
                 with formatter.section(title):
                     formatter.write_dl(records)
+
+
+def complete_protocol(incomplete: str) -> list[str]:
+    """Shell completion of a protocol name."""
+    from ..names import PROTOCOLS
+
+    return [p for p in PROTOCOLS if p.startswith(incomplete)]
+
+
+def complete_controller(incomplete: str) -> list[str]:
+    """Shell completion of a controller name (``all`` too: where a command takes it, it says so)."""
+    from ..names import CONTROLLERS
+
+    return [c for c in (*CONTROLLERS, "all") if c.startswith(incomplete)]
+
+
+def complete_run_id(ctx: typer.Context, incomplete: str) -> list[str]:
+    """Shell completion of a run id: those of the archive named so far on the line (``--archive``, else the default)."""
+    from ..archive import open_archive
+    from ..errors import TwomassError
+
+    try:
+        ids = open_archive(ctx.params.get("archive")).run_index.run_ids()
+    except (TwomassError, OSError):
+        return []
+    return sorted(i for i in ids if i.startswith(incomplete))
 
 
 class RootGroup(TyperGroup):

@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from .common import Command, config, console, emit_json, fmt, say
+from .common import Command, complete_controller, config, console, emit_json, fmt, say
 
 ROWS = [
     ("order", "order", "{:d}"),
@@ -26,7 +26,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("design", cls=Command)
     def design(
-        controller: str = typer.Option("all", "--controller", metavar="NAME", help="fo, hinf or all."),
+        controller: str = typer.Option("all", "--controller", metavar="NAME", help="fo, hinf or all.", autocompletion=complete_controller),
         out: Path = typer.Option(Path("twomass-design"), "--out", metavar="DIR", help="Directory for the controller files (JSON and .mat)."),
         plots: Path | None = typer.Option(None, "--plots", metavar="DIR", help="Write the design figures (PNG and PDF) here."),
         as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),

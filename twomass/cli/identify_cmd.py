@@ -16,6 +16,8 @@ from .common import (
     REALTIME_OPT,
     TARGET_OPT,
     Command,
+    complete_controller,
+    complete_run_id,
     config,
     console,
     emit_json,
@@ -40,7 +42,8 @@ JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON.")
 PLOTS_OPT = typer.Option(None, "--plots", metavar="DIR", help="Write the figure (PNG and PDF) into this directory.")
 GRID_OPT = typer.Option(None, "--grid", metavar="START:STOP:STEP", help="ku reference grid in mm (default [identify] ku_grid_mm).")
 WORKERS_OPT = typer.Option(1, "--workers", metavar="N", help="Parallel processes for the ku runs (driver sim).")
-CONTROLLER_OPT = typer.Option("fo", "--controller", metavar="NAME", help="Controller with integral action: fo or hinf.")
+CONTROLLER_OPT = typer.Option("fo", "--controller", metavar="NAME", help="Controller with integral action: fo or hinf.",
+                              autocompletion=complete_controller)
 
 
 def _spec(driver: str, target: str | None, realtime: bool) -> DriverSpec:
@@ -282,7 +285,7 @@ def all_(
 
 @app.command("validate", cls=Command)
 def validate(
-    run_id: str = typer.Argument(..., metavar="RUN_ID", help="An archived run."),
+    run_id: str = typer.Argument(..., metavar="RUN_ID", help="An archived run.", autocompletion=complete_run_id),
     archive: Path | None = ARCHIVE_OPT,
     plots: Path | None = PLOTS_OPT,
     as_json: bool = JSON_OPT,

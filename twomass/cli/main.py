@@ -211,6 +211,7 @@ def _main(args: list[str]) -> int:
 
 def _command(args: list[str]) -> int:
     """Run the command of ``args``; errors become their one line and exit code."""
+    args = common.optional_values(args)
     try:
         name = None if os.environ.get("_TWOMASS_COMPLETE") else command_name(args)  # shell completion needs them all
         app = build_app(None if name is None else [name])

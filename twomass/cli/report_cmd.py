@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from .common import ARCHIVE_HELP, Command, config, console, emit_json, say
+from .common import ARCHIVE_HELP, Command, complete_run_id, config, console, emit_json, say
 
 if TYPE_CHECKING:
     from ..report.build import Report
@@ -43,7 +43,8 @@ def register(app: typer.Typer) -> None:
 
     @app.command("evaluate", cls=Command)
     def evaluate(
-        run_ids: Annotated[list[str] | None, typer.Argument(metavar="RUN_ID...", help="Runs to evaluate (default with --all: every complete run).")] = None,
+        run_ids: Annotated[list[str] | None, typer.Argument(metavar="RUN_ID...", help="Runs to evaluate (default with --all: every complete run).",
+                                                                autocompletion=complete_run_id)] = None,
         all_: Annotated[bool, typer.Option("--all", help="Evaluate every complete run that is missing or stale.")] = False,
         force: Annotated[bool, typer.Option("--force", help="Recompute even up-to-date metrics.")] = False,
         archive: Annotated[Path | None, typer.Option("--archive", metavar="DIR", help=ARCHIVE_HELP)] = None,

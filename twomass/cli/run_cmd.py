@@ -17,6 +17,8 @@ from .common import (
     REALTIME_OPT,
     TARGET_OPT,
     Command,
+    complete_controller,
+    complete_protocol,
     config,
     emit_json,
     err_console,
@@ -103,8 +105,9 @@ def register(app: typer.Typer) -> None:
 
     @app.command("run", cls=Command)
     def run(
-        protocol: str = typer.Argument(..., metavar="PROTOCOL", help="tracking or disturbance."),
-        controller: list[str] = typer.Option(["all"], "--controller", metavar="NAME", help="fo, hinf or all (repeatable or comma-separated)."),
+        protocol: str = typer.Argument(..., metavar="PROTOCOL", help="tracking or disturbance.", autocompletion=complete_protocol),
+        controller: list[str] = typer.Option(["all"], "--controller", metavar="NAME", help="fo, hinf or all (repeatable or comma-separated).",
+                                             autocompletion=complete_controller),
         delay: list[str] | None = typer.Option(None, "--delay", metavar="FACTOR",
                                                help="Delay factors tau/tau_n (repeatable or comma-separated); default from the config."),
         reps: int | None = typer.Option(None, "--reps", metavar="N", help="Repetitions per delay; default from the config (3)."),
@@ -122,6 +125,11 @@ def register(app: typer.Typer) -> None:
         as_json: bool = typer.Option(False, "--json", help="Print the runs as JSON."),
     ) -> None:
         """Run one protocol's plans, archive every run, print one line per run (stdout; progress on stderr)."""
+        from ..names import check_controller, check_protocol
+
+        check_protocol(protocol)  # the names first, before anything heavy is imported: a typo is refused at once
+        for name in split_list(controller, "--controller"):
+            check_controller(name, also=("all",))
         from ..campaign import prepare_protocol
         from ..drivers import DriverSpec
         from ..engine import RunContext

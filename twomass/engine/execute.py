@@ -67,9 +67,16 @@ class RunFailure:
     plan_key: str
     status: RunStatus
     error: str
+    run_id: str | None = None
+    """The run archived for it, if one was (an aborted run is; a lost plan is not)."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {"run_id": None, "plan_key": self.plan_key, "status": str(self.status), "error": self.error}
+        return {"run_id": self.run_id, "plan_key": self.plan_key, "status": str(self.status), "error": self.error}
+
+    @classmethod
+    def of(cls, plan_key: str, exc: BaseException) -> RunFailure:
+        """The failure a run's exception (a :class:`~twomass.errors.RunAborted` names its status and archived run) stands for."""
+        return cls(plan_key, RunStatus(getattr(exc, "status", RunStatus.FAILED)), str(exc), getattr(exc, "run_id", None))
 
 
 RunResult = RunSummary | RunFailure
@@ -213,7 +220,7 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
         _safe_stop(driver)
         st = exc.status if isinstance(exc, RunAborted) else RunStatus.ABORTED
         row = finish(st, str(exc))
-        raise RunAborted(f"run {row['run_id']} {st}: {exc}", status=st) from None
+        raise RunAborted(f"run {row['run_id']} {st}: {exc}", status=st, run_id=row["run_id"]) from None
     except BaseException as exc:
         _safe_stop(driver)
         if terminated():  # SIGTERM's Terminated was swallowed (a C callback) and became this error
@@ -227,7 +234,7 @@ def execute(plan: ExperimentPlan, driver: Driver, archive: Archive, cfg: Config,
     u = np.concatenate(us) if us else np.zeros(0)
     summary = summary_of(plan, row["run_id"], np.arange(n) * Ts, plan.r_m[:n], y, u, status, reason)
     if status != RunStatus.COMPLETE:
-        raise RunAborted(f"run {row['run_id']} {status}: {reason}", status=status)
+        raise RunAborted(f"run {row['run_id']} {status}: {reason}", status=status, run_id=row["run_id"])
     return summary
 
 

@@ -52,7 +52,7 @@ def _work(task: PlanTask) -> RunResult | None:
         try:
             return execute(task.plan, driver, archive, task.cfg, task.controller_doc)
         except TwomassError as exc:
-            return RunFailure(task.plan.key, RunStatus(getattr(exc, "status", RunStatus.FAILED)), str(exc))
+            return RunFailure.of(task.plan.key, exc)
 
     try:
         return claimed(task.plan, archive, task.cfg, task.claims, task.wait, run)
@@ -192,7 +192,7 @@ def run_plans(plans: Sequence[ExperimentPlan], cfg: Config, ctx: RunContext, *, 
                     try:
                         return execute(plan, driver, archive, cfg, docs.get(plan.controller_name), observers=ctx.observers)
                     except RunAborted as exc:
-                        return RunFailure(plan.key, RunStatus(exc.status), str(exc))
+                        return RunFailure.of(plan.key, exc)
 
                 arrived(i, claimed(plan, archive, cfg, claims, wait, run), left)
             todo = left

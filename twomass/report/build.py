@@ -20,7 +20,6 @@ figures draw its runs as a third series, 'P.' (dash-dotted).
 
 from __future__ import annotations
 
-import base64
 import html
 import json
 import os
@@ -232,10 +231,6 @@ def _evaluated_metrics(archive: Archive) -> tuple[Evaluation, pd.DataFrame]:
     (``Evaluation.rows``: the evaluated and the up-to-date runs, in the stored table's order)."""
     ev = evaluate_archive(archive)
     return ev, ev.rows
-
-
-def _png_data_uri(path: Path) -> str:
-    return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
 
 
 FIGURE_COLUMNS = ["t_s", "r_m", "y_m", "u_V"]
@@ -732,7 +727,7 @@ def _index_html(rep: Report, cfg: Config, cells: Sequence[Cell], compare_paper: 
                      f"<code>{esc(str(rep.compare_archive))}</code>.</p>")
     for p in figs:
         if p.suffix == ".png":
-            parts.append(f"<figure><img alt='{esc(p.stem)}' src='{_png_data_uri(p)}'><figcaption>{esc(cap.get(p.stem, p.stem))} "
+            parts.append(f"<figure><img alt='{esc(p.stem)}' src='{render.png_data_uri(p)}'><figcaption>{esc(cap.get(p.stem, p.stem))} "
                          f"(<a href='{esc(p.with_suffix('.pdf').name)}'>PDF</a>)</figcaption></figure>")
     if shown:
         parts.append("<p>Runs shown in the time-response figures: " + ", ".join(f"<code>{esc(r)}</code>" for r in shown) + "</p>")

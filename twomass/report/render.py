@@ -10,11 +10,13 @@ it the output is exactly as before.
 
 from __future__ import annotations
 
+import base64
 import csv
 import html
 import io
 import json
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 
 from ..evaluate.metrics import METRICS
 from ..evaluate.table import CONTROLLER_ORDER, EXPERIMENTS, METRIC_LABELS, Cell
@@ -94,14 +96,24 @@ def _tex_escape(text: str) -> str:
     return "".join(rep.get(ch, ch) for ch in text)
 
 
+def png_data_uri(path: Path) -> str:
+    """A PNG file as a ``data:`` URI: an HTML page that embeds its figures is one file, readable anywhere."""
+    return "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode()
+
+
+PAPER_LEGEND = "(in parentheses: the paper's measured value, Table 2)"
+"""What a value in parentheses is, on every table that shows the paper's values beside this archive's."""
+
+
 def to_rich(cells: Sequence[Cell], compare_paper: bool = False, compare: str | None = None):
     """A rich Table with the marked cells on green and orange (and, with ``compare``, the compare archive's values)."""
     from rich.table import Table
     from rich.text import Text
 
     delays, _ = _grid(cells)
+    captions = ([compare_caption(compare)] if compare is not None else []) + ([PAPER_LEGEND] if compare_paper else [])
     t = Table(title="Quantitative evaluation (mean over repetitions)", title_justify="left",
-              caption=compare_caption(compare) if compare is not None else None, caption_justify="left")
+              caption="\n".join(captions) or None, caption_justify="left")
     for h in ("exp.", "contr.", "metric", "unit"):
         t.add_column(h)
     for f in delays:

@@ -22,6 +22,7 @@ import pandas as pd
 
 from ..files import atomic_write, atomic_write_bytes
 from ..names import LABELS
+from ..report.render import png_data_uri
 from .spec import SweepSpec
 
 __all__ = ["STABLE_SHARE", "boundaries", "build_report", "summary_table"]
@@ -211,7 +212,7 @@ def build_report(spec: SweepSpec, points: pd.DataFrame, linear: Mapping[str, Any
             "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}</style></head><body>"
             f"<h1>Sweep {html.escape(spec.name)}</h1><p>{spec.n_points} runs.</p><h2>Stability criterion</h2>"
             f"<p>{html.escape(criterion_text)}</p><h2>Stability boundary</h2>{_html_table(bdf)}<h2>Figures</h2>"
-            + "".join(f"<p><img src='{html.escape(p.name)}' style='max-width:100%'></p>" for p in figs)
+            + "".join(f"<p><img alt='{html.escape(p.stem)}' src='{png_data_uri(p)}' style='max-width:100%'></p>" for p in figs)
             + f"<h2>Per grid point</h2>{_html_table(summary)}</body></html>")
     path = out / "report.html"
     atomic_write_bytes(path, page.encode())
