@@ -528,3 +528,20 @@ def test_keep_samples_archives_the_worst_runs_as_ordinary_runs(tmp_path, short_c
     r = run_twomass("archive", "list", "--archive", tmp_path / "a", "--json", env={"PYTHONPATH": str(ROOT)}, timeout=120)
     assert r.returncode == 0
     assert all(k["run_id"] in r.stdout for k in kept)
+
+
+@pytest.mark.slow
+def test_a_sweep_shows_its_progress_and_dashboard_on_a_terminal_and_nothing_on_a_pipe(tmp_path, short_cfg):
+    """Issue 23: 4100 runs and nothing on stderr.  On a terminal: a bar (done of total, the rate, the time left) and
+    the Dask dashboard's link (bokeh installed); on a pipe: neither."""
+    from .test_cli_conventions import on_terminal, twomass
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(spec_text(name="shown", draws=8, delays="[1.0, 1.3, 1.6, 1.9]"))
+    code, _out, err = on_terminal("--config", short_cfg[1], "sweep", spec, "--workers", "2", "--archive", tmp_path / "a",
+                                 "--batch-points", "8", stdout_tty=False)
+    assert code == 0, err
+    assert "sweep: Dask dashboard at http://127.0.0.1:" in err and "/status" in err
+    assert "sweep shown" in err and "/32" in err and "runs/s" in err and "left" in err  # the bar, while it ran
+    piped = twomass("--config", short_cfg[1], "sweep", spec, "--workers", "2", "--archive", tmp_path / "b")
+    assert piped.returncode == 0 and piped.stderr == "", piped.stderr

@@ -270,8 +270,9 @@ def say(line: str = "", *, err: bool = False) -> None:
     stream.flush()
 
 
-def progress(enabled: bool = True) -> Progress:
-    """A transient rich progress bar on stderr; off when disabled or when stderr is not a terminal.
+def progress(enabled: bool = True, unit: str = "") -> Progress:
+    """A transient rich progress bar on stderr -- done of total, the rate, the time taken and the time left; off when
+    disabled or when stderr is not a terminal (``unit``: what the rate counts, e.g. ``"runs"``).
 
     Transient: it leaves nothing behind, so an error stays one line (off a
     terminal rich would still print an empty line when it stops).  stdout is not
@@ -291,13 +292,24 @@ def progress(enabled: bool = True) -> Progress:
         BarColumn,
         MofNCompleteColumn,
         Progress,
+        ProgressColumn,
         TextColumn,
         TimeElapsedColumn,
+        TimeRemainingColumn,
     )
+    from rich.text import Text
+
+    class Rate(ProgressColumn):
+        """``12.3 runs/s`` once rich has measured a speed."""
+
+        def render(self, task: Any) -> Text:
+            speed = task.finished_speed or task.speed
+            return Text("" if speed is None else f"{speed:.3g} {unit + '/s' if unit else '/s'}")
 
     con = err_console()
-    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=con, disable=not (enabled and con.is_terminal), transient=True, redirect_stdout=False)
+    return Progress(TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(), Rate(),
+                    TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(), console=con,
+                    disable=not (enabled and con.is_terminal), transient=True, redirect_stdout=False)
 
 
 def result_line(bar: Progress, line: str) -> None:

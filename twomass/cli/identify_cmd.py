@@ -104,7 +104,7 @@ def ku(
     grid_mm = parse_grid(grid) if grid is not None else None
     pts = grid_points(cfg, grid_mm)
     spec = _spec(driver, target, realtime)
-    with _live(live, live_wait) as observers, _progress(not as_json) as bar:
+    with _live(live, live_wait) as observers, _progress(not as_json, unit="runs") as bar:
         ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable, controller)
         task = bar.add_task("identify ku runs", total=2 * len(pts))
         res = identify_ku(cfg, ctx, grid_mm=grid_mm, out=out, plots=plots, controller=controller,
@@ -260,7 +260,7 @@ def all_(
     grid_mm = parse_grid(grid) if grid is not None else None
     n_ku = 2 * len(grid_points(cfg, grid_mm))
     spec = _spec(driver, target, realtime)
-    with _live(live, live_wait) as observers, _progress(not as_json) as bar:
+    with _live(live, live_wait) as observers, _progress(not as_json, unit="runs") as bar:
         ctx = _context(spec, archive, observers, out, plots, workers, allow_unstable, controller)
         task = bar.add_task("identify all: ku", total=n_ku + 3)
         res = identify_all(cfg, ctx, out=out, plots=plots, controller=controller, grid_mm=grid_mm,

@@ -66,7 +66,7 @@ def _execute(cfg: Config, plans: Sequence[ExperimentPlan], docs: dict[str, bytes
     """Run the plans with a progress bar (stderr) and one result line per finished run (stdout)."""
     from ..campaign import execute_plans
 
-    with progress(not as_json) as bar:
+    with progress(not as_json, unit="runs") as bar:
         task = bar.add_task(title, total=len(plans))
 
         def done(r: RunResult) -> None:  # as each run ends (in parallel: in the order they end)

@@ -7,7 +7,7 @@ from typing import Any
 
 import typer
 
-from .common import ARCHIVE_OPT, Command, config, emit_json, fmt, progress, say
+from .common import ARCHIVE_OPT, Command, config, emit_json, err_console, fmt, progress, say
 
 
 def _print(res: dict[str, Any]) -> None:
@@ -80,14 +80,19 @@ def register(app: typer.Typer) -> None:
 
         sp = load_spec(spec)
         cfg = config()
-        with progress(not as_json) as bar:
+        interactive = not as_json and err_console().is_terminal  # on a pipe: no bar, no dashboard (bokeh takes a second)
+        with progress(not as_json, unit="runs") as bar:
             task = bar.add_task(f"sweep {sp.name}", total=sp.n_points)
 
             def on_progress(done: int, total: int) -> None:
                 bar.update(task, completed=done, total=total)
 
+            def on_dashboard(url: str) -> None:
+                bar.console.print(f"sweep: Dask dashboard at {url}", markup=False, highlight=False)
+
             result = run_sweep(sp, cfg, archive=archive, scheduler=scheduler, workers=workers, keep_samples=keep_samples,
-                               batch_points=batch_points, on_progress=on_progress)
+                               batch_points=batch_points, on_progress=on_progress, dashboard=interactive,
+                               on_dashboard=on_dashboard if not as_json else None)
         res = result.to_dict()
         if as_json:
             emit_json({k: res[k] for k in ("sweep", "points", "complete", "boundary", "linear_boundary", "files")}

@@ -219,9 +219,24 @@ class Cluster:
     address: str
     embedded: bool
     cluster: Any = None
+    dashboard: bool = False
+    """An embedded cluster started with its dashboard."""
 
     def n_workers(self) -> int:
         return len(self.client.scheduler_info(n_workers=-1)["workers"])
+
+    @property
+    def dashboard_link(self) -> str | None:
+        """The URL of the cluster's Dask dashboard (None: it serves none; the client's link names the default port even then)."""
+        if self.embedded and not self.dashboard:
+            return None
+        try:
+            if "dashboard" not in self.client.scheduler_info(n_workers=0).get("services", {}):
+                return None
+            link = self.client.dashboard_link
+        except (AttributeError, KeyError, OSError, TypeError):
+            return None
+        return str(link) if link else None
 
     def worker_pids(self) -> list[int]:
         return [int(v) for v in self.client.run(os.getpid).values()]
@@ -234,8 +249,11 @@ class Cluster:
                 self.cluster.close(timeout=10)
 
 
-def connect(scheduler: str | None = None, workers: int | None = None) -> Cluster:
+def connect(scheduler: str | None = None, workers: int | None = None, dashboard: bool = False) -> Cluster:
     """Start an embedded ``LocalCluster`` of ``workers`` processes (default: one per core), or connect to ``scheduler``.
+
+    ``dashboard``: the embedded cluster serves Dask's dashboard on a free port (:attr:`Cluster.dashboard_link`;
+    bokeh draws it); a scheduler's own dashboard is whatever it serves.
 
     Raises
     ------
@@ -267,10 +285,10 @@ def connect(scheduler: str | None = None, workers: int | None = None) -> Cluster
                               f"`dask worker {addr}`") from None
     else:
         n = workers or usable_cores()
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0" if dashboard else None,
                                silence_logs=logging.ERROR, death_timeout=30)
         client = Client(cluster, set_as_default=False)
-        cl = Cluster(client=client, address=cluster.scheduler_address, embedded=True, cluster=cluster)
+        cl = Cluster(client=client, address=cluster.scheduler_address, embedded=True, cluster=cluster, dashboard=dashboard)
     _check_workers(cl)
     return cl
 
@@ -325,13 +343,16 @@ def points_per_task(n_points: int, n_workers: int, lanes: int) -> int:
 
 def run_points(spec: SweepSpec, cfg: Config, store: SweepStore, cluster_factory: Callable[[], Cluster],
                controllers: Mapping[str, Controller], batch_points: int | None = None, lanes: int = DEFAULT_LANES,
-               on_progress: Callable[[int, int], None] | None = None) -> SweepRun:
+               on_progress: Callable[[int, int], None] | None = None,
+               on_cluster: Callable[[Cluster], None] | None = None) -> SweepRun:
     """Run the points of ``spec`` that ``store`` lacks on the cluster that ``cluster_factory`` connects to.
 
     Parameters
     ----------
     on_progress : callable, optional
         ``on_progress(done, total)`` after each stored task (counts of points).
+    on_cluster : callable, optional
+        Told the cluster once it is up (to show its dashboard's link).
     """
     points = sweep_points(spec)
     done = store.done_keys()
@@ -350,6 +371,8 @@ def run_points(spec: SweepSpec, cfg: Config, store: SweepStore, cluster_factory:
     with ExitStack() as stack:
         cl = cluster_factory()
         stack.callback(cl.close)
+        if on_cluster:
+            on_cluster(cl)
         nw = max(1, cl.n_workers())
         lanes = max(1, min(lanes, spec.draws))
         per = batch_points or points_per_task(len(todo), nw, lanes)

@@ -134,8 +134,12 @@ def run_sweep(spec: SweepSpec, cfg: Config, archive: str | Path | None = None, s
               workers: int | None = None, keep_samples: int = 0, batch_points: int | None = None,
               controllers: Mapping[str, Controller] | None = None,
               on_progress: Callable[[int, int], None] | None = None,
-              cluster_factory: Callable[[], Cluster] | None = None) -> SweepResult:
+              cluster_factory: Callable[[], Cluster] | None = None, dashboard: bool = False,
+              on_dashboard: Callable[[str], None] | None = None) -> SweepResult:
     """Run (or resume) a sweep into ``<archive>/sweeps/<name>/`` and write its report.
+
+    ``dashboard``: the embedded cluster serves Dask's dashboard; ``on_dashboard(url)`` is told the link of the
+    cluster's dashboard (also a scheduler's), once it is up.
 
     Raises
     ------
@@ -157,7 +161,7 @@ def run_sweep(spec: SweepSpec, cfg: Config, archive: str | Path | None = None, s
         if workers is not None:
             raise InputError("--workers sizes the embedded cluster; with --scheduler the cluster's own workers run the sweep")
     validate_spec(spec, cfg)
-    factory = cluster_factory or (lambda: connect(scheduler, workers))
+    factory = cluster_factory or (lambda: connect(scheduler, workers, dashboard=dashboard))
     # reach the cluster before anything is written (an unreachable scheduler fails in seconds, leaves no sweeps/NAME/)
     probe = factory() if scheduler is not None else None
     try:
@@ -175,7 +179,11 @@ def run_sweep(spec: SweepSpec, cfg: Config, archive: str | Path | None = None, s
         finally:
             if probe is not None:
                 probe.close()
-        run = run_points(spec, cfg, store, factory, ctrls, batch_points=batch_points, on_progress=on_progress)
+        def cluster_up(cl: Cluster) -> None:
+            if on_dashboard is not None and cl.dashboard_link:
+                on_dashboard(cl.dashboard_link)
+
+        run = run_points(spec, cfg, store, factory, ctrls, batch_points=batch_points, on_progress=on_progress, on_cluster=cluster_up)
         table = store.compact()
         pts = table.to_pandas()
         lin = linear_predictions(cfg, spec, ctrls)
