@@ -201,7 +201,8 @@ def test_the_compare_archive_follows_the_configuration_and_any_config(archives, 
     rep = build_report(other, open_archive(a), tmp_path / "rep", figures=False, compare_archive=b)
     assert all(c.n == 0 and c.compare.n == 0 and c.compare.rel_diff is None for c in rep.cells)
     assert any("compare archive has evaluated runs but none with this configuration" in n for n in rep.notes)
-    assert any(n.startswith("4 evaluated runs exist but none with this configuration") for n in rep.notes)
+    listed = [n for n in rep.notes if n.startswith("this archive's runs of Table 2 were made with other configurations")]
+    assert len(listed) == 1 and f"{small_cfg.digest()} (" in listed[0] and "4 runs" in listed[0] and "--any-config" in listed[0]
     rep = build_report(other, open_archive(a), tmp_path / "rep2", figures=False, compare_archive=b, any_config=True)
     assert all(c.n == 1 and c.compare.n == 1 and c.compare.rel_diff is not None for c in rep.cells)
 
