@@ -312,6 +312,26 @@ def test_store_refuses_another_spec_and_keeps_each_key_once(tmp_path, short_cfg)
         parse_spec(_toml(spec_text(draws=0)))
 
 
+def test_a_kept_run_already_in_the_archive_is_not_run_again(tmp_path, short_cfg, fo):
+    """A resumed sweep (here: keep_worst once more, as after a kill in its keep phase) kept its worst points'
+    runs a second time: two complete runs of one plan on one twin (issue 21, found by test_kill_property)."""
+    from twomass.archive import open_archive
+    from twomass.sweep.run import keep_worst
+
+    cfg = short_cfg[0]
+    spec = parse_spec(_toml(spec_text(delays="[1.0]", draws=2)))
+    points = pd.DataFrame([{"index": p.index, "protocol": p.protocol, "controller": p.controller, "delay_factor": p.delay_factor,
+                            "draw": p.draw, "seed": p.seed, "e_rms_mm": 1.0 + p.draw, "verdict": "stable"} for p in sweep_points(spec)])
+    arch = open_archive(tmp_path / "a", create=True)
+    first = keep_worst(spec, cfg, {"fo": fo}, points, arch, 1)
+    again = keep_worst(spec, cfg, {"fo": fo}, points, arch, 1)
+    assert [k["key"] for k in first] == ["tracking/fo/1/1"] and first[0]["status"] == "complete"
+    assert again == first  # the same run, its e_RMS read back from the archive
+    runs = open_archive(tmp_path / "a").runs()
+    assert runs["run_id"].tolist() == [first[0]["run_id"]] and runs["status"].tolist() == ["complete"]
+    assert not list((tmp_path / "a" / ".claims").iterdir())  # the claim let go
+
+
 # ----------------------------------------------------------------------------- real clusters
 
 def _free_port() -> int:

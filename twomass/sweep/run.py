@@ -98,11 +98,17 @@ def keep_worst(spec: SweepSpec, cfg: Config, ctrls: Mapping[str, Controller], po
     """Archive the ``n`` worst runs (largest e_RMS) per protocol and controller as ordinary runs (MCAP + parquet).
 
     Each is re-run through the ordinary engine on its drawn twin (repetition ``draw + 1``, the point's
-    seed); its e_RMS is reported beside the sweep's.
+    seed); its e_RMS is reported beside the sweep's.  A point whose run the archive holds complete already
+    (the same plan on the same twin: a resumed sweep, or another sweep that kept it) is not run again: its
+    run is reported.  Each plan is claimed while it runs, as a campaign claims its plans
+    (:func:`twomass.engine.resume.claimed`), so that sweeps at the same time do not archive it twice.
     """
+    from ..archive.claims import PlanClaims
     from ..drivers.sim import SimDriver
-    from ..engine import execute
+    from ..engine import RunFailure, RunResult, RunSummary, execute
+    from ..engine.resume import claimed
     from ..evaluate.metrics import run_metrics
+    from ..experiments.plan import ExperimentPlan
     from .points import draw_truth
 
     kept: list[dict[str, Any]] = []
@@ -114,17 +120,25 @@ def keep_worst(spec: SweepSpec, cfg: Config, ctrls: Mapping[str, Controller], po
             p = Point(int(row.index), str(proto), str(ctrl), float(row.delay_factor), int(row.draw), int(row.seed))
             tcfg = truth_config(cfg, draw_truth(spec, cfg, p.draw), p.draw)
             plan = plan_for_point(tcfg, ctrls[p.controller], p)
-            try:
-                s = execute(plan, SimDriver(tcfg), archive, tcfg)
-                run_id, e_rms, status = s.run_id, s.e_rms_mm, str(s.status)
-            except RunAborted as exc:
+
+            def run(plan: ExperimentPlan = plan, tcfg: Config = tcfg) -> RunResult:
+                try:
+                    return execute(plan, SimDriver(tcfg), archive, tcfg)
+                except RunAborted as exc:
+                    return RunFailure(plan.key, RunStatus(exc.status), str(exc))
+
+            claims = PlanClaims(archive.root, tcfg.digest(), SimDriver.name)
+            res = claimed(plan, archive, tcfg, claims, True, run)  # waits while another process holds the claim
+            if isinstance(res, RunSummary):  # run now, or complete in the archive already
+                run_id, e_rms, status = res.run_id, res.e_rms_mm, str(res.status)
+            else:  # the run did not complete (the watchdog ended it): archived as it ended
                 df = archive.runs(protocol=p.protocol, controller=p.controller)
                 df = df[df["plan_key"] == plan.key].sort_values("started_utc")
                 run_id = str(df["run_id"].iloc[-1])
                 smp = archive.samples(run_id, columns=["t_s", "r_m", "y_m", "u_V"])
                 e_rms = run_metrics(smp["t_s"].to_numpy(), smp["r_m"].to_numpy(), smp["y_m"].to_numpy(), smp["u_V"].to_numpy(),
                                     plan.eval_start_s, plan.eval_stop_s).e_rms_mm
-                status = str(exc.status)
+                status = str(res.status if isinstance(res, RunFailure) else RunStatus.FAILED)
             kept.append({"key": p.key, "run_id": run_id, "status": status, "verdict": str(row.verdict),
                          "e_rms_mm_sweep": float(row.e_rms_mm), "e_rms_mm_run": float(e_rms)})
     return kept
