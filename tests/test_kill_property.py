@@ -20,7 +20,8 @@ its end: it exits 0, the resuming ones do only what is missing, and every plan h
 
 The instants come from ``random.Random(f"{seed}:{command}")`` with ``seed`` from ``TWOMASS_KILL_SEED``
 (default 21), as fractions of the measured duration: a failure names the seed, the attempt, the fraction
-and the instant, so ``TWOMASS_KILL_SEED=<seed>`` draws the same fractions again.
+and the instant, so ``TWOMASS_KILL_SEED=<seed>`` draws the same fractions again; ``TWOMASS_KILL_ROUNDS=n``
+kills n times as often (a longer soak by hand).
 """
 
 from __future__ import annotations
@@ -60,6 +61,8 @@ from .killing import (
 pytestmark = pytest.mark.slow  # about five minutes of real processes on 2 cores: CI runs it
 
 SEED = int(os.environ.get("TWOMASS_KILL_SEED", "21"))
+ROUNDS = int(os.environ.get("TWOMASS_KILL_ROUNDS", "1"))
+"""Each command's kills times this (CI runs one round)."""
 
 KILLS_PER_GENERATION = 2
 """A resuming command is killed twice (the second time while it resumes), then gets new work: a new generation."""
@@ -178,9 +181,10 @@ def test_a_kill_at_any_instant_leaves_an_archive_that_gc_and_verify_make_clean(c
 
     gen, kills, in_gen, attempts, history = 0, 0, 0, 0, []
     fresh = True  # no invocation of this generation ran yet: it has all its work before it
-    while kills < cmd.kills:
+    want = cmd.kills * ROUNDS
+    while kills < want:
         attempts += 1
-        assert attempts <= 3 * cmd.kills, f"seed {SEED}, {cmd.name}: {attempts} attempts for {kills} kills: {history}"
+        assert attempts <= 3 * want, f"seed {SEED}, {cmd.name}: {attempts} attempts for {kills} kills: {history}"
         fraction = rng.random()
         group = rng.random() < 1 / 3
         instant = fraction * duration
@@ -208,7 +212,7 @@ def test_a_kill_at_any_instant_leaves_an_archive_that_gc_and_verify_make_clean(c
                 kills += 1
                 history.append(f"{attempts}: killed at {instant:.2f} s ({'group' if group else 'parent'})")
                 in_gen, fresh = in_gen + 1, not cmd.resumes
-                if cmd.resumes and in_gen == KILLS_PER_GENERATION and kills < cmd.kills:
+                if cmd.resumes and in_gen == KILLS_PER_GENERATION and kills < want:
                     gen, in_gen, fresh = gen + 1, 0, True
             left = survivors_after(s.sid)
             assert not left, f"{where}: processes alive 10 s after the kill: {describe(left)}"
