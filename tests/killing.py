@@ -200,4 +200,13 @@ def gc_then_verify(root: Path) -> list[str]:
         rep = json.loads(ver.stdout)
         if rep["problems"] or rep["leftovers"]:
             bad.append(f"verify --deep after gc: problems {rep['problems']}, leftovers {rep['leftovers']}")
+    left = temporaries(root)
+    if left:
+        bad.append(f"temporary files of killed writes that gc left (and verify did not list): {left}")
     return bad
+
+
+def temporaries(root: Path) -> list[str]:
+    """The temporary files of writes under the archive (``.NAME.partial``, ``.NAME.*.tmp``), relative to it."""
+    return sorted(str(p.relative_to(root)) for p in root.rglob(".*")
+                  if p.is_file() and (p.name.endswith(".partial") or p.name.endswith(".tmp")))

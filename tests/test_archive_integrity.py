@@ -145,6 +145,32 @@ def test_gc_still_removes_the_leftovers_of_a_killed_first_run(tmp_path):
     assert a.verify().ok and a.verify().leftovers == []
 
 
+def test_gc_removes_what_a_write_of_the_index_killed_midway_left(A):
+    """A command killed while it committed a run (its process group by SIGKILL) left index/.runs.parquet.partial:
+    verify did not list it and gc kept it for good (issue 21, found by test_kill_property).  It is written under the
+    archive's lock only: a leftover whenever nobody holds that lock."""
+    from twomass.archive.lock import archive_lock
+
+    a = open_archive(A)
+    index, metrics = A / "index" / "runs.parquet", A / "index" / "metrics.parquet"
+    left = [A / "index" / ".runs.parquet.partial", A / "index" / ".metrics.parquet.partial", A / ".twomass-archive.json.partial"]
+    left[0].write_bytes(index.read_bytes()[:100])  # the first bytes of the next index, then the kill
+    left[1].write_bytes(b"PAR1")
+    left[2].write_bytes(b'{"format": ')
+    before = {p: p.read_bytes() for p in (index, metrics, A / "twomass-archive.json")}
+    rels = sorted(str(p.relative_to(A)) for p in left)
+    with archive_lock(a):  # another process updating the index: maybe being written, and gc would wait for the lock
+        rep = a.verify()
+    assert rep.ok and sorted((x["file"], x["removable"]) for x in rep.leftovers) == [(r, False) for r in rels]
+    rep = a.verify()
+    assert rep.ok and sorted((x["file"], x["removable"]) for x in rep.leftovers) == [(r, True) for r in rels]
+    assert sorted(a.gc(dry_run=True)) == rels and all(p.exists() for p in left)
+    assert sorted(a.gc()) == rels
+    assert not any(p.exists() for p in left) and {p: p.read_bytes() for p in before} == before
+    rep = open_archive(A).verify(deep=True)
+    assert rep.ok and rep.leftovers == [] and rep.checked == 2
+
+
 # ---------------------------------------------------------------------------- 3. corruption verify must find
 def test_bit_flip_in_samples_parquet_is_found(A):
     a = open_archive(A)

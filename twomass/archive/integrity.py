@@ -14,7 +14,8 @@ Adding a check is appending one function to one of the two lists:
   or ``None``.
 
 :func:`leftovers` classifies the files of runs without an index row, the
-temporary files of indexed runs and the plan claims; ``verify`` lists them (a
+temporary files of indexed runs, the plan claims and the temporary files that
+killed writes of a sweep, the report, an index table or the marker left; ``verify`` lists them (a
 complete run without its index row as a problem) and :func:`gc` removes the
 removable ones, under the archive's lock, after :func:`complete_commits`.
 """
@@ -48,7 +49,7 @@ if TYPE_CHECKING:
     from .mcapio import FileCheck
 
 __all__ = ["ARCHIVE_CHECKS", "INDEX_METADATA_FIELDS", "RUN_CHECKS", "IndexedRun", "Leftover", "LeftoverEntry", "VerifyReport", "complete_commits", "gc",
-           "leftovers", "verify"]
+           "leftovers", "table_temporaries", "verify"]
 
 Problem = dict[str, str]
 """One finding: ``{"file": ..., "problem": ...}`` or ``{"run_id": ..., "problem": ...}``."""
@@ -448,7 +449,7 @@ def _complete_orphan(files: Mapping[str, Path]) -> bool:
     return mcap is not None and check_file(mcap).ok
 
 
-def leftovers(archive: Layout, indexed: set[str]) -> list[Leftover]:
+def leftovers(archive: Layout, indexed: set[str], under_lock: bool = False) -> list[Leftover]:
     """The files on disk that no finished run accounts for.
 
     A run's temporary MCAP whose index row exists while its final MCAP does not is
@@ -460,11 +461,14 @@ def leftovers(archive: Layout, indexed: set[str]) -> list[Leftover]:
         The archive.
     indexed : set of str
         The run ids of the index (which must be trustworthy: without it every run file would be a leftover).
+    under_lock : bool
+        The caller holds the archive's lock (gc): no index table is being written (:func:`table_temporaries`).
 
     Returns
     -------
     list of Leftover
-        By run id, then kind; then the plan claims.
+        By run id, then kind; then the plan claims, the temporary files of sweeps and the report, of the index
+        tables and the marker.
     """
     found: list[Leftover] = []
     for rid, files in sorted(archive.run_files().items()):
@@ -494,7 +498,25 @@ def leftovers(archive: Layout, indexed: set[str]) -> list[Leftover]:
             found.append(Leftover(claim, "plan claimed by a running campaign", False, claim=True))
         else:
             found.append(Leftover(claim, "stale plan claim (its campaign is gone)", True, claim=True))
-    return found + writer_temporaries(archive)
+    return found + writer_temporaries(archive) + table_temporaries(archive, under_lock)
+
+
+def table_temporaries(archive: Layout, under_lock: bool = False) -> list[Leftover]:
+    """The temporary files of the index tables and of the marker (``index/.<table>.parquet.partial``,
+    ``.twomass-archive.json.partial``).
+
+    They are written under the archive's lock only (a run's commit, an upsert of the metrics, the marker), so
+    one found while no process holds the lock -- or by gc, which holds it (``under_lock``) -- is what a writer
+    killed in the middle of that write left: removable.  While the lock is held by another process it may
+    be being written.
+    """
+    live = not under_lock and held(archive.lock_path)  # probed first: a write that starts after it may be listed as left
+    paths = sorted(p for p in archive.index_dir.glob(".*.partial") if p.is_file()) if archive.index_dir.is_dir() else []
+    marker = partial_path(archive.marker_path)
+    if marker.is_file():
+        paths.append(marker)
+    return [Leftover(p, "being written (the archive's lock is held)" if live else "leftover of a killed write of an index table",
+                     not live) for p in paths]
 
 
 def writer_temporaries(archive: Layout) -> list[Leftover]:
@@ -681,7 +703,7 @@ def gc(archive: Layout, index: RunIndex, dry_run: bool = False) -> list[str]:
     with archive_lock(archive):
         indexed = _indexed_for_gc(index)
         complete_commits(archive, index)
-        for x in leftovers(archive, indexed):
+        for x in leftovers(archive, indexed, under_lock=True):
             if not x.removable:
                 continue
             rel = str(x.path.relative_to(archive.root))
