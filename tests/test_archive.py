@@ -338,3 +338,46 @@ def test_killed_between_index_row_and_rename_the_commit_is_completed(tmp_path, s
         rep = open_archive(root).verify(deep=True)
         assert rep.ok and rep.leftovers == [], rep
 
+
+
+def test_mcap_export_is_indexed_and_reads_by_time_range(tmp_path, short_cfg, short_ctrls, cli):
+    """``--format mcap``: the run file with chunk and message indexes, read with mcap's seeking reader by a time
+    range; every message, attachment and metadata record of the run file, the samples equal to the archive's."""
+    from mcap.reader import SeekingReader, make_reader
+
+    from twomass.archive.mcapio import read_attachments, read_metadata
+    from twomass.record import decode_samples
+
+    a, plan, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["fo"])
+    out = tmp_path / "x.mcap"
+    code, stdout, err = cli("archive", "export", s.run_id, "--format", "mcap", "--out", out, "--archive", a.root, "--json")
+    assert code == 0, err
+    assert json.loads(stdout)["files"] == [str(out)]
+    samples = a.samples(s.run_id)
+    with open(out, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert isinstance(reader, SeekingReader)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes
+        assert all(ci.message_index_offsets for ci in summary.chunk_indexes)  # a message index in every chunk
+        assert summary.statistics.channel_message_counts[1] == plan.n_samples
+        t0 = summary.statistics.message_start_time
+        lo_ns, hi_ns = t0 + 500_000_000, t0 + 1_500_000_000  # t_s in [0.5, 1.5)
+        msgs = list(reader.iter_messages(topics=["/samples"], starting_at=lo_ns, ending_before=hi_ns))
+    got = decode_samples(b"".join(m.data for _, _, m in msgs))
+    k = (samples["t_s"] >= 0.5 - 1e-9) & (samples["t_s"] < 1.5 - 1e-9)
+    assert len(msgs) == int(k.sum()) == round(1.0 / short_cfg.rig.Ts_s)
+    for col in ("t_s", "r_m", "y_m", "u_V", "x1_m"):
+        assert np.array_equal(got[col], samples.loc[k, col].to_numpy()), col
+    src = a.mcap_path(s.run_id)
+    assert read_metadata(out) == read_metadata(src) and read_attachments(out) == read_attachments(src)
+    assert a.verify(deep=True).ok  # the archive is untouched
+
+
+def test_mcap_export_of_a_damaged_run_is_refused_and_writes_nothing(tmp_path, short_cfg, short_ctrls, cli):
+    a, _, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["fo"])
+    _damage(a.mcap_path(s.run_id), "flip")
+    code, _, err = cli("archive", "export", s.run_id, "--format", "mcap", "--out", tmp_path / "x.mcap", "--archive", a.root)
+    assert code != 0
+    assert_one_line_error(err)
+    assert "cannot be read" in err and not list(tmp_path.glob("*x.mcap*"))

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED
-from ..errors import InputError
+from ..errors import ArchiveError, InputError
 from ..files import check_replaceable
 from ..status import RunStatus
 from .ids import check_name
@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 __all__ = ["COLUMN_ALIASES", "EXPORT_FORMATS", "EXPORT_METADATA_KEYS", "MIN_IMPORT_SAMPLES", "check_eval_window", "export_metadata",
            "export_run", "import_measurement", "metadata_sidecar", "read_measurement"]
 
-EXPORT_FORMATS = ("csv", "parquet", "mat")
+EXPORT_FORMATS = ("csv", "parquet", "mat", "mcap")
 MIN_IMPORT_SAMPLES = 10   # fewer samples (in the record and in its evaluation window) give no meaningful metrics
 _TS_TOLERANCE = 0.01      # the record's sample spacing must be within 1 % of the configured Ts
 
@@ -114,7 +114,7 @@ def _write_parquet(df: pd.DataFrame, doc: dict[str, Any], path: Path) -> None:
 
 
 def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None) -> Path:
-    """Write one run's samples as ``csv``, ``parquet`` or ``mat``, with its metadata.
+    """Write one run's samples as ``csv``, ``parquet``, ``mat`` or ``mcap``, with its metadata.
 
     Parameters
     ----------
@@ -157,6 +157,8 @@ def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None)
     _check_export_path(archive, out)
     if fmt == "csv":
         _check_export_path(archive, metadata_sidecar(out))
+    if fmt == "mcap":
+        return _export_mcap(archive, run_id, out)
     df = archive.samples(run_id)
     doc = export_metadata(archive, run_id)
     # the temporary file keeps the last suffix: pandas infers a compression (x.csv.gz) from it
@@ -175,6 +177,28 @@ def export_run(archive: Archive, run_id: str, fmt: str, out: Path | None = None)
             mat = {**{c: df[c].to_numpy().reshape(-1, 1) for c in df.columns}, "run_id": run_id,
                    "run_json": json.dumps(doc["run"], allow_nan=False), "metadata_json": json.dumps(doc["metadata"], allow_nan=False)}
             atomic_write(out, lambda p: scipy.io.savemat(p, mat, appendmat=False), tmp=tmp)
+    except OSError as exc:
+        raise InputError(f"cannot write {out}: {exc.strerror or str(exc).strip() or type(exc).__name__}") from None
+    return out
+
+
+def _export_mcap(archive: Archive, run_id: str, out: Path) -> Path:
+    """The indexed copy of the run's MCAP file at ``out`` (whole or not at all)."""
+    from mcap.exceptions import McapError
+
+    from ..files import atomic_write
+    from .mcapio import indexed_copy
+
+    src = archive.mcap_path(run_id)
+
+    def write(p: Path) -> None:
+        with open(p, "wb") as f:
+            indexed_copy(src, f)
+
+    try:
+        atomic_write(out, write)
+    except McapError as exc:
+        raise ArchiveError(f"run {run_id}: its MCAP file {src} cannot be read ({exc}); see twomass archive verify") from None
     except OSError as exc:
         raise InputError(f"cannot write {out}: {exc.strerror or str(exc).strip() or type(exc).__name__}") from None
     return out

@@ -99,6 +99,7 @@ __all__ = [
     "RunRecords",
     "check_file",
     "file_format",
+    "indexed_copy",
     "read_attachments",
     "read_metadata",
     "read_records",
@@ -123,6 +124,10 @@ _SAMPLE_RECORD_BYTES = _RECORD_DTYPE.itemsize
 _SAMPLE_LENGTH = _SAMPLE_RECORD_BYTES - 9  # the record's length field: everything after opcode and length
 _STATUS_HEADER = struct.Struct("<BQHIQQ")
 _OLD_SCHEMA_NAME = "twomass.Sample"  # format 1: jsonschema, message encoding json
+
+CORRUPT_FILE_ERRORS: tuple[type[Exception], ...] = (McapError, zstandard.ZstdError, ValueError, EOFError, KeyError, struct.error)
+"""What reading a truncated or corrupt run file raises (mcap's CRC check raises a ValueError)."""
+_UNREADABLE: tuple[type[Exception], ...] = (*CORRUPT_FILE_ERRORS, OSError)
 
 
 def _compress_chunk(zstd: zstandard.ZstdCompressor, data: memoryview) -> tuple[bytes, int]:
@@ -457,6 +462,74 @@ def read_records(path: Path) -> RunRecords:
     return RunRecords(cols, log, status, messages)
 
 
+def indexed_copy(src: Path, out: IO[bytes]) -> int:
+    """Write the run file ``src`` again with chunk and message indexes, for readers that seek.
+
+    A run file has no indexes (see the module's docstring): Foxglove loads such a file whole before it
+    shows it, and seeking readers stream it.  The copy holds the same schemas, channels, messages (log and
+    publish times, sequence, payload bytes), attachments and metadata, in the same order, in zstd chunks
+    with a message index per channel and a chunk index per chunk -- what Foxglove and
+    ``mcap.reader.SeekingReader`` use to read a time range without reading the rest.  It is written with
+    mcap's own writer (``mcap.writer.Writer``, :class:`~mcap.writer.IndexType` ``ALL``).
+
+    Parameters
+    ----------
+    src : Path
+        A run file of the archive (format 1 or 2).
+    out : binary stream
+        Where the copy goes.
+
+    Returns
+    -------
+    int
+        The messages copied.
+
+    Raises
+    ------
+    McapError
+        If ``src`` is truncated or corrupt (CRCs are checked).
+    OSError
+        If a file cannot be read or written.
+    """
+    from mcap.records import Message
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    w = Writer(out, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
+    schemas: dict[int, int] = {}
+    channels: dict[int, int] = {}
+    started = False
+    n = 0
+    with open(src, "rb") as f:
+        for rec in _records(f):
+            if isinstance(rec, Header):
+                w.start(rec.profile, rec.library)
+                started = True
+            elif isinstance(rec, Schema) and rec.id not in schemas:
+                schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.id not in channels:
+                channels[rec.id] = w.register_channel(rec.topic, rec.message_encoding, schemas.get(rec.schema_id, 0), dict(rec.metadata))
+            elif isinstance(rec, Message):
+                w.add_message(channels[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                n += 1
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+    if not started:
+        raise McapError(f"{src}: no MCAP header")
+    w.finish()
+    return n
+
+
+def _records(f: BinaryIO) -> Iterator[Any]:
+    """Every record of an MCAP stream, chunks opened, CRCs checked; a corrupt stream raises McapError."""
+    try:
+        yield from StreamReader(f, validate_crcs=True).records
+    except CORRUPT_FILE_ERRORS as exc:
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise McapError(f"unreadable MCAP ({type(exc).__name__}: {text})") from None
+
+
 def file_format(path: Path) -> int:
     """The run file's format: 2 (protobuf samples) or 1 (JSON samples)."""
     f, reader = _open_reader(path)
@@ -561,6 +634,6 @@ def check_file(path: Path, deep: bool = False) -> FileCheck:
             problem, messages = _check_v1(path, deep) if fmt == 1 else _check_v2(path, reader, deep)
         meta = read_metadata(path)
         return FileCheck(not problem, problem, messages, meta)
-    except (McapError, zstandard.ZstdError, ValueError, EOFError, OSError, KeyError, struct.error) as exc:
+    except _UNREADABLE as exc:
         text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         return FileCheck(False, f"unreadable MCAP ({type(exc).__name__}: {text})", messages, None)

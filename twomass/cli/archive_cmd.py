@@ -177,13 +177,14 @@ def repair(archive: Path | None = ARCHIVE_OPT, dry_run: bool = typer.Option(Fals
 
 @app.command("export", cls=Command)
 def export(run_id: str = typer.Argument(..., metavar="RUN_ID", help="The run (see twomass archive list).", autocompletion=complete_run_id),
-           fmt_: str = typer.Option(..., "--format", metavar="FORMAT", help="csv, parquet or mat."),
+           fmt_: str = typer.Option(..., "--format", metavar="FORMAT", help="csv, parquet, mat or mcap."),
            out: Path | None = typer.Option(None, "--out", metavar="FILE", help="Output file (default <run_id>.<format>)."),
            archive: Path | None = ARCHIVE_OPT, as_json: bool = JSON_OPT) -> None:
     """Export one run's samples with its metadata.
 
     csv: exact shortest floats, metadata in FILE.meta.json beside it; parquet: zstd, metadata in the schema;
-    mat: one variable per column, run_json and metadata_json."""
+    mat: one variable per column, run_json and metadata_json; mcap: the run file with chunk and message indexes
+    (Foxglove then opens it without loading it whole)."""
     from ..archive import check_run_id
     from ..archive.exchange import export_run, metadata_sidecar
 
