@@ -23,13 +23,21 @@ import time
 from collections.abc import Mapping
 from pathlib import Path
 
-from ..processes import child_env
+from ..processes import PARENT_PID_VARIABLE, child_env
 
 __all__ = ["first_run_latency_s", "reps_numbers", "run_reps"]
 
-_PEAK = ("import resource, subprocess, sys; rc = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL).returncode; "
-         "print(rc, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
-"""A wrapper that runs a command and prints its exit code and the largest resident set of its process tree [kB]."""
+_PEAK = ("import ctypes, os, resource, signal, subprocess, sys\n"
+         "ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: end with the bench\n"
+         "if os.getppid() != int(os.environ.pop(sys.argv[1])): sys.exit(125)\n"
+         "env = {**os.environ, sys.argv[1]: str(os.getpid())}  # the command ends with this wrapper\n"
+         "r = subprocess.run(sys.argv[2:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)\n"
+         "sys.stderr.buffer.write(r.stderr[-2000:])\n"
+         "print(r.returncode, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
+"""A wrapper that runs a command and prints its exit code and the largest resident set of its process tree [kB].
+
+It ends with the bench, and the command (told its parent by :data:`~twomass.processes.PARENT_PID_VARIABLE`, the
+wrapper's pid, not the bench's) ends with it."""
 
 
 def _twomass(*args: str | Path) -> list[str]:
@@ -38,8 +46,14 @@ def _twomass(*args: str | Path) -> list[str]:
 
 def run_reps(archive: Path, reps: int, env: Mapping[str, str] | None = None) -> dict[str, float]:
     """``twomass run tracking --controller fo --delay 1.0 --reps REPS`` into ``archive``: its wall time [s], runs per
-    second and peak resident set [MB]; ``{}`` if it failed."""
-    cmd = [sys.executable, "-c", _PEAK, *_twomass("run", "tracking", "--controller", "fo", "--delay", "1.0", "--reps", str(reps),
+    second and peak resident set [MB].
+
+    Raises
+    ------
+    RuntimeError
+        If the command failed (with its exit code and last line on stderr): a failed step is no number.
+    """
+    cmd = [sys.executable, "-c", _PEAK, PARENT_PID_VARIABLE, *_twomass("run", "tracking", "--controller", "fo", "--delay", "1.0", "--reps", str(reps),
                                                   "--archive", archive)]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, env=child_env(dict(env or os.environ)), check=False)
@@ -47,9 +61,10 @@ def run_reps(archive: Path, reps: int, env: Mapping[str, str] | None = None) -> 
     try:
         rc, kb = (int(v) for v in r.stdout.split()[-2:])
     except ValueError:
-        return {}
+        rc, kb = r.returncode, 0
     if rc != 0:
-        return {}
+        last = (r.stderr.strip().splitlines() or ["(nothing on stderr)"])[-1]
+        raise RuntimeError(f"bench: run --reps {reps} exited {rc}: {last}")
     return {"wall_s": wall, "runs_per_s": reps / wall, "peak_rss_MB": kb / 1024.0}
 
 

@@ -202,6 +202,8 @@ def design_verdict(cfg: Config, ctrl: Controller, analysis: ControllerAnalysis |
             tau_n = model.nominal_delay(cfg.plant)
             stability = {float(f): loop_check(cfg, ctrl, f * tau_n) for f in cfg.protocol.delay_factors}
             verdict = check_spec(an.margins, stability, cfg.design.min_phase_margin_deg, cfg.design.min_gain_margin)
+            for f in cfg.protocol.delay_factors:  # the plans at those delays record their loop: stored with the
+                loop_prediction(cfg, ctrl, f * tau_n)  # verdict while the toolbox is loaded, not by a later run
         store.save_json("verdict", inputs, verdict.to_record())
     if len(_VERDICTS) >= _DESIGN_CACHE_SIZE:
         _VERDICTS.pop(next(iter(_VERDICTS)))
