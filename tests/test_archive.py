@@ -140,6 +140,7 @@ _WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # 1.2 s of real processes on 2 cores: CI runs it
 def test_two_concurrent_writers_lose_nothing(tmp_path):
     root = tmp_path / "a"
     open_archive(root, create=True)

@@ -100,6 +100,7 @@ _GC_LOOP = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # 2 s of real processes on 2 cores: CI runs it
 def test_gc_in_a_loop_beside_a_committing_writer_removes_nothing_of_its_runs(tmp_path):
     """Before the fix gc removed a committing run's samples in about one commit in 25."""
     root = tmp_path / "a"
@@ -203,6 +204,7 @@ def _hold(root: Path, key: str, digest: str = DIGEST, seconds: float = 600) -> s
     return holder
 
 
+@pytest.mark.slow  # 3 s of real processes on 2 cores: CI runs it
 def test_a_resuming_pool_leaves_a_claimed_plan_for_last_and_runs_it_once_free(tmp_path):
     """``run_plans(resume=True, workers=2)``: the plan another process holds waits; when that process lets
     go without a complete run, this one runs it; every plan ends with one complete run."""
@@ -281,6 +283,7 @@ _CREATOR = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # 3 s of real processes on 2 cores: CI runs it
 def test_concurrent_creators_of_one_archive_all_succeed(tmp_path):
     """Two campaigns on a new archive both create it: they used to race on the marker's temporary file."""
     for trial in range(3):
@@ -327,6 +330,7 @@ def test_a_samples_file_naming_another_run_is_found(A):
     assert not rep.ok and "run_id column names" in rep.problems[0]["problem"], rep
 
 
+@pytest.mark.slow  # 2 s on 2 cores: CI runs it
 def test_a_corrupted_index_footer_is_found(A):
     """A bit flipped anywhere in the index's footer (which has no checksum) is found; only the writer's
     name (``created_by``, which no reader uses) cannot be judged."""
@@ -457,7 +461,7 @@ def test_cli_refuses_an_archive_inside_another_archives_files(A):
     assert tree_digest(A) == before
 
 
-@pytest.mark.parametrize("stage", ["ku", "eigen", "gain", "all"])
+@pytest.mark.parametrize("stage", [*(pytest.param(s, marks=pytest.mark.slow) for s in ("ku", "eigen", "gain")), "all"])  # 1.3 s each: CI runs all
 def test_identify_out_into_an_archives_index_is_refused(A, stage):
     before = tree_digest(A)
     res = run_twomass("identify", stage, "--archive", A, "--out", A / "index" / "identified.toml")

@@ -366,6 +366,7 @@ def test_bad_input_in_a_real_process(args):
     assert "Traceback" not in res.stderr
 
 
+@pytest.mark.slow  # 2 s: waits for the bound on 2 cores: CI runs it
 def test_hinf_synthesis_is_bounded_in_time(monkeypatch):
     """Weights decades apart made slycot's gamma iteration run for minutes: it is killed and named."""
     import time

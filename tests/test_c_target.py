@@ -318,6 +318,7 @@ def test_max_sessions_and_idle_exit_end_the_target_by_itself(c_target_binary, sh
 # pacing and lateness
 
 
+@pytest.mark.slow  # a paced run of 3 s on 2 cores: CI runs it
 def test_a_paced_run_reports_its_per_sample_lateness(c_target_binary, plan):
     cfg = load_config(overrides=_overrides(SHORT, {"link": {"silence_timeout_s": 1.0}}))  # a 3 s run
     with CTarget(cfg, realtime=True) as t:

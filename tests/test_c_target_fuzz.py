@@ -148,6 +148,7 @@ def _well_formed(answer: bytes) -> list:
     return msgs
 
 
+@pytest.mark.slow  # 1.3 s under the sanitizers on 2 cores: CI runs it
 def test_ten_thousand_random_frames_against_the_sanitizer_build(ctrls):
     build(sanitize=True)
     cfg = load_config(overrides=overrides(SHORT, {"link": {"silence_timeout_s": 1.0}}))

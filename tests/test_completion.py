@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from twomass.archive import open_archive
 
@@ -15,6 +16,7 @@ def _complete(words: str, env: dict | None = None) -> list[str]:
     return res.stdout.split()
 
 
+@pytest.mark.slow  # 2 s of shell-completion processes on 2 cores: CI runs it
 def test_protocols_controllers_and_run_ids_complete(tmp_path):
     assert _complete("twomass run tr") == ["tracking"]
     assert _complete("twomass run ") == ["tracking", "disturbance"]

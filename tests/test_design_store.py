@@ -42,6 +42,7 @@ def _forget() -> None:
     cachestore._DISTRUSTED.clear()
 
 
+@pytest.mark.slow  # 4 s: both designs from nothing on 2 cores: CI runs it
 def test_a_stored_design_is_the_design_to_the_bit(fresh):
     cfg = load_config()
     made = {n: build_controller(cfg, n) for n in ("fo", "hinf")}

@@ -124,6 +124,7 @@ def result_numbers(stdout: str) -> str:
     return line.split(None, 1)[1]
 
 
+@pytest.mark.slow  # a paced run of 5 s on 2 cores: CI runs it
 def test_a_client_receives_every_sample_during_a_realtime_run_bit_exactly(tmp_path, short_cfg):
     port = free_port()
     arch = tmp_path / "arch"
@@ -227,6 +228,7 @@ def stuck_client(port: int, proc: subprocess.Popen | None = None, ids: dict[str,
     return sock  # and never read again
 
 
+@pytest.mark.slow  # a paced run of 5 s on 2 cores: CI runs it
 def test_a_client_that_never_reads_changes_nothing_in_the_run(tmp_path, short_cfg):
     port = free_port()
     args = ["--config", short_cfg, "run", "tracking", "--controller", "fo", "--delay", "1", "--reps", "1", "--seed", "7"]
@@ -300,6 +302,7 @@ def test_live_addresses(value, expected):
     assert parse_live_address(value) == expected
 
 
+@pytest.mark.slow  # 0.9 s of processes on 2 cores: CI runs it
 def test_a_bad_port_and_a_port_in_use_exit_2_with_one_line(tmp_path):
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -317,12 +320,14 @@ def test_a_bad_port_and_a_port_in_use_exit_2_with_one_line(tmp_path):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # nothing ran
 
 
+@pytest.mark.slow  # 2 s of fresh interpreters on 2 cores: CI runs it
 def test_without_live_the_sdk_is_not_imported():
     code = ("import sys, twomass.cli.main, twomass.campaign, twomass.engine, twomass.live, twomass.identify.calibrate; "
             "sys.exit('foxglove' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], check=False, env={**os.environ}).returncode == 0
 
 
+@pytest.mark.slow  # a paced second on 2 cores: CI runs it
 def test_the_realtime_twin_hands_out_no_sample_before_its_time(cfg):
     from twomass.config import load_config
     from twomass.design import build_controller

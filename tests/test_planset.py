@@ -54,6 +54,7 @@ def test_repetitions_share_their_signals_read_only(cfg, ctrls):
     assert dist[0].u_ff_V is dist[1].u_ff_V and not np.array_equal(dist[0].d_V, dist[1].d_V)  # each seed its own noise
 
 
+@pytest.mark.slow  # 1.1 s on 2 cores: CI runs it
 def test_many_plans_cost_no_memory_until_taken(cfg, ctrls):
     """900 disturbance plans held 760 MB of arrays when built at once; described, they hold none (the limit check
     draws each seed's noise once, and lets it go)."""

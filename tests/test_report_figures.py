@@ -377,6 +377,7 @@ def test_a_report_into_a_new_directory_restores_every_figure_without_the_control
     assert sorted(manifest) == sorted(DESIGN_FIGURES + TIME_FIGURES)
 
 
+@pytest.mark.slow  # 1 s of drawing on 2 cores: CI runs it
 def test_report_figures_of_an_unreadable_run_are_not_kept(tmp_path, empty_store):
     from twomass.report.build import _run_figures
 

@@ -554,6 +554,7 @@ def test_a_label_of_invalid_utf8_is_sized_by_its_byte_count(target_kind, plan, e
     assert emu.runs[-1].label == f"tracking/{shown}/1"
 
 
+@pytest.mark.slow  # 1 s per target, waiting for BUSY on 2 cores: CI runs it
 def test_a_second_host_is_told_busy_and_the_first_runs_on(target_kind, short_cfg):
     n = int(1.0 / short_cfg.rig.Ts_s)  # a paced 1 s run, open loop
     plan = open_loop_plan(short_cfg, np.full(n, 4.3), (0.01, 0.0, 0.01, 0.0), "identify-eigen")

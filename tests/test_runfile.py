@@ -97,6 +97,7 @@ def test_awkward_values_round_trip_exactly_in_mcap_and_parquet(tmp_path):
     assert set(SAMPLES_ENCODING) == {"k", *SAMPLE_FIELDS}
 
 
+@pytest.mark.slow  # 2.5 s: every message through mcap's Python reader on 2 cores: CI runs it
 def test_mcap_read_with_the_mcap_reader(tmp_path):
     """mcap's own reader: protobuf schema and channel, wall-clock log times, status messages, plain metadata."""
     before_ns = datetime.now(UTC).timestamp() * 1e9
