@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.linalg as sla
 
 from ..model.rational import Rational
 
@@ -142,6 +141,8 @@ class Controller:
         scipy's ``cont2discrete``, to the bit), or ``"zoh"``."""
         A, B, C, D = self.A, self.B, self.C, self.D
         n = A.shape[0]
+        import scipy.linalg as sla  # here: what uses a stored design needs no scipy.linalg
+
         if method == "tustin":  # scipy.signal.cont2discrete's generalized bilinear transform with alpha = 1/2
             ima = np.eye(n) - 0.5 * Ts_s * A
             Ad = sla.solve(ima, np.eye(n) + 0.5 * Ts_s * A)

@@ -12,7 +12,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import brentq
 
 from ..config.schema import CROSSOVER_RANGE_RAD_S
 from ..errors import DesignError
@@ -87,6 +86,8 @@ class Margins:
 
 
 def _refine(f: Callable[[float], float], w: np.ndarray, idx: np.ndarray) -> list[float]:
+    from scipy.optimize import brentq  # here: a stored design's report needs no scipy.optimize (0.2 s)
+
     out = []
     for i in idx:
         a, b = np.log10(w[i]), np.log10(w[i + 1])
@@ -147,6 +148,8 @@ def delay_margins(L0, tau_s: float, w_rad_s: np.ndarray | None = None) -> Margin
             return val - target
 
         try:
+            from scipy.optimize import brentq
+
             x = 10 ** brentq(f, a, b, xtol=1e-13)
         except ValueError:
             x = np.sqrt(w[i] * w[i + 1])
