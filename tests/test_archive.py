@@ -382,3 +382,40 @@ def test_mcap_export_of_a_damaged_run_is_refused_and_writes_nothing(tmp_path, sh
     assert code != 0
     assert_one_line_error(err)
     assert "cannot be read" in err and not list(tmp_path.glob("*x.mcap*"))
+
+
+def _retag_first(path: Path, opcode: int, to: int = 0x7F) -> None:
+    """Give the first record of ``opcode`` an opcode no reader knows (which stream readers skip)."""
+    data = bytearray(path.read_bytes())
+    pos = 8  # after the magic
+    while pos + 9 <= len(data):
+        length = int.from_bytes(data[pos + 1:pos + 9], "little")
+        if data[pos] == opcode:
+            data[pos] = to
+            path.write_bytes(bytes(data))
+            return
+        pos += 9 + length
+    raise AssertionError(f"no record of opcode {opcode:#x}")
+
+
+@pytest.mark.parametrize("opcode, what", [(0x06, "a chunk"), (0x04, "the sample channel"), (0x09, "an attachment")])
+def test_mcap_export_refuses_a_run_file_that_holds_less_than_it_says(tmp_path, short_cfg, short_ctrls, cli, opcode, what):
+    """A record the stream skips (a damaged opcode) is not dropped silently: the copy is checked against the
+    source's statistics (or its references), and nothing is written."""
+    a, _, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["fo"])
+    _retag_first(a.mcap_path(s.run_id), opcode)
+    code, _, err = cli("archive", "export", s.run_id, "--format", "mcap", "--out", tmp_path / "x.mcap", "--archive", a.root)
+    assert code == 2, (what, err)
+    assert_one_line_error(err)
+    assert "cannot be read" in err and "archive verify" in err, err
+    assert not list(tmp_path.glob("*x.mcap*"))
+
+
+def test_mcap_export_of_a_missing_run_file_names_the_run_file(tmp_path, short_cfg, short_ctrls, cli):
+    a, _, s = _archive_one(tmp_path / "a", short_cfg, short_ctrls["fo"])
+    src = a.mcap_path(s.run_id)
+    src.unlink()
+    code, _, err = cli("archive", "export", s.run_id, "--format", "mcap", "--out", tmp_path / "x.mcap", "--archive", a.root)
+    assert code == 2
+    assert_one_line_error(err)
+    assert f"cannot read its MCAP file {src}" in err and "cannot write" not in err, err

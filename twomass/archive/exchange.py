@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from ..config import MAX_REPETITIONS, MAX_RUN_SAMPLES, MAX_SEED
-from ..errors import ArchiveError, InputError
+from ..errors import ArchiveError, InputError, reason
 from ..files import check_replaceable
 from ..status import RunStatus
 from .ids import check_name
@@ -190,17 +190,22 @@ def _export_mcap(archive: Archive, run_id: str, out: Path) -> Path:
     from .mcapio import indexed_copy
 
     src = archive.mcap_path(run_id)
+    try:
+        f = open(src, "rb")  # noqa: SIM115  # closed by the with below, after the copy
+    except OSError as exc:
+        raise ArchiveError(f"run {run_id}: cannot read its MCAP file {src}: {reason(exc)}; see twomass archive verify") from None
 
     def write(p: Path) -> None:
-        with open(p, "wb") as f:
-            indexed_copy(src, f)
+        with open(p, "wb") as dst:
+            indexed_copy(f, dst)
 
-    try:
-        atomic_write(out, write)
-    except McapError as exc:
-        raise ArchiveError(f"run {run_id}: its MCAP file {src} cannot be read ({exc}); see twomass archive verify") from None
-    except OSError as exc:
-        raise InputError(f"cannot write {out}: {exc.strerror or str(exc).strip() or type(exc).__name__}") from None
+    with f:
+        try:
+            atomic_write(out, write)
+        except McapError as exc:
+            raise ArchiveError(f"run {run_id}: its MCAP file {src} cannot be read ({exc}); see twomass archive verify") from None
+        except OSError as exc:
+            raise InputError(f"cannot write {out}: {reason(exc)}") from None
     return out
 
 

@@ -462,20 +462,25 @@ def read_records(path: Path) -> RunRecords:
     return RunRecords(cols, log, status, messages)
 
 
-def indexed_copy(src: Path, out: IO[bytes]) -> int:
-    """Write the run file ``src`` again with chunk and message indexes, for readers that seek.
+def indexed_copy(src: BinaryIO, out: IO[bytes]) -> int:
+    """Write the run file read from ``src`` again with chunk and message indexes, for readers that seek.
 
     A run file has no indexes (see the module's docstring): Foxglove loads such a file whole before it
-    shows it, and seeking readers stream it.  The copy holds the same schemas, channels, messages (log and
-    publish times, sequence, payload bytes), attachments and metadata, in the same order, in zstd chunks
-    with a message index per channel and a chunk index per chunk -- what Foxglove and
+    shows it, and seeking readers stream it.  The copy holds the same schemas, channels, messages (in their
+    order, with their log and publish times, sequence and payload bytes), attachments and metadata, in zstd
+    chunks with a message index per channel and a chunk index per chunk -- what Foxglove and
     ``mcap.reader.SeekingReader`` use to read a time range without reading the rest.  It is written with
-    mcap's own writer (``mcap.writer.Writer``, :class:`~mcap.writer.IndexType` ``ALL``).
+    mcap's own writer (``mcap.writer.Writer``, :class:`~mcap.writer.IndexType` ``ALL``), which places the
+    attachments and metadata where it writes them and numbers schemas and channels in their order.
+
+    What was copied is checked against the source's own statistics record (messages per channel,
+    schemas, channels, attachments, metadata): a record the stream could not recognise (a damaged opcode)
+    is not dropped silently.
 
     Parameters
     ----------
-    src : Path
-        A run file of the archive (format 1 or 2).
+    src : binary stream
+        A run file of the archive (format 1 or 2), at its start.
     out : binary stream
         Where the copy goes.
 
@@ -487,7 +492,8 @@ def indexed_copy(src: Path, out: IO[bytes]) -> int:
     Raises
     ------
     McapError
-        If ``src`` is truncated or corrupt (CRCs are checked).
+        If ``src`` is truncated or corrupt (CRCs are checked), refers to a schema or channel it does not
+        hold, or holds other than its statistics say.
     OSError
         If a file cannot be read or written.
     """
@@ -497,28 +503,52 @@ def indexed_copy(src: Path, out: IO[bytes]) -> int:
     w = Writer(out, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
+    counts: dict[int, int] = {}
+    attachments = metadata = 0
+    stats: Statistics | None = None
     started = False
-    n = 0
-    with open(src, "rb") as f:
-        for rec in _records(f):
-            if isinstance(rec, Header):
-                w.start(rec.profile, rec.library)
-                started = True
-            elif isinstance(rec, Schema) and rec.id not in schemas:
+
+    def corrupt(what: str) -> McapError:
+        return McapError(f"unreadable MCAP ({what})")
+
+    for rec in _records(src):
+        if isinstance(rec, Header):
+            w.start(rec.profile, rec.library)
+            started = True
+        elif not started:
+            raise corrupt(f"a {type(rec).__name__} record before the header")
+        elif isinstance(rec, Schema):
+            if rec.id not in schemas:
                 schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
-            elif isinstance(rec, Channel) and rec.id not in channels:
+        elif isinstance(rec, Channel):
+            if rec.schema_id != 0 and rec.schema_id not in schemas:
+                raise corrupt(f"channel {rec.topic} names schema {rec.schema_id}, which the file does not hold")
+            if rec.id not in channels:
                 channels[rec.id] = w.register_channel(rec.topic, rec.message_encoding, schemas.get(rec.schema_id, 0), dict(rec.metadata))
-            elif isinstance(rec, Message):
-                w.add_message(channels[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
-                n += 1
-            elif isinstance(rec, Attachment):
-                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
-            elif isinstance(rec, Metadata):
-                w.add_metadata(rec.name, dict(rec.metadata))
+        elif isinstance(rec, Message):
+            if rec.channel_id not in channels:
+                raise corrupt(f"a message on channel {rec.channel_id}, which the file does not hold")
+            w.add_message(channels[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+            counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
+        elif isinstance(rec, Attachment):
+            w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+            attachments += 1
+        elif isinstance(rec, Metadata):
+            w.add_metadata(rec.name, dict(rec.metadata))
+            metadata += 1
+        elif isinstance(rec, Statistics):
+            stats = rec
     if not started:
-        raise McapError(f"{src}: no MCAP header")
+        raise corrupt("no header")
+    if stats is None:
+        raise corrupt("no statistics record")
+    copied = (dict(sorted(counts.items())), len(schemas), len(channels), attachments, metadata)
+    said = ({k: v for k, v in sorted(stats.channel_message_counts.items()) if v}, stats.schema_count, stats.channel_count,
+            stats.attachment_count, stats.metadata_count)
+    if copied != said:
+        raise corrupt(f"read messages per channel, schemas, channels, attachments, metadata {copied}; its statistics say {said}")
     w.finish()
-    return n
+    return sum(counts.values())
 
 
 def _records(f: BinaryIO) -> Iterator[Any]:

@@ -28,7 +28,8 @@ from ..processes import PARENT_PID_VARIABLE, child_env
 __all__ = ["first_run_latency_s", "reps_numbers", "run_reps"]
 
 _PEAK = ("import ctypes, os, resource, signal, subprocess, sys\n"
-         "ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: end with the bench\n"
+         "prctl = getattr(ctypes.CDLL(None), 'prctl', None)  # Linux\n"
+         "if prctl is not None: prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: end with the bench\n"
          "if os.getppid() != int(os.environ.pop(sys.argv[1])): sys.exit(125)\n"
          "env = {**os.environ, sys.argv[1]: str(os.getpid())}  # the command ends with this wrapper\n"
          "r = subprocess.run(sys.argv[2:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)\n"
@@ -56,7 +57,8 @@ def run_reps(archive: Path, reps: int, env: Mapping[str, str] | None = None) -> 
     cmd = [sys.executable, "-c", _PEAK, PARENT_PID_VARIABLE, *_twomass("run", "tracking", "--controller", "fo", "--delay", "1.0", "--reps", str(reps),
                                                   "--archive", archive)]
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True, env=child_env(dict(env or os.environ)), check=False)
+    r = subprocess.run(cmd, capture_output=True, text=True, errors="replace",  # its tail of stderr may cut a character
+                       env=child_env(dict(env or os.environ)), check=False)
     wall = time.perf_counter() - t0
     try:
         rc, kb = (int(v) for v in r.stdout.split()[-2:])
