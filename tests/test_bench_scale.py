@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from twomass.bench.scale import run_reps
+from twomass.bench.scale import reps_numbers, run_reps
 
 pytestmark = pytest.mark.slow  # two twomass processes of a few seconds each: CI runs them
 
@@ -23,3 +23,9 @@ def test_a_failed_step_is_an_error_not_a_number(tmp_path):
     bad.write_text("not an archive")
     with pytest.raises(RuntimeError, match=r"run --reps 2 exited 2: error: "):
         run_reps(bad, 2, env={**os.environ})
+
+
+def test_the_bench_goes_on_and_says_why_when_the_repetitions_fail(tmp_path):
+    (tmp_path / "reps-10").write_text("a file where the archive should go")
+    got = reps_numbers(tmp_path)
+    assert set(got) == {"reps_error"} and "run --reps 10 exited 2: error: " in str(got["reps_error"])

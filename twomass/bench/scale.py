@@ -94,11 +94,15 @@ def first_run_latency_s(archive: Path, reps: int = 300, env: Mapping[str, str] |
                 proc.wait()
 
 
-def reps_numbers(root: Path, env: Mapping[str, str] | None = None) -> dict[str, float | None]:
-    """The numbers of the module docstring, measured under ``root``."""
-    out: dict[str, float | None] = {}
-    ten = run_reps(root / "reps-10", 10, env)
-    hundred = run_reps(root / "reps-100", 100, env)
+def reps_numbers(root: Path, env: Mapping[str, str] | None = None) -> dict[str, float | str | None]:
+    """The numbers of the module docstring, measured under ``root``; a failed command gives ``reps_error`` (its
+    exit code and last line) instead of them, and the bench goes on."""
+    out: dict[str, float | str | None] = {}
+    try:
+        ten = run_reps(root / "reps-10", 10, env)
+        hundred = run_reps(root / "reps-100", 100, env)
+    except RuntimeError as exc:
+        return {"reps_error": str(exc)}
     out["reps_10_peak_rss_MB"] = ten.get("peak_rss_MB")
     out["reps_100_runs_per_s"] = hundred.get("runs_per_s")
     out["reps_100_peak_rss_MB"] = hundred.get("peak_rss_MB")

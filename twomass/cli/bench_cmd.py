@@ -76,8 +76,8 @@ def register(app: typer.Typer) -> None:
                 say(f"{label:<58} {v:>12.4g} {unit}")
         if res.get("c_target_scheduling"):
             say(f"{'  C target scheduling':<58} {res['c_target_scheduling']} (network thread {res.get('c_target_network_scheduling')})")
-        if "c_target_error" in res:
-            say(f"C target: not measured ({res['c_target_error']})")
+        for key in (k for k in res if k.endswith("_error")):  # a step that failed: said, not a number
+            say(f"{key.removesuffix('_error').replace('_', ' ')}: not measured ({res[key]})")
 
 
 def _calibration(rigs: list[str], as_json: bool, err: Any) -> None:
