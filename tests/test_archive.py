@@ -398,7 +398,8 @@ def _retag_first(path: Path, opcode: int, to: int = 0x7F) -> None:
     raise AssertionError(f"no record of opcode {opcode:#x}")
 
 
-@pytest.mark.parametrize("opcode, what", [(0x06, "a chunk"), (0x04, "the sample channel"), (0x09, "an attachment")])
+@pytest.mark.parametrize("opcode, what", [(0x06, "a chunk"), *(pytest.param(o, w, marks=pytest.mark.slow)  # CI runs them
+                                                  for o, w in ((0x04, "the sample channel"), (0x09, "an attachment")))])
 def test_mcap_export_refuses_a_run_file_that_holds_less_than_it_says(tmp_path, short_cfg, short_ctrls, cli, opcode, what):
     """A record the stream skips (a damaged opcode) is not dropped silently: the copy is checked against the
     source's statistics (or its references), and nothing is written."""

@@ -324,6 +324,7 @@ def flooding_client(port: int, stop: threading.Event) -> tuple[socket.socket, th
     return sock, t
 
 
+@pytest.mark.slow  # 2 s waiting for the drop on 2 cores: CI runs it
 def test_a_client_that_stops_reading_is_dropped_and_stopping_never_waits_for_it():
     """The SDK's own stop waited for such a client as long as it lived (issue 21: 90 s after the run, and on)."""
     from twomass.live import LiveServer

@@ -86,6 +86,7 @@ def _damage_counts(arch, run_id, keep):
     write_parquet(pa.Table.from_pandas(idx, schema=INDEX_SCHEMA, preserve_index=False), arch.index_path)
 
 
+@pytest.mark.slow  # 1.5 s on 2 cores: CI runs it
 def test_repair_keeps_what_every_file_holds_and_marks_the_run_aborted(tmp_path, short):
     cfg, ctrl = short
     arch = open_archive(tmp_path / "A", create=True)
