@@ -19,19 +19,9 @@ import psutil
 import pytest
 
 from .conftest import ROOT, SMALL_TOML
+from .killing import session as _session
 
 pytestmark = pytest.mark.slow  # each starts real processes and waits for them: CI runs them
-
-
-def _session(sid: int) -> list[psutil.Process]:
-    out = []
-    for p in psutil.process_iter():
-        try:
-            if os.getsid(p.pid) == sid and p.status() != psutil.STATUS_ZOMBIE:
-                out.append(p)
-        except (OSError, psutil.Error):
-            continue
-    return out
 
 
 def _kill_when(cmd: list[str], ready, env: dict | None = None, timeout_s: float = 120.0) -> list[psutil.Process]:
