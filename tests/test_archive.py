@@ -420,3 +420,23 @@ def test_mcap_export_of_a_missing_run_file_names_the_run_file(tmp_path, short_cf
     assert code == 2
     assert_one_line_error(err)
     assert f"cannot read its MCAP file {src}" in err and "cannot write" not in err, err
+
+
+def test_mcap_export_of_a_format_1_run_holds_its_messages(tmp_path):
+    """Runs of the earlier format (JSON messages, with message indexes) export too: every message is in the copy."""
+    import shutil
+
+    from mcap.reader import make_reader
+
+    from twomass.archive.mcapio import read_samples
+
+    shutil.copytree(Path(__file__).parent / "data" / "archive-format1", tmp_path / "a")
+    a = open_archive(tmp_path / "a")
+    for rid in a.runs()["run_id"]:
+        out = export_run(a, rid, "mcap", tmp_path / f"{rid}.mcap")
+        with open(out, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            copied = sum(1 for _ in reader.iter_messages(topics=["/samples"]))
+        n = len(read_samples(a.mcap_path(rid))["t_s"])
+        assert summary is not None and summary.chunk_indexes and copied == n > 0
