@@ -88,3 +88,25 @@ def test_a_list_of_plans_is_a_set_as_it_is(cfg, ctrls):
     assert s[0] is built[0] and s[-1] is built[1] and s.keys() == [p.key for p in built] and PlanSet.of(s) is s
     with pytest.raises(IndexError):
         s[2]
+
+
+def test_results_are_handed_on_in_the_plans_order_whatever_order_they_end_in():
+    """``PlanOrder``: what ``run`` prints one line per run with, in parallel as one at a time."""
+    from twomass.engine import PlanOrder, RunFailure
+    from twomass.status import RunStatus
+
+    got: list[str] = []
+    order = PlanOrder(["a", "b", "c", "d"], lambda r: got.append(r.plan_key))
+
+    def end(key: str) -> None:
+        order.add(RunFailure(key, RunStatus.FAILED, "x"))
+
+    end("c")
+    assert got == []  # held until a and b have ended
+    end("a")
+    assert got == ["a"]
+    end("x")  # not one of the plans: after them all
+    end("b")
+    assert got == ["a", "b", "c"]
+    order.flush()  # d never ended: what waited behind it comes out in order
+    assert got == ["a", "b", "c", "x"]

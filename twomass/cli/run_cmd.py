@@ -65,16 +65,20 @@ def _execute(cfg: Config, plans: Sequence[ExperimentPlan], docs: dict[str, bytes
              title: str) -> list[RunResult]:
     """Run the plans with a progress bar (stderr) and one result line per finished run (stdout)."""
     from ..campaign import execute_plans
+    from ..engine import PlanOrder
+    from ..experiments.planset import PlanSet
 
     with progress(not as_json, unit="runs") as bar:
         task = bar.add_task(title, total=len(plans))
+        lines = PlanOrder(PlanSet.of(plans).keys(), lambda r: None if as_json else result_line(bar, _line(r)))
 
         def done(r: RunResult) -> None:  # as each run ends (in parallel: in the order they end)
             bar.advance(task)
-            if not as_json:
-                result_line(bar, _line(r))
+            lines.add(r)  # printed in the plans' order, each once it and all before it have ended
 
-        return execute_plans(cfg, plans, docs, ctx, resume=resume, on_result=done)  # in the plans' order
+        results = execute_plans(cfg, plans, docs, ctx, resume=resume, on_result=done)  # in the plans' order
+        lines.flush()
+        return results
 
 
 def _exit_if_failed(results: list[RunResult], as_json: bool) -> None:

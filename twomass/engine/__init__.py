@@ -13,10 +13,11 @@ engine only connects them, like bluesky's RunEngine.  By job:
 
 from .context import RunContext, pool_size
 from .execute import RunFailure, RunResult, RunSummary, check_loops, execute, run_meta, summary_of
-from .plans import run_plans
+from .plans import PlanOrder, run_plans
 from .resume import claimed, completed_keys, summary_from_archive
 
 __all__ = [
+    "PlanOrder",
     "RunContext",
     "RunFailure",
     "RunResult",

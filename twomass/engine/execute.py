@@ -52,6 +52,8 @@ class RunSummary:
     status: str
     reason: str = ""
     skipped: bool = False
+    plan_key: str = ""
+    """The plan's key (:attr:`~twomass.experiments.ExperimentPlan.key`): which plan of a request this run is."""
 
     def to_dict(self) -> dict[str, Any]:
         return dict(vars(self))
@@ -249,4 +251,4 @@ def summary_of(plan: ExperimentPlan, run_id: str, t_s: np.ndarray, r_m: np.ndarr
     m = run_metrics(t_s, r_m, y_m, u_V, plan.eval_start_s, plan.eval_stop_s)
     return RunSummary(run_id=run_id, protocol=plan.protocol, controller=plan.controller_name, delay_factor=plan.delay_factor,
                       tau_s=plan.tau_s, repetition=plan.repetition, seed=plan.seed, e_rms_mm=m.e_rms_mm, e_max_mm=m.e_max_mm,
-                      u_max_V=m.u_max_V, status=status, reason=reason, skipped=skipped)
+                      u_max_V=m.u_max_V, status=status, reason=reason, skipped=skipped, plan_key=plan.key)

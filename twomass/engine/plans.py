@@ -27,7 +27,47 @@ from .context import RunContext
 from .execute import RunFailure, RunResult, check_loops, execute
 from .resume import claimed, completed_keys, summary_from_archive
 
-__all__ = ["run_plans"]
+__all__ = ["PlanOrder", "run_plans"]
+
+
+class PlanOrder:
+    """Results handed on in the plans' order while they arrive in any: ``order.add(result)`` as each run ends (the
+    ``on_result`` of :func:`run_plans`) calls ``emit`` for it and every later one that is ready, once all before
+    it have been handed on; :meth:`flush` hands on what is still held (after a plan that never ended).
+
+    Parameters
+    ----------
+    keys : sequence of str
+        The plans' keys, in order (:meth:`~twomass.experiments.planset.PlanSet.keys`).
+    emit : callable
+        What receives each result.
+    """
+
+    def __init__(self, keys: Sequence[str], emit: Callable[[RunResult], None]) -> None:
+        self._index = {key: i for i, key in enumerate(keys)}
+        self._emit = emit
+        self._held: dict[int, RunResult] = {}
+        self._next = 0
+        self._extra = len(self._index)
+
+    def add(self, result: RunResult) -> None:
+        """One result, as it arrives (a key not among the plans' is handed on after them all)."""
+        i = self._index.get(result.plan_key)
+        if i is None:
+            i, self._extra = self._extra, self._extra + 1
+        self._held[i] = result
+        self._hand_on()
+
+    def flush(self) -> None:
+        """Hand on every result still held, in order."""
+        for i in sorted(self._held):
+            self._next = max(self._next, i)
+            self._hand_on()
+
+    def _hand_on(self) -> None:
+        while self._next in self._held:
+            self._emit(self._held.pop(self._next))
+            self._next += 1
 
 
 @dataclass(frozen=True)
