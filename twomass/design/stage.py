@@ -8,7 +8,7 @@ import warnings
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -129,6 +129,25 @@ def _memo(cfg: Config, name: str, make: Any) -> Any:
     return value
 
 
+K = TypeVar("K")
+V = TypeVar("V")
+
+
+class _Memo(dict[K, V]):
+    """What this process made or loaded, by key, holding at most ``size`` entries (the oldest goes first)."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.size = size
+
+    def keep(self, key: K, value: V) -> V:
+        """Hold ``value`` under ``key`` (making room first); returns it."""
+        if key not in self and len(self) >= self.size:
+            self.pop(next(iter(self)))
+        self[key] = value
+        return value
+
+
 def _id(inputs: dict[str, Any]) -> str:
     """A short hash of ``inputs``, for this process's caches."""
     return hashlib.sha256(json.dumps(inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -158,14 +177,11 @@ def build_controller(cfg: Config, name: str) -> Controller:
             _check_finite(label, A=ctrl.A, B=ctrl.B, C=ctrl.C, D=ctrl.D, numerator=ctrl.C_y.numerator,
                           denominator=ctrl.C_y.denominator)
         store.save_json("controller", inputs, ctrl.to_dict())
-    if len(_DESIGNS) >= _DESIGN_CACHE_SIZE:
-        _DESIGNS.pop(next(iter(_DESIGNS)))
-    _DESIGNS[key] = ctrl
-    return ctrl
+    return _DESIGNS.keep(key, ctrl)
 
 
 _DESIGN_CACHE_SIZE = 16
-_DESIGNS: dict[str, Controller] = {}
+_DESIGNS: _Memo[str, Controller] = _Memo(_DESIGN_CACHE_SIZE)
 """Designs made (or loaded) in this process, by their inputs: a design is a pure function of them, and the
 H-infinity synthesis alone takes about a second (a report, a campaign after its runs, identify's stages
 would each redo it)."""
@@ -205,13 +221,10 @@ def design_verdict(cfg: Config, ctrl: Controller, analysis: ControllerAnalysis |
             for f in cfg.protocol.delay_factors:  # the plans at those delays record their loop: stored with the
                 loop_prediction(cfg, ctrl, f * tau_n)  # verdict while the toolbox is loaded, not by a later run
         store.save_json("verdict", inputs, verdict.to_record())
-    if len(_VERDICTS) >= _DESIGN_CACHE_SIZE:
-        _VERDICTS.pop(next(iter(_VERDICTS)))
-    _VERDICTS[key] = verdict
-    return verdict
+    return _VERDICTS.keep(key, verdict)
 
 
-_VERDICTS: dict[str, SpecVerdict] = {}
+_VERDICTS: _Memo[str, SpecVerdict] = _Memo(_DESIGN_CACHE_SIZE)
 """Verdicts made in this process, by configuration digest, protocol delays, specification and controller
 (the delays and the specification are not in the digest)."""
 
@@ -241,13 +254,11 @@ def loop_check(cfg: Config, ctrl: Controller, tau_s: float) -> PlantsStability:
     if key not in _STABILITY:
         with _design_numerics(f"the loop of {ctrl.label}"):
             each = {name: loop_stability(ctrl.C_fb * G, tau_s) for name, G in model_plants(cfg).items()}
-        if len(_STABILITY) >= 4 * _DESIGN_CACHE_SIZE:
-            _STABILITY.pop(next(iter(_STABILITY)))
-        _STABILITY[key] = PlantsStability(each)
+        return _STABILITY.keep(key, PlantsStability(each))
     return _STABILITY[key]
 
 
-_STABILITY: dict[tuple[str, str, float], PlantsStability] = {}
+_STABILITY: _Memo[tuple[str, str, float], PlantsStability] = _Memo(4 * _DESIGN_CACHE_SIZE)
 """Stability checks made in this process, by (model, controller, delay): a plan's and the verdict's share them."""
 
 
@@ -278,13 +289,10 @@ def loop_prediction(cfg: Config, ctrl: Controller, tau_s: float) -> dict[str, An
                "unstable_on": "" if stab.stable else worst, "crossover_rad_s": m.crossover_rad_s,
                "phase_margin_deg": m.min_phase_margin_deg, "gain_margin": m.gain_margin}
         store.save_json("loop", inputs, out)
-    if len(_LOOPS) >= 4 * _DESIGN_CACHE_SIZE:
-        _LOOPS.pop(next(iter(_LOOPS)))
-    _LOOPS[key] = out
-    return dict(out)
+    return dict(_LOOPS.keep(key, out))
 
 
-_LOOPS: dict[str, dict[str, Any]] = {}
+_LOOPS: _Memo[str, dict[str, Any]] = _Memo(4 * _DESIGN_CACHE_SIZE)
 """Loop predictions made (or loaded) in this process, by model, controller and delay."""
 
 
