@@ -70,6 +70,45 @@ def test_plain_log_labels():
     assert plain_power("") == "" and plain_power(r"$C_\infty$") == r"$C_\infty$"  # anything else unchanged
 
 
+
+def test_save_solves_the_layout_once_and_draws_what_savefig_with_the_layout_on_draws(tmp_path):
+    """:func:`save` runs the constrained layout by itself (no draw without output), freezes it and writes both files, each
+    drawn once; the PNG is pixel for pixel
+    what matplotlib's own ``savefig`` with the layout engine on writes (which solves it again in each draw)."""
+    from matplotlib.image import imread
+
+    from twomass.report.figures import PNG_DPI, new_figure, plain_log_ticks, save
+
+    def draw():
+        fig = new_figure(figsize=(6.4, 5.2), layout="constrained")
+        ax_m, ax_p = fig.subplots(2, 1, sharex=True)
+        w = np.logspace(-2, 3, 400)
+        ax_m.loglog(w, 1e3 / (1 + (w / 2.0) ** 2), label=r"$|G(j\omega)|$")
+        ax_p.semilogx(w, -np.degrees(np.arctan(w)))
+        ax_m.set_ylabel("magnitude [m/V]")
+        ax_p.set_xlabel(r"frequency $\omega$ [rad/s]")
+        ax_m.legend()
+        ax_m.grid(True, which="both")
+        ax_m.set_title("a long title, which the layout must make room for")
+        plain_log_ticks(ax_m)
+        return fig
+
+    fig = draw()
+    solved, drawn = [], []
+    engine, fig_draw = fig.get_layout_engine(), fig.draw
+    run = engine.execute
+    engine.execute = lambda f: (solved.append(1), run(f))[1]
+    fig.draw = lambda renderer: (drawn.append(1), fig_draw(renderer))[1]
+    png, pdf = save(fig, tmp_path / "ours", "f")
+    assert solved == [1] and fig.get_layout_engine() is None  # solved once, then frozen
+    assert drawn == [1, 1]  # one draw per file, none without output
+    assert pdf.read_bytes().startswith(b"%PDF") and pdf.stat().st_size > 1000
+    theirs = tmp_path / "theirs.png"
+    draw().savefig(theirs, format="png", dpi=PNG_DPI)
+    a, b = imread(png), imread(theirs)
+    assert a.shape == b.shape == (round(5.2 * PNG_DPI), round(6.4 * PNG_DPI), 4)
+    assert np.array_equal(a, b)
+
 # ------------------------------------------------------------------ the cache itself
 class _Fig:
     """A fake figure: counts its renders, writes a PNG and a PDF that hold its content."""

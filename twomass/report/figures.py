@@ -124,18 +124,21 @@ def plain_log_ticks(ax: Any, axis: str = "both") -> None:
 def save(fig: Figure, out_dir: Path, stem: str) -> list[Path]:
     """Write ``stem.png`` (:data:`PNG_DPI`) and ``stem.pdf``; returns both paths.
 
-    The layout engine runs once, in a draw without output, and is then switched off:
-    matplotlib would otherwise solve the layout twice per file (once in a dry draw
-    before each ``savefig``, once in the draw itself); the PNG and the PDF are each
-    drawn once, with the same layout.
+    The layout engine runs once, by itself, and is then switched off: matplotlib would
+    otherwise solve it again in each file's draw.  It is not run through a draw without
+    output (``Figure.draw_without_rendering``), which would draw every artist once more
+    for nothing (a sixth of a design figure's time); the PNG and the PDF are each drawn
+    once, with the same layout, pixel for pixel what ``savefig`` with the layout engine on
+    writes (tested).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     png, pdf = out_dir / f"{stem}.png", out_dir / f"{stem}.pdf"
     fig.set_dpi(PNG_DPI)  # the layout is solved at the PNG's resolution
-    if fig.get_layout_engine() is not None:
-        fig.draw_without_rendering()  # the layout, solved once
-        fig.set_layout_engine(None)  # frozen: the axes and titles keep their places, and no file draws twice
+    engine = fig.get_layout_engine()
+    if engine is not None:
+        engine.execute(fig)  # the layout, solved once (what Figure.draw does first, without the draw)
+        fig.set_layout_engine(None)  # frozen: the axes and titles keep their places, and no file solves it again
     atomic_write(png, lambda p: fig.savefig(p, format="png", dpi=PNG_DPI))  # whole or not at all, as every output
     atomic_write(pdf, lambda p: fig.savefig(p, format="pdf"))
     if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
