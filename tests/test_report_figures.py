@@ -338,6 +338,148 @@ def test_forked_workers_draw_the_same_files(tmp_path):
     assert produce([f.job() for f in figs], tmp_path, workers=2).reused == ["a", "b", "c"]
 
 
+# ------------------------------------------------------------------ the drawing process
+class _Where(_Fig):
+    """A fake figure that writes where (pid) and when (monotonic clock) it was drawn; ``die`` kills a drawing
+    process other than ``home`` (SIGKILL: the OOM killer) instead of drawing."""
+
+    def __init__(self, stem: str, content: str, die: bool = False) -> None:
+        super().__init__(stem, content)
+        self.home, self.die = os.getpid(), die
+
+    def render(self, out: Path) -> list[Path]:
+        import signal
+        import time
+
+        if self.die and os.getpid() != self.home:
+            os.kill(os.getpid(), signal.SIGKILL)
+        self.calls += 1
+        p = out / f"{self.stem}.png"
+        p.write_text(json.dumps({"pid": os.getpid(), "t": time.monotonic()}))
+        return [p]
+
+
+def _drawn(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def _gone(pid: int, timeout_s: float = 10.0) -> bool:
+    """Whether ``pid`` has ended (gone, or a zombie nobody reaped yet) within ``timeout_s``."""
+    import time
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    return True
+        except FileNotFoundError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_the_drawing_process_draws_ahead_and_produce_takes_what_it_drew(tmp_path, empty_store):
+    """Figures handed to ``drawing`` are drawn at once, elsewhere, while this process goes on; ``produce`` takes
+    them from there (and hands it the rest); the drawing process and its helpers end with the block."""
+    import time
+
+    figcache.forget()
+    a, b, c = _Where("a", "1"), _Where("b", "2"), _Where("c", "3")
+    with figcache.drawing([a.job(), b.job()], workers=2, background=True):
+        batch = figcache._ACTIVE[-1].ahead[a.job().key][0]
+        end = time.monotonic() + 120
+        while not batch.done() and time.monotonic() < end:  # this process "works" meanwhile
+            time.sleep(0.05)
+        asked = time.monotonic()
+        done = produce([a.job(), b.job(), c.job()], tmp_path, workers=2)
+        assert done.rendered == ["a", "b", "c"] and [p.name for p in done.files] == ["a.png", "b.png", "c.png"]
+        got = {s: _drawn(tmp_path / f"{s}.png") for s in "abc"}
+        assert got["a"]["t"] < asked and got["b"]["t"] < asked  # drawn ahead, before produce asked
+        assert got["a"]["pid"] == got["b"]["pid"] != os.getpid()  # background: by the drawing process alone
+        assert (a.calls, b.calls, c.calls) == (0, 0, 0)  # nothing drawn here
+        two = produce([_Where("d", "4").job(), _Where("e", "5").job()], tmp_path / "two", workers=2)
+        pids = {_drawn(p)["pid"] for p in two.files}
+        assert len(pids) == 2 and os.getpid() not in pids  # a batch someone waits for: shared with a helper
+    drawers = pids | {got["a"]["pid"]}
+    assert all(_gone(pid) for pid in drawers)
+    assert produce([a.job(), b.job(), c.job()], tmp_path, workers=2).reused == ["a", "b", "c"]
+
+
+def test_what_is_in_the_store_is_not_drawn_ahead(tmp_path, empty_store):
+    figcache.forget()
+    a = _Where("a", "stored")
+    produce([a.job()], tmp_path / "one", workers=1)
+    figcache.forget()
+    with figcache.drawing([a.job()], workers=2):
+        assert not figcache._ACTIVE  # nothing to draw: no drawing process
+        assert produce([a.job()], tmp_path / "two", workers=2).restored == ["a"]
+
+
+def test_a_drawing_process_that_dies_leaves_its_figures_to_this_one(tmp_path, empty_store):
+    figcache.forget()
+    a, b = _Where("a", "x", die=True), _Where("b", "y", die=True)
+    with figcache.drawing([a.job()], workers=2, background=True):
+        done = produce([a.job(), b.job()], tmp_path, workers=2)
+    assert done.rendered == ["a", "b"]
+    assert {_drawn(p)["pid"] for p in done.files} == {os.getpid()}  # the drawing process died: drawn here
+    assert (a.calls, b.calls) == (1, 1)
+
+
+def test_a_figure_that_cannot_be_sent_is_drawn_here(tmp_path):
+    figcache.forget()
+    where: list[int] = []
+
+    def render(out: Path) -> list[Path]:  # a closure: cannot be pickled
+        where.append(os.getpid())
+        (out / "z.png").write_bytes(b"z")
+        return [out / "z.png"]
+
+    done = produce([FigureJob("z", figure_key("z", {"v": 1}), render)], tmp_path, workers=2)
+    assert done.rendered == ["z"] and where == [os.getpid()] and (tmp_path / "z.png").read_bytes() == b"z"
+
+
+def test_split_balances_the_drawing_costs():
+    assert figcache._split([1.0, 0.6, 1.0, 0.2], 2) == [[0, 1], [2, 3]]  # 1.6 and 1.2: longest first, into the least loaded
+    assert figcache._split([0.5], 3) == [[0], [], []]
+    assert sorted(i for g in figcache._split([0.3] * 7, 2) for i in g) == list(range(7))
+
+
+@pytest.mark.slow  # draws the six figures in a report process, then again here (about 8 s on 2 cores); CI runs it
+def test_a_report_s_figures_drawn_ahead_elsewhere_are_those_drawn_here(tmp_path, empty_store):
+    """``twomass report``'s way: the design figures drawn ahead in the drawing process, the time responses handed to
+    it; the report's own process never imports matplotlib, and every PNG is pixel for pixel what drawing here gives."""
+    from matplotlib.image import imread
+
+    cfg = load_config(overrides={"protocol": {"repetitions": 1}})
+    a = _archive(tmp_path / "a", cfg, delays=(0.9, 1.0))
+    cfg_file = tmp_path / "cfg.toml"
+    cfg_file.write_text(cfg.to_toml())
+    script = (
+        "import json, sys\n"
+        "from twomass.archive import open_archive\n"
+        "from twomass.config import load_config\n"
+        "from twomass.report.build import build_report\n"
+        "from twomass.report.designfigs import drawing_ahead\n"
+        f"cfg = load_config([{str(cfg_file)!r}])\n"
+        "with drawing_ahead(cfg):\n"
+        f"    rep = build_report(cfg, open_archive({str(a.root)!r}), {str(tmp_path / 'there')!r}, workers=2)\n"
+        "print(json.dumps({'rendered': rep.figures.rendered, 'mpl': 'matplotlib' in sys.modules}))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                       env={**os.environ, figcache.STORE_ENV: str(tmp_path / "store")})
+    assert r.returncode == 0, r.stderr
+    there = json.loads(r.stdout)
+    assert sorted(there["rendered"]) == sorted(DESIGN_FIGURES + TIME_FIGURES) and there["mpl"] is False
+    figcache.forget()
+    here = build_report(cfg, a, tmp_path / "here", workers=1)
+    assert sorted(here.figures.rendered) == sorted(DESIGN_FIGURES + TIME_FIGURES)
+    for stem in DESIGN_FIGURES + TIME_FIGURES:
+        x, y = imread(tmp_path / "there" / f"{stem}.png"), imread(tmp_path / "here" / f"{stem}.png")
+        assert x.shape == y.shape and np.array_equal(x, y), stem
+        assert (tmp_path / "there" / f"{stem}.pdf").read_bytes()[:5] == b"%PDF-"
+
+
 def test_the_key_covers_the_drawing_code():
     k = figure_key("x", {"v": 1})
     assert figure_key("x", {"v": 1}) == k and figure_key("x", {"v": 2}) != k and figure_key("y", {"v": 1}) != k

@@ -90,26 +90,29 @@ def register(app: typer.Typer) -> None:
         A figure is drawn again only when what it shows changed since the last report into the same directory (its runs,
         the configuration, the drawing code; recorded in .figures.json there).
         """
-        from ..archive import open_archive, resolve_path
-        from ..archive.layout import REPORT, Layout
-        from ..outputs import check_out_dir
-        from ..report.build import build_report, check_driver_choice, open_compare_archive
+        from ..report.designfigs import drawing_ahead
 
         cfg = config()
-        check_driver_choice(driver)  # every option is checked before anything is written
-        layout = Layout(resolve_path(archive))
-        if out is not None:
-            layout.check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
-            check_out_dir(out, "--out", allow={REPORT})
-        other = open_compare_archive(layout, compare_archive, out) if compare_archive is not None else None
-        arch = open_archive(archive, create=run_missing)
-        if run_missing:
-            from ..campaign import run_campaign  # the campaign designs controllers: only load it to run
-            from ..engine import RunContext
+        with drawing_ahead(cfg):  # first thing: the design figures are drawn while the rest is imported and evaluated
+            from ..archive import open_archive, resolve_path
+            from ..archive.layout import REPORT, Layout
+            from ..outputs import check_out_dir
+            from ..report.build import build_report, check_driver_choice, open_compare_archive
 
-            run_campaign(cfg, RunContext(arch, workers=2))  # what the archive lacks of the campaign, on the twin
-        rep = build_report(cfg, arch, out, compare_paper=compare_paper, driver=driver, any_config=any_config,
-                           compare_archive=other)
+            check_driver_choice(driver)  # every option is checked before anything is written
+            layout = Layout(resolve_path(archive))
+            if out is not None:
+                layout.check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
+                check_out_dir(out, "--out", allow={REPORT})
+            other = open_compare_archive(layout, compare_archive, out) if compare_archive is not None else None
+            arch = open_archive(archive, create=run_missing)
+            if run_missing:
+                from ..campaign import run_campaign  # the campaign designs controllers: only load it to run
+                from ..engine import RunContext
+
+                run_campaign(cfg, RunContext(arch, workers=2))  # what the archive lacks of the campaign, on the twin
+            rep = build_report(cfg, arch, out, compare_paper=compare_paper, driver=driver, any_config=any_config,
+                               compare_archive=other)
         if as_json:
             emit_json(rep.to_dict())
         else:

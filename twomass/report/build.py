@@ -50,6 +50,7 @@ from ..files import atomic_write_bytes
 from ..names import CONTROLLERS, DISPLAY
 from ..timestamps import utc_now
 from . import render
+from .designfigs import design_figure_jobs, drawing_ahead
 from .figcache import FigureJob, Produced, figure_key, produce
 
 __all__ = [
@@ -235,12 +236,6 @@ def _evaluated_metrics(archive: Archive) -> tuple[Evaluation, pd.DataFrame]:
 
 FIGURE_COLUMNS = ["t_s", "r_m", "y_m", "u_V"]
 """The sample columns the time-response figures draw (of the archive's :data:`~twomass.archive.schemas.SAMPLE_COLUMNS`)."""
-"""The controllers drawn, in their legend order (:data:`twomass.design.CONTROLLERS`; not imported: it loads the control toolbox)."""
-DESIGN_CODE = ("report/figures.py", "design", "model", "paper.py", "config")
-"""The parts of twomass whose source enters the design figures' cache keys (they compute or draw them)."""
-DESIGN_PACKAGES = ("control", "slycot", "scipy", "numpy")
-"""The distributions whose versions enter the design figures' cache keys (they design the controllers and
-compute the frequency responses)."""
 TIME_CODE = ("report/figures.py", "report/build.py", "archive/store.py", "archive/mcapio.py")
 """The parts of twomass whose source enters the time-response figures' keys (they select, read and draw the samples)."""
 
@@ -295,6 +290,7 @@ class _TimeFigure:
     def __init__(self, stem: str, series: list[_Series], samples: _Samples, draw: dict[str, Any]) -> None:
         from .figures import _row_key
 
+        self.stem = stem
         self.series = series
         self.samples = samples
         self.draw = draw
@@ -317,7 +313,11 @@ class _TimeFigure:
 
         if not self.drawn:
             return []
-        return time_responses(self.drawn, out, self.job.stem, **self.draw)
+        return time_responses(self.drawn, out, self.stem, **self.draw)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """What :meth:`render` needs, once prepared (its samples), and nothing of the archive: sent to the drawing process."""
+        return {"stem": self.stem, "drawn": self.drawn, "draw": self.draw}
 
     def shown(self) -> list[str]:
         """The runs the figure shows (all its lines unless some could not be read)."""
@@ -411,40 +411,6 @@ def _run_figures(cfg: Config, archive: Archive, all_metrics: pd.DataFrame, drive
     return done.files, sorted({r for f in figs for r in f.shown()})
 
 
-def _design_figure_jobs(cfg: Config) -> list[FigureJob]:
-    """The design figures (Bode plot of the open loops, feedforward magnitudes, disturbance sensitivity), keyed by the
-    configuration's digest and the design and drawing code; the controllers are designed only if one has to be drawn."""
-    made: dict[str, Any] = {}
-
-    def prepare() -> None:
-        if not made:
-            from ..design import CONTROLLERS, build_controller
-            from ..paper import printed_c_fo, printed_c_inf
-
-            made["ctrls"] = {n: build_controller(cfg, n) for n in CONTROLLERS}
-            made["printed"] = {"fo": printed_c_fo(), "hinf": -printed_c_inf()[1]}
-
-    def bode(out: Path) -> list[Path]:
-        from .figures import bode_open_loops
-
-        return bode_open_loops(cfg, made["ctrls"], out, made["printed"])
-
-    def feedforward(out: Path) -> list[Path]:
-        from .figures import feedforward_magnitudes
-
-        return feedforward_magnitudes(cfg, made["ctrls"], out)
-
-    def sensitivity(out: Path) -> list[Path]:
-        from .figures import sensitivity_magnitudes
-
-        return sensitivity_magnitudes(cfg, made["ctrls"], out)
-
-    inputs = {"config_digest": cfg.digest(), "printed": True}
-    return [FigureJob(stem, figure_key(stem, inputs, DESIGN_CODE, DESIGN_PACKAGES), fn, prepare, cost=cost)
-            for stem, fn, cost in (("bode_open_loop", bode, 1.0), ("feedforward_magnitude", feedforward, 0.6),
-                                   ("disturbance_sensitivity", sensitivity, 1.0))]
-
-
 def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, compare_paper: bool = False,
                  driver: str = "auto", any_config: bool = False, figures: bool = True,
                  compare_archive: Archive | str | Path | None = None, workers: int | None = None) -> Report:
@@ -475,7 +441,10 @@ def build_report(cfg: Config, archive: Archive, out_dir: Path | None = None, com
         raise InputError(f"cannot create the report directory {out}: {exc.strerror}") from None
     assert fd is not None  # wait=True
     try:
-        return _write_report(cfg, archive, out, compare_paper, driver, any_config, figures, cmp_arch, workers)
+        if not figures:
+            return _write_report(cfg, archive, out, compare_paper, driver, any_config, figures, cmp_arch, workers)
+        with drawing_ahead(cfg, workers):  # the design figures are drawn while the runs are evaluated
+            return _write_report(cfg, archive, out, compare_paper, driver, any_config, figures, cmp_arch, workers)
     finally:
         release_file(fd, out / LOCK)
 
@@ -585,7 +554,7 @@ def _write_report(cfg: Config, archive: Archive, out: Path, compare_paper: bool,
     drawn: Produced | None = None
     if figures:
         time_figs = _run_figure_jobs(cfg, archive, all_metrics, drivers, cmp_fig)
-        drawn = produce(_design_figure_jobs(cfg) + [f.job for f in time_figs] + _identification_jobs(cfg, archive), out, workers)
+        drawn = produce(design_figure_jobs(cfg) + [f.job for f in time_figs] + _identification_jobs(cfg, archive), out, workers)
         figs = drawn.files
         shown = sorted({r for f in time_figs for r in f.shown()})
     files += figs
@@ -620,14 +589,12 @@ def _identification_jobs(cfg: Config, archive: Archive) -> list[FigureJob]:
     if not points or coeffs is None:
         return []
     x1_range_m = (cfg.rig.x1_min_m, cfg.rig.x1_max_m)
+    from functools import partial
 
-    def render(out: Path) -> list[Path]:
-        from .figures import uss_fit
-
-        return uss_fit(points, coeffs, x1_range_m, out)
+    from .figures import uss_fit
 
     key = figure_key("u_ss_fit", {"points": points, "coeffs": coeffs, "x1_range_m": x1_range_m}, ("report/figures.py", "model"))
-    return [FigureJob("u_ss_fit", key, render)]
+    return [FigureJob("u_ss_fit", key, partial(uss_fit, points, coeffs, x1_range_m))]  # picklable: drawn in the drawing process
 
 
 def _figure_captions() -> dict[str, str]:

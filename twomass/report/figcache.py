@@ -24,8 +24,11 @@ move.
    (*restored*): a report into a new directory, in a new process, does not draw
    the design figures of a configuration drawn before (3-4 s with the import of
    the control toolbox);
-4. the rest is drawn (*rendered*), in up to ``workers`` forked processes when
-   there are several: drawing is CPU-bound Python, a second core halves it.
+4. the rest is drawn (*rendered*), with ``workers`` > 1 in the drawing process:
+   one forked process that imports matplotlib once and forks helpers that
+   inherit it (drawing is CPU-bound Python, a second core halves it). A command
+   starts it early with :func:`drawing`, which draws what needs only the
+   configuration (the design figures) while the command goes on.
    What is drawn is put into the store, which keeps the most recently used
    entries up to :data:`STORE_MAX_BYTES`.
 
@@ -41,10 +44,13 @@ samples) finds that it cannot draw everything its key promises sets
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import Future
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,7 +62,7 @@ from ..files import atomic_write_bytes
 from ..processes import WorkerPool, can_fork, usable_cores
 
 __all__ = ["MANIFEST", "MEMORY_ENTRIES", "STORE", "STORE_ENV", "STORE_FORMAT", "STORE_MAX_BYTES", "FigureJob", "Produced", "code_digest", "dist_version",
-           "figure_key", "forget", "produce", "store_dir", "trusted_store"]
+           "drawing", "figure_key", "forget", "produce", "store_dir", "trusted_store"]
 
 MANIFEST = ".figures.json"
 """The file, in the report directory, that records each figure's key and the sha256 of its files."""
@@ -73,7 +79,6 @@ STORE = CacheStore("figures", STORE_MAX_BYTES, "figure store", "figures are draw
 _KEY = KEY
 
 _MEMORY: OrderedDict[str, dict[str, bytes]] = OrderedDict()
-_PENDING: list[FigureJob] = []  # the jobs the forked workers draw (inherited, never pickled); filled in place
 
 
 @dataclass
@@ -88,6 +93,9 @@ class FigureJob:
         :func:`figure_key` of everything the figure shows.
     render : callable
         ``render(out_dir) -> list[Path]``: draws the figure into ``out_dir``, returns its files (possibly none).
+        Picklable (after ``prepare``) to be drawn in the drawing process; otherwise drawn in this one.  A
+        ``render.load()``, if it has one, is called there first (what the drawing needs, e.g. the controllers),
+        before the drawing process forks its helpers.
     prepare : callable, optional
         Run in this process before ``render`` when the figure has to be drawn (loading what it is drawn from).
     cacheable : bool
@@ -220,32 +228,217 @@ def _prune(store: Path, max_bytes: int = STORE_MAX_BYTES) -> None:
     STORE.prune(store, max_bytes)
 
 
-def _render_pending(i: int, out_dir: str) -> list[Path]:
-    return _PENDING[i].render(Path(out_dir))
-
-
 def _cpus() -> int:
     return usable_cores()
 
 
-def _render(jobs: Sequence[FigureJob], out_dir: Path, workers: int) -> list[list[Path]]:
-    """Draw the jobs, in ``workers`` forked processes if more than one (else, and where none can be forked, here)."""
-    n = min(workers, len(jobs))
-    if n > 1 and can_fork():
-        _PENDING[:] = jobs  # inherited by the workers, which are forked before anything is submitted to them
+# ------------------------------------------------------------------ the drawing process
+#
+# Drawing is done by one forked process (a pool of one, :class:`_Drawer`) that imports what drawing needs
+# (matplotlib and its PDF backend: about 0.8 s) and then forks its helpers, which inherit those imports: the
+# import is paid once, not once per worker.  It is started by :func:`drawing` as early as a command knows what
+# it will draw (the design figures need only the configuration), so that its imports and those figures run
+# while this process imports, runs and evaluates.  What is drawn there comes back as bytes; this process
+# writes every file, records and stores it.
+
+DrawnFiles = list[tuple[str, bytes]]
+"""A figure's files as drawn: (file name, bytes), in the order ``render`` returned them."""
+_Outcome = tuple[bool, Any]
+"""(True, :data:`DrawnFiles`) or (False, the exception the drawing raised)."""
+
+_HELPERS: list[WorkerPool] = []  # in the drawing process: its helpers, forked once it has imported what drawing needs
+_ACTIVE: list[_Drawer] = []  # in the command's process: the drawing processes of the open drawing() blocks, innermost last
+
+
+def _draw_here(items: Sequence[tuple[str, Callable[[Path], list[Path]]]]) -> list[_Outcome]:
+    """Draw ``(stem, render)`` items in this process, each into a private temporary directory; their files as bytes."""
+    import tempfile
+
+    out: list[_Outcome] = []
+    for _stem, render in items:
         try:
-            with WorkerPool(n) as pool:
-                order = sorted(range(len(jobs)), key=lambda i: -jobs[i].cost)  # longest first: the workers end together
+            with tempfile.TemporaryDirectory(prefix="twomass-figure-") as tmp:
+                out.append((True, [(p.name, p.read_bytes()) for p in render(Path(tmp))]))
+        except Exception as exc:  # the drawing's own error (a full disk): reported, never drawn again elsewhere
+            out.append((False, exc))
+    return out
+
+
+def _warm() -> None:
+    """In the drawing process, first thing: import what drawing needs (the helpers forked later inherit it)."""
+    from .figures import preload
+
+    preload()
+
+
+def _helpers(n: int) -> WorkerPool | None:
+    """In the drawing process: its ``n`` helpers, forked at the first batch (after its ``load``, which they inherit)."""
+    if n > 0 and not _HELPERS and can_fork():
+        from multiprocessing.util import Finalize
+
+        pool = WorkerPool(n)
+        for f in [pool.submit(os.getpid) for _ in range(n)]:  # forked now, with what this process holds
+            f.result()
+        _HELPERS.append(pool)
+        Finalize(pool, pool.close, exitpriority=10)  # a drawing process that ends normally ends them first
+    return _HELPERS[0] if _HELPERS else None
+
+
+def _split(costs: Sequence[float], parts: int) -> list[list[int]]:
+    """Indices of ``costs`` in ``parts`` groups of about equal sum: longest first, each into the least loaded."""
+    groups: list[list[int]] = [[] for _ in range(max(1, parts))]
+    load = [0.0] * len(groups)
+    for i in sorted(range(len(costs)), key=lambda i: -costs[i]):
+        g = load.index(min(load))
+        groups[g].append(i)
+        load[g] += costs[i]
+    return groups
+
+
+def _draw_batch(blob: bytes, helpers: int) -> list[_Outcome]:
+    """In the drawing process: draw the pickled ``(stem, cost, render)`` items, split between it and its helpers."""
+    import pickle
+
+    items = pickle.loads(blob)
+    for _, _, render in items:
+        load = getattr(render, "load", None)
+        if callable(load):
+            load()  # e.g. the controllers: once here, inherited by the helpers forked below
+    pool = _helpers(helpers)
+    groups = _split([cost for _, cost, _ in items], 1 + (helpers if pool is not None else 0))
+    pairs = [[(items[i][0], items[i][2]) for i in g] for g in groups]
+    theirs = [(g, pool.submit(_draw_here, p)) for g, p in zip(groups[1:], pairs[1:], strict=True) if g] if pool else []
+    outcomes: dict[int, _Outcome] = dict(zip(groups[0], _draw_here(pairs[0]), strict=True))
+    for g, fut in theirs:
+        try:
+            got = fut.result()
+        except BrokenProcessPool:  # a helper died: its figures are drawn here
+            got = _draw_here([(items[i][0], items[i][2]) for i in g])
+        outcomes.update(zip(g, got, strict=True))
+    return [outcomes[i] for i in range(len(items))]
+
+
+class _Drawer:
+    """The drawing process of a :func:`drawing` block: forked at once, warming up (its imports) while this process works.
+
+    Parameters
+    ----------
+    workers : int
+        Processes that draw at once: the drawing process and ``workers - 1`` helpers it forks.
+    """
+
+    def __init__(self, workers: int) -> None:
+        self.helpers = max(0, workers - 1)
+        self.pool = WorkerPool(1)
+        self.ahead: dict[str, tuple[Future[list[_Outcome]], int]] = {}  # figure key -> (its batch, its place there)
+        self.pool.submit(_warm)  # forks the process now: it imports matplotlib while this one goes on
+
+    def submit(self, batch: bytes, n: int, alone: bool = False) -> list[tuple[Future[list[_Outcome]], int]]:
+        """Hand a :func:`_batch` of ``n`` jobs to the drawing process; each job's (future, place).
+
+        ``alone``: drawn by the drawing process alone, one after the other, on the core this process leaves
+        idle (nobody waits for them yet: splitting them with the helpers would only take cores from this
+        process); otherwise shared with the helpers."""
+        fut = self.pool.submit(_draw_batch, batch, 0 if alone else self.helpers)
+        return [(fut, i) for i in range(n)]
+
+    def close(self) -> None:
+        """End the drawing process and its helpers, at once (what it is still drawing is not needed any more)."""
+        self.pool.terminate()
+        self.pool.close()
+
+
+def _batch(jobs: Sequence[FigureJob]) -> bytes | None:
+    """``jobs`` pickled for the drawing process; None if one cannot be sent there (e.g. a closure: drawn here)."""
+    import pickle
+
+    try:
+        return pickle.dumps([(j.stem, j.cost, j.render) for j in jobs], protocol=pickle.HIGHEST_PROTOCOL)
+    except (pickle.PicklingError, TypeError, AttributeError):
+        return None
+
+
+def _needs_drawing(job: FigureJob) -> bool:
+    """Whether ``job`` would be drawn by :func:`produce` anywhere: neither in this process's memory nor in the store,
+    nor being drawn ahead by an open :func:`drawing` block."""
+    return job.key not in _MEMORY and not any(job.key in d.ahead for d in _ACTIVE) and _stored(job.key) is None
+
+
+@contextlib.contextmanager
+def drawing(ahead: Sequence[FigureJob] = (), workers: int | None = None, background: bool = False) -> Iterator[None]:
+    """Start the drawing process now, for the :func:`produce` calls of this block, and draw ``ahead`` there at once.
+
+    Started as early as a command knows what it will draw, the process imports matplotlib and draws the
+    ``ahead`` figures (e.g. the design figures, which need only the configuration) while this one goes on;
+    :func:`produce` takes them from it when it comes to them, and hands it what else it draws.  Nothing
+    starts for jobs in this process's memory or the figure store, or with ``workers`` 1 or where no
+    process can be forked (then :func:`produce` draws here as it always does).  The process ends with
+    the block: what it has not finished then is not needed.
+
+    Parameters
+    ----------
+    ahead : sequence of FigureJob
+        Jobs whose ``render`` can be sent to another process (picklable) and that need no ``prepare``.
+    workers : int, optional
+        Processes that draw at once (default: up to 2, never more than the usable CPUs).
+    background : bool
+        The block keeps every core busy meanwhile (a campaign's runs): ``ahead`` is drawn by the drawing
+        process alone, one figure after the other, on what the block leaves idle.  Otherwise (a report, which
+        soon waits for them) its helpers share them.
+    """
+    n = min(2, _cpus()) if workers is None else max(1, workers)
+    todo = [j for j in ahead if _needs_drawing(j)]
+    if n < 2 or not can_fork() or not todo:
+        yield
+        return
+    batch = _batch(todo)
+    if batch is None:
+        yield
+        return
+    drawer = _Drawer(n)
+    _ACTIVE.append(drawer)
+    try:
+        drawer.ahead.update({j.key: h for j, h in zip(todo, drawer.submit(batch, len(todo), alone=background), strict=True)})
+        yield
+    finally:
+        _ACTIVE.remove(drawer)
+        drawer.close()
+
+
+def _draw(jobs: Sequence[FigureJob], workers: int) -> list[DrawnFiles]:
+    """The files of ``jobs`` (prepared), drawn by the open :func:`drawing` block's process, by one started for
+    them (``workers`` > 1 and every job can be sent), or here; the first drawing error, in job order, is raised."""
+    ahead = _ACTIVE[-1].ahead if _ACTIVE else {}
+    handles = {j.key: ahead.pop(j.key) for j in jobs if j.key in ahead}
+    rest = [j for j in jobs if j.key not in handles]
+    batch = _batch(rest) if rest and workers > 1 and can_fork() else None
+    own = None
+    if batch is not None:
+        drawer = _ACTIVE[-1] if _ACTIVE else (own := _Drawer(workers))
+        handles.update({j.key: h for j, h in zip(rest, drawer.submit(batch, len(rest)), strict=True)})
+    try:
+        out: list[DrawnFiles] = []
+        for j in jobs:
+            if j.key not in handles:
+                outcome = _draw_here([(j.stem, j.render)])[0]
+            else:
+                fut, i = handles[j.key]
                 try:
-                    futures = {i: pool.submit(_render_pending, i, str(out_dir)) for i in order}
-                except OSError:  # no process could be forked (memory, limits): draw here
-                    raise BrokenProcessPool("cannot fork") from None
-                return [futures[i].result() for i in range(len(jobs))]  # a drawing's own error (a full disk) is raised
-        except BrokenProcessPool:  # no worker could be started, or one died: draw here
-            pass
-        finally:
-            _PENDING.clear()
-    return [job.render(out_dir) for job in jobs]
+                    outcome = fut.result()[i]
+                except BrokenProcessPool:  # the drawing process could not start or died: this figure is drawn here
+                    outcome = _draw_here([(j.stem, j.render)])[0]
+            out.append(_unwrap(outcome))
+        return out
+    finally:
+        if own is not None:
+            own.close()
+
+
+def _unwrap(outcome: _Outcome) -> DrawnFiles:
+    ok, value = outcome
+    if not ok:
+        raise value
+    return value
 
 
 def produce(jobs: Sequence[FigureJob], out_dir: Path, workers: int | None = None) -> Produced:
@@ -292,12 +485,12 @@ def produce(jobs: Sequence[FigureJob], out_dir: Path, workers: int | None = None
         if job.prepare is not None:
             job.prepare()
     if todo:
-        rendered = _render(todo, out_dir, min(2, _cpus()) if workers is None else max(1, workers))
-        for job, paths in zip(todo, rendered, strict=True):
-            files[job.stem] = paths
+        drawn = _draw(todo, min(2, _cpus()) if workers is None else max(1, workers))
+        for job, got in zip(todo, drawn, strict=True):
+            files[job.stem] = [atomic_write_bytes(out_dir / name, b) for name, b in got]
             done.rendered.append(job.stem)
             if job.cacheable:
-                data = {p.name: p.read_bytes() for p in paths}
+                data = dict(got)
                 manifest[job.stem] = {"key": job.key, "files": _remember(job.key, data)}
                 _store(job.key, data)
             else:

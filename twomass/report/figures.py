@@ -54,6 +54,7 @@ __all__ = [
     "period_mean",
     "plain_log_ticks",
     "plain_power",
+    "preload",
     "save",
     "sensitivity_magnitudes",
     "time_responses",
@@ -83,6 +84,27 @@ def new_figure(**kwargs: Any) -> Figure:
 _SUPERSCRIPT = str.maketrans("0123456789-", "⁰¹²³⁴⁵⁶⁷⁸⁹⁻")
 _MATH_POWER = re.compile(r"\$\\mathdefault\{(-?)(?:([0-9.]+)\\times)?([0-9.]+)\^\{(-?\d+)\}\}\$")
 _MATH_NUMBER = re.compile(r"\$\\mathdefault\{(-?[0-9.e+]+)\}\$")
+
+
+def preload() -> None:
+    """Import what drawing needs (matplotlib, its Agg and PDF backends, the model and frequency responses) and draw
+    one small figure into memory (fonts, the mathtext parser, the PDF writer's first use): the drawing process does
+    this once, before it forks the helpers that inherit it (:mod:`twomass.report.figcache`)."""
+    import io
+
+    from matplotlib.backends import backend_pdf  # noqa: F401  (imported at the first PDF otherwise)
+
+    from .. import model  # noqa: F401
+    from ..design import margins  # noqa: F401
+
+    fig = new_figure(figsize=(2.0, 1.5), layout="constrained")
+    ax = fig.subplots()
+    ax.loglog([1.0, 10.0], [1.0, 10.0], label=r"$\omega$")
+    ax.set_title("preload")
+    ax.legend()
+    plain_log_ticks(ax)
+    for fmt in ("png", "pdf"):
+        fig.savefig(io.BytesIO(), format=fmt)
 
 
 def plain_power(label: str) -> str:
