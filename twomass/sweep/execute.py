@@ -285,8 +285,11 @@ def connect(scheduler: str | None = None, workers: int | None = None, dashboard:
                               f"`dask worker {addr}`") from None
     else:
         n = workers or usable_cores()
+        # the embedded workers log only what is CRITICAL: a task's error reaches the client as its exception, and what they
+        # log at ERROR is their shutdown (under load, a heartbeat to a scheduler that has closed: a traceback on stderr
+        # after a sweep that succeeded, seen in test_concurrency)
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0" if dashboard else None,
-                               silence_logs=logging.ERROR, death_timeout=30)
+                               silence_logs=logging.CRITICAL, death_timeout=30)
         client = Client(cluster, set_as_default=False)
         cl = Cluster(client=client, address=cluster.scheduler_address, embedded=True, cluster=cluster, dashboard=dashboard)
     _check_workers(cl)
