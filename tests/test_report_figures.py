@@ -418,8 +418,14 @@ def test_what_is_in_the_store_is_not_drawn_ahead(tmp_path, empty_store):
 
 def test_a_drawing_process_that_dies_leaves_its_figures_to_this_one(tmp_path, empty_store):
     figcache.forget()
+    import time
+
     a, b = _Where("a", "x", die=True), _Where("b", "y", die=True)
     with figcache.drawing([a.job()], workers=2, background=True):
+        batch = figcache._ACTIVE[-1].ahead[a.job().key][0]
+        end = time.monotonic() + 120
+        while not batch.done() and time.monotonic() < end:  # it died drawing a: b is handed to a pool that is gone
+            time.sleep(0.05)
         done = produce([a.job(), b.job()], tmp_path, workers=2)
     assert done.rendered == ["a", "b"]
     assert {_drawn(p)["pid"] for p in done.files} == {os.getpid()}  # the drawing process died: drawn here

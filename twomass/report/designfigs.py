@@ -22,11 +22,11 @@ if TYPE_CHECKING:
     from ..config import Config
     from ..design.controller import Controller
 
-__all__ = ["DESIGN_CODE", "DESIGN_FIGURES", "DESIGN_PACKAGES", "DesignFigure", "design_figure_jobs", "drawing_ahead"]
+__all__ = ["DESIGN_FIGURES", "DESIGN_FIGURE_CODE", "DESIGN_FIGURE_PACKAGES", "DesignFigure", "design_figure_jobs", "drawing_ahead"]
 
-DESIGN_CODE = ("report/figures.py", "design", "model", "paper.py", "config")
+DESIGN_FIGURE_CODE = ("report/figures.py", "report/designfigs.py", "design", "model", "paper.py", "config")
 """The parts of twomass whose source enters the design figures' cache keys (they compute or draw them)."""
-DESIGN_PACKAGES = ("control", "slycot", "scipy", "numpy")
+DESIGN_FIGURE_PACKAGES = ("control", "slycot", "scipy", "numpy")
 """The distributions whose versions enter the design figures' cache keys (they design the controllers and
 compute the frequency responses)."""
 DESIGN_FIGURES = {"bode_open_loop": 1.0, "feedforward_magnitude": 0.6, "disturbance_sensitivity": 1.0}
@@ -78,7 +78,7 @@ def design_figure_jobs(cfg: Config) -> list[FigureJob]:
     keyed by the configuration's digest and the design and drawing code; the controllers are taken or designed
     only where a figure is drawn."""
     inputs = {"config_digest": cfg.digest(), "printed": True}
-    return [FigureJob(stem, figure_key(stem, inputs, DESIGN_CODE, DESIGN_PACKAGES), DesignFigure(cfg, stem), cost=cost)
+    return [FigureJob(stem, figure_key(stem, inputs, DESIGN_FIGURE_CODE, DESIGN_FIGURE_PACKAGES), DesignFigure(cfg, stem), cost=cost)
             for stem, cost in DESIGN_FIGURES.items()]
 
 

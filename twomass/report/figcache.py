@@ -331,7 +331,11 @@ class _Drawer:
         self.helpers = max(0, workers - 1)
         self.pool = WorkerPool(1)
         self.ahead: dict[str, tuple[Future[list[_Outcome]], int]] = {}  # figure key -> (its batch, its place there)
-        self.pool.submit(_warm)  # forks the process now: it imports matplotlib while this one goes on
+        try:
+            self.pool.submit(_warm)  # forks the process now: it imports matplotlib while this one goes on
+        except BaseException:
+            self.pool.close()
+            raise
 
     def submit(self, batch: bytes, n: int, alone: bool = False) -> list[tuple[Future[list[_Outcome]], int]]:
         """Hand a :func:`_batch` of ``n`` jobs to the drawing process; each job's (future, place).
@@ -346,6 +350,14 @@ class _Drawer:
         """End the drawing process and its helpers, at once (what it is still drawing is not needed any more)."""
         self.pool.terminate()
         self.pool.close()
+
+
+def _start_drawer(workers: int) -> _Drawer | None:
+    """A new drawing process; None where none can be forked now (memory, process limits): then this one draws."""
+    try:
+        return _Drawer(workers)
+    except (OSError, BrokenProcessPool):
+        return None
 
 
 def _batch(jobs: Sequence[FigureJob]) -> bytes | None:
@@ -395,7 +407,10 @@ def drawing(ahead: Sequence[FigureJob] = (), workers: int | None = None, backgro
     if batch is None:
         yield
         return
-    drawer = _Drawer(n)
+    drawer = _start_drawer(n)
+    if drawer is None:
+        yield
+        return
     _ACTIVE.append(drawer)
     try:
         drawer.ahead.update({j.key: h for j, h in zip(todo, drawer.submit(batch, len(todo), alone=background), strict=True)})
@@ -408,15 +423,20 @@ def drawing(ahead: Sequence[FigureJob] = (), workers: int | None = None, backgro
 def _draw(jobs: Sequence[FigureJob], workers: int) -> list[DrawnFiles]:
     """The files of ``jobs`` (prepared), drawn by the open :func:`drawing` block's process, by one started for
     them (``workers`` > 1 and every job can be sent), or here; the first drawing error, in job order, is raised."""
-    ahead = _ACTIVE[-1].ahead if _ACTIVE else {}
-    handles = {j.key: ahead.pop(j.key) for j in jobs if j.key in ahead}
+    handles: dict[str, tuple[Future[list[_Outcome]], int]] = {}
+    for j in jobs:
+        for d in reversed(_ACTIVE):  # drawn ahead by an open block
+            if j.key in d.ahead:
+                handles[j.key] = d.ahead.pop(j.key)
+                break
     rest = [j for j in jobs if j.key not in handles]
     batch = _batch(rest) if rest and workers > 1 and can_fork() else None
     own = None
-    if batch is not None:
-        drawer = _ACTIVE[-1] if _ACTIVE else (own := _Drawer(workers))
-        handles.update({j.key: h for j, h in zip(rest, drawer.submit(batch, len(rest)), strict=True)})
     try:
+        drawer = (_ACTIVE[-1] if _ACTIVE else (own := _start_drawer(workers))) if batch is not None else None
+        if drawer is not None and batch is not None:
+            with contextlib.suppress(BrokenProcessPool):  # the drawing process died already: these are drawn here
+                handles.update({j.key: h for j, h in zip(rest, drawer.submit(batch, len(rest)), strict=True)})
         out: list[DrawnFiles] = []
         for j in jobs:
             if j.key not in handles:
