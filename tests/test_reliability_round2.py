@@ -132,12 +132,16 @@ def test_a_complete_run_short_of_its_plan_is_found_and_repaired(tmp_path, short)
     assert arch.verify(deep=True).ok and arch.runs()["status"].tolist() == ["aborted"]
 
 
+REPS = 3
+"""Repetitions of the campaign whose worker is killed: 36 short runs, so that both workers are busy long enough to be seen."""
+
+
 @pytest.mark.slow  # a campaign with a worker killed: about 10 s
 def test_a_killed_worker_loses_its_plans_and_the_campaign_carries_on(tmp_path):
     """The OOM killer's way (SIGKILL to one pool worker): before, `internal error: BrokenProcessPool`; now the lost
     plans are named, the others run, and resuming runs the lost ones."""
     toml = tmp_path / "s.toml"
-    toml.write_text(SMALL_TOML)
+    toml.write_text(SMALL_TOML.replace("repetitions = 1", f"repetitions = {REPS}"))
     arch = tmp_path / "A"
     cmd = [sys.executable, "-m", "twomass", "--config", str(toml), "campaign", "--archive", str(arch)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
@@ -145,8 +149,9 @@ def test_a_killed_worker_loses_its_plans_and_the_campaign_carries_on(tmp_path):
     victim = None
     while victim is None and time.monotonic() < end and proc.poll() is None:
         kids = psutil.Process(proc.pid).children()
-        if len(kids) >= 2 and open_archive(arch).runs().shape[0] >= 1 if arch.exists() and (arch / "twomass-archive.json").exists() else False:
-            victim = kids[0].pid
+        done = open_archive(arch).runs().shape[0] if (arch / "twomass-archive.json").exists() else 0
+        if len(kids) >= 2 and 1 <= done <= 12 * REPS - 3:  # both workers busy: each holds a plan
+            victim = max(kids, key=lambda k: k.create_time()).pid  # a pool worker (a drawing process is older)
             os.kill(victim, signal.SIGKILL)
         time.sleep(0.05)
     _, err = proc.communicate(timeout=300)
@@ -157,7 +162,7 @@ def test_a_killed_worker_loses_its_plans_and_the_campaign_carries_on(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)  # resume: the lost plans run
     assert res.returncode == 0, res.stderr
     runs = open_archive(arch).runs(status="complete")
-    assert len(runs) == 12 and runs["plan_key"].is_unique
+    assert len(runs) == 12 * REPS and runs["plan_key"].is_unique
     gc = subprocess.run([sys.executable, "-m", "twomass", "archive", "gc", "--archive", str(arch)], capture_output=True, text=True, cwd=ROOT)
     assert gc.returncode == 0
     assert open_archive(arch).verify(deep=True).ok

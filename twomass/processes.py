@@ -259,9 +259,11 @@ class WorkerPool:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        ctx: Any = fork_context() or multiprocessing.get_context("spawn")
+        fork = fork_context()
+        ctx: Any = fork or multiprocessing.get_context("spawn")
         self._pids = ctx.SimpleQueue()
         self._known: set[int] = set()
+        self._workers, self._forked, self._submitted = workers, fork is not None, 0
         self._executor = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                                              initargs=(os.getpid(), self._pids))
 
@@ -277,12 +279,26 @@ class WorkerPool:
 
     def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
         """Run ``fn(*args)`` in a worker (:class:`~concurrent.futures.Future`)."""
-        return self._executor.submit(_in_worker, fn, args)
+        fut = self._executor.submit(_in_worker, fn, args)
+        self._submitted += 1
+        return fut
 
-    def terminate(self) -> None:
-        """SIGTERM to every worker started so far: a busy one interrupts its task, which cleans up; an idle one exits."""
-        while not self._pids.empty():
-            self._known.add(self._pids.get())
+    def terminate(self, wait_s: float = 1.0) -> None:
+        """SIGTERM to every worker started so far: a busy one interrupts its task, which cleans up; an idle one exits.
+
+        A worker forked a moment ago may not have said its pid yet; it is waited for, up to ``wait_s`` [s]
+        (otherwise it would run its first task to the end before :meth:`close` could end it)."""
+        import time
+
+        started = self._workers if self._forked else min(self._workers, self._submitted)  # fork: all at the first submit
+        want = started if self._submitted else 0
+        end = time.monotonic() + wait_s
+        while True:
+            while not self._pids.empty():
+                self._known.add(self._pids.get())
+            if len(self._known) >= want or time.monotonic() > end:
+                break
+            time.sleep(0.002)
         for pid in self._known:
             if _is_child(pid):  # not a pid that a worker which ended left to another process
                 with contextlib.suppress(OSError):

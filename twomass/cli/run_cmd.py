@@ -177,49 +177,42 @@ def register(app: typer.Typer) -> None:
         Runs already complete in the archive are not repeated (a killed campaign resumes)."""
         from contextlib import nullcontext
 
+        from ..campaign import prepare_campaign
+        from ..drivers import DriverSpec
+        from ..engine import RunContext
+        from ..errors import InputError
+        from ..live import check_live_wait, live_observers, parse_live_address
+        from ..processes import usable_cores
         from ..report.designfigs import drawing_ahead
 
         cfg = config()
-        # first thing, on the simulated rig: the report's design figures are drawn while the campaign imports, prepares
-        # and runs (on hardware, or paced, nothing competes with the real-time link)
-        with drawing_ahead(cfg, background=True) if driver == "sim" and not realtime else nullcontext():
-            _campaign(cfg, archive, out, driver, target, workers, live, live_wait, realtime, allow_unstable, as_json)
+        workers = usable_cores() if workers is None else workers  # the live view and the rig run one at a time anyway
+        if workers < 1:
+            raise InputError("--workers must be >= 1")
+        spec = DriverSpec(driver, target, realtime)
+        if live is not None:
+            parse_live_address(live)  # a bad address ends here, before the archive is created
+        check_live_wait(live, live_wait)
+        if out is not None:
+            from ..archive import resolve_path
+            from ..archive.layout import REPORT, Layout
+            from ..outputs import check_out_dir
 
-
-def _campaign(cfg: Config, archive: Path | None, out: Path | None, driver: str, target: str | None, workers: int | None,
-              live: str | None, live_wait: float | None, realtime: bool, allow_unstable: bool, as_json: bool) -> None:
-    """``twomass campaign`` once its configuration is read (see :func:`register`'s ``campaign``)."""
-    from ..campaign import prepare_campaign
-    from ..drivers import DriverSpec
-    from ..engine import RunContext
-    from ..errors import InputError
-    from ..live import check_live_wait, live_observers, parse_live_address
-    from ..processes import usable_cores
-
-    workers = usable_cores() if workers is None else workers  # the live view and the rig run one at a time anyway
-    if workers < 1:
-        raise InputError("--workers must be >= 1")
-    spec = DriverSpec(driver, target, realtime)
-    if live is not None:
-        parse_live_address(live)  # a bad address ends here, before the archive is created
-    check_live_wait(live, live_wait)
-    if out is not None:
-        from ..archive import resolve_path
-        from ..archive.layout import REPORT, Layout
-        from ..outputs import check_out_dir
-
-        Layout(resolve_path(archive)).check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
-        check_out_dir(out, "--out", allow={REPORT})
-    plans, docs = prepare_campaign(cfg, driver=spec, allow_unstable=allow_unstable)  # a refused plan ends here, before the archive is created
-    spec.preflight(cfg)  # and an unreachable target
-    arch = _archive(archive)
-    with live_observers(live, _announce, live_wait, err_console().is_terminal) as observers:
-        ctx = RunContext(arch, spec, workers, observers, allow_unstable)
-        results = _execute(cfg, plans, docs, ctx, True, as_json, "campaign runs")
-    report = _report_after_campaign(cfg, arch, out, as_json)
-    if as_json:
-        emit_json({"runs": [_row(r) for r in results], "report": report})
-    _exit_if_failed(results, as_json)
+            Layout(resolve_path(archive)).check_output_path(out, allow={REPORT})  # never into runs/, samples/, index/, sweeps/
+            check_out_dir(out, "--out", allow={REPORT})
+        # on the simulated rig, the report's design figures are drawn while the campaign prepares and runs (on hardware,
+        # or paced, nothing may compete with the real-time link)
+        with drawing_ahead(cfg, background=True) if spec.name == "sim" and not realtime else nullcontext():
+            plans, docs = prepare_campaign(cfg, driver=spec, allow_unstable=allow_unstable)  # a refused plan ends here, before the archive is created
+            spec.preflight(cfg)  # and an unreachable target
+            arch = _archive(archive)
+            with live_observers(live, _announce, live_wait, err_console().is_terminal) as observers:
+                ctx = RunContext(arch, spec, workers, observers, allow_unstable)
+                results = _execute(cfg, plans, docs, ctx, True, as_json, "campaign runs")
+            report = _report_after_campaign(cfg, arch, out, as_json)
+        if as_json:
+            emit_json({"runs": [_row(r) for r in results], "report": report})
+        _exit_if_failed(results, as_json)
 
 
 def _report_after_campaign(cfg: Config, arch: Archive, out: Path | None, as_json: bool) -> dict[str, Any]:
