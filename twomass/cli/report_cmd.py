@@ -93,7 +93,9 @@ def register(app: typer.Typer) -> None:
         from ..report.designfigs import drawing_ahead
 
         cfg = config()
-        with drawing_ahead(cfg):  # first thing: the design figures are drawn while the rest is imported and evaluated
+        # first thing: the design figures are drawn while the rest is imported and evaluated (with --run-missing, on
+        # the core the runs leave idle)
+        with drawing_ahead(cfg, background=run_missing):
             from ..archive import open_archive, resolve_path
             from ..archive.layout import REPORT, Layout
             from ..outputs import check_out_dir
